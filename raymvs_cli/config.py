@@ -1,0 +1,252 @@
+"""Configuration of the reconstruction pipeline: one frozen dataclass per stage, named presets.
+
+Every field has a docstring-style comment and the default used by the paper / MVSNet where one
+exists. Configs are immutable; derive variants with ``with_overrides``, which fails loudly on a
+typo (``ValueError`` listing the valid fields)::
+
+    config = preset("default").with_overrides(max_size=1200, num_src=3)
+
+Presets (:func:`preset`):
+    fast     smaller images, fewer sources, a looser filter (2 agreeing views), voxel downsampling.
+    default  1600 px long side, 4 sources, 1 px / 0.01 relative depth, 3 agreeing views.
+    strict   0.3 px / 0.001 relative depth, 3 agreeing views, higher confidence threshold,
+             statistical outlier removal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+_CAMERA_MODES = ("per_image", "per_folder", "single")
+_SAMPLE_MODES = ("nearest", "bilinear")
+
+
+class _Overridable:
+    """Mixin: ``with_overrides(**kw)`` that rejects unknown field names."""
+
+    def with_overrides(self, **overrides: Any):
+        valid = [f.name for f in fields(self)]  # type: ignore[arg-type]
+        unknown = sorted(set(overrides) - set(valid))
+        if unknown:
+            raise ValueError(
+                f"{type(self).__name__}: unknown option(s) {', '.join(unknown)}; "
+                f"valid options: {', '.join(valid)}"
+            )
+        return replace(self, **overrides)  # type: ignore[type-var]
+
+
+@dataclass(frozen=True)
+class SfMConfig(_Overridable):
+    """Structure from motion (pycolmap SIFT + incremental mapping)."""
+
+    max_image_size: int = 1600
+    """Images are downscaled to this long side for SIFT extraction (COLMAP's default is 3200)."""
+    max_num_features: int = 8192
+    """SIFT features per image (COLMAP default)."""
+    exhaustive_max_images: int = 100
+    """Exhaustive matching up to this many images, sequential matching beyond."""
+    sequential_overlap: int = 20
+    """Sequential matching: match each image with this many following images (plus quadratic)."""
+    camera_mode: str = "per_image"
+    """Intrinsics sharing: ``per_image`` (any mix of cameras), ``per_folder`` or ``single``."""
+    camera_model: str = "SIMPLE_RADIAL"
+    """COLMAP camera model estimated by SfM; images are undistorted to PINHOLE afterwards."""
+    min_registered: int = 3
+    """Fewer registered images than this is an error (multi-view stereo needs >= 3)."""
+    num_threads: int = -1
+    """Threads for COLMAP (-1 = all cores)."""
+    seed: int = 0
+    """Random seed for COLMAP's RANSAC and mapper (reproducible runs); -1 = random."""
+
+    def __post_init__(self) -> None:
+        if self.camera_mode not in _CAMERA_MODES:
+            raise ValueError(
+                f"SfMConfig.camera_mode must be one of {', '.join(_CAMERA_MODES)}, "
+                f"got {self.camera_mode!r}"
+            )
+        if self.max_image_size < 64:
+            raise ValueError(f"SfMConfig.max_image_size must be >= 64, got {self.max_image_size}")
+        if self.min_registered < 2:
+            raise ValueError("SfMConfig.min_registered must be >= 2")
+
+
+@dataclass(frozen=True)
+class ViewSelectionConfig(_Overridable):
+    """MVSNet view selection from shared sparse points (Yao et al. 2018, Sec. 4.1)."""
+
+    num_src: int = 4
+    """Source views per reference view (MVSNet / RayMVSNet use 4 on DTU at test time)."""
+    theta0: float = 5.0
+    """Preferred triangulation angle in degrees."""
+    sigma_small: float = 1.0
+    """Gaussian width (degrees) for angles <= theta0."""
+    sigma_large: float = 10.0
+    """Gaussian width (degrees) for angles > theta0."""
+
+    def __post_init__(self) -> None:
+        if self.num_src < 1:
+            raise ValueError(f"ViewSelectionConfig.num_src must be >= 1, got {self.num_src}")
+        if self.sigma_small <= 0 or self.sigma_large <= 0:
+            raise ValueError("ViewSelectionConfig: sigmas must be positive")
+
+
+@dataclass(frozen=True)
+class DepthRangeConfig(_Overridable):
+    """Per-view depth range from the depths of the sparse points the view observes."""
+
+    low_percentile: float = 1.0
+    """Lower percentile of the observed point depths."""
+    high_percentile: float = 99.0
+    """Upper percentile of the observed point depths."""
+    padding: float = 0.1
+    """Each end is pushed out by this fraction of the (percentile) range."""
+    min_relative_padding: float = 0.02
+    """...and by at least this fraction of the median depth (flat, fronto-parallel scenes)."""
+    clamp_mads: float = 6.0
+    """Robust clamp: the range stays within median * exp(+-clamp_mads * MAD of log depth)."""
+    min_points: int = 20
+    """Below this many observed points a view uses the fallback (all points in front of it)."""
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.low_percentile < self.high_percentile <= 100:
+            raise ValueError("DepthRangeConfig: need 0 <= low_percentile < high_percentile <= 100")
+        if self.padding < 0 or self.min_relative_padding < 0 or self.clamp_mads <= 0:
+            raise ValueError("DepthRangeConfig: padding must be >= 0 and clamp_mads > 0")
+
+
+@dataclass(frozen=True)
+class DepthConfig(_Overridable):
+    """Per-view depth inference with RayMVSNet."""
+
+    max_size: int = 1600
+    """Long side of the images fed to the network (the image size if smaller)."""
+    size_multiple: int = 32
+    """Network input sides are rounded to a multiple of this (feature / 3D U-Net strides)."""
+    save_png: bool = True
+    """Also write colourised PNGs of depth and confidence (for inspection)."""
+
+    def __post_init__(self) -> None:
+        if self.max_size < self.size_multiple:
+            raise ValueError(
+                f"DepthConfig.max_size must be >= size_multiple ({self.size_multiple}), "
+                f"got {self.max_size}"
+            )
+        if self.size_multiple < 1:
+            raise ValueError("DepthConfig.size_multiple must be >= 1")
+
+
+@dataclass(frozen=True)
+class FilterConfig(_Overridable):
+    """Photometric + geometric consistency filtering of depth maps (MVSNet Sec. 4.2)."""
+
+    conf_threshold: float = 0.5
+    """Photometric filter: keep pixels whose network confidence is at least this."""
+    max_reproj_error: float = 1.0
+    """Geometric filter: max reprojection error ref -> src -> ref, in pixels."""
+    max_rel_depth_diff: float = 0.01
+    """Geometric filter: max |d_reprojected - d_ref| / d_ref."""
+    min_consistent: int = 3
+    """Keep a pixel when at least this many sources agree (min(this, number of sources))."""
+    sample_mode: str = "bilinear"
+    """How the source depth is read at the projected pixel: ``bilinear`` or ``nearest``."""
+
+    def __post_init__(self) -> None:
+        if self.sample_mode not in _SAMPLE_MODES:
+            raise ValueError(
+                f"FilterConfig.sample_mode must be one of {', '.join(_SAMPLE_MODES)}, "
+                f"got {self.sample_mode!r}"
+            )
+        if self.min_consistent < 1:
+            raise ValueError("FilterConfig.min_consistent must be >= 1")
+        if self.max_reproj_error <= 0 or self.max_rel_depth_diff <= 0:
+            raise ValueError("FilterConfig: thresholds must be positive")
+
+
+@dataclass(frozen=True)
+class FusionConfig(_Overridable):
+    """Fusion of filtered depth maps into one coloured point cloud."""
+
+    normals: bool = True
+    """Estimate per-point normals from depth-map gradients (oriented towards the camera)."""
+    voxel_size: float = 0.0
+    """Voxel downsampling, in multiples of the median pixel footprint (depth / focal length) of
+    the fused points, so the rule is scale-free; 0 = off."""
+    outlier_neighbors: int = 0
+    """Statistical outlier removal: neighbours per point; 0 = off."""
+    outlier_std_ratio: float = 2.0
+    """Statistical outlier removal: drop points whose mean neighbour distance exceeds the
+    global mean by this many standard deviations."""
+
+    def __post_init__(self) -> None:
+        if self.voxel_size < 0 or self.outlier_neighbors < 0 or self.outlier_std_ratio <= 0:
+            raise ValueError("FusionConfig: voxel_size, outlier_neighbors must be >= 0")
+
+
+_SECTIONS = ("sfm", "view_selection", "depth_range", "depth", "filter", "fusion")
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """The whole pipeline: one sub-config per stage.
+
+    ``with_overrides`` takes either whole sections (``depth=DepthConfig(...)``) or field names of
+    any section (``max_size=800``); field names are unique across sections.
+    """
+
+    sfm: SfMConfig = field(default_factory=SfMConfig)
+    view_selection: ViewSelectionConfig = field(default_factory=ViewSelectionConfig)
+    depth_range: DepthRangeConfig = field(default_factory=DepthRangeConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+
+    def with_overrides(self, **overrides: Any) -> ReconstructConfig:
+        by_field = {f.name: s for s in _SECTIONS for f in fields(getattr(self, s))}
+        unknown = sorted(k for k in overrides if k not in by_field and k not in _SECTIONS)
+        if unknown:
+            raise ValueError(
+                f"ReconstructConfig: unknown option(s) {', '.join(unknown)}; valid options: "
+                f"{', '.join(list(_SECTIONS) + sorted(by_field))}"
+            )
+        sections = {s: overrides[s] for s in _SECTIONS if s in overrides}
+        per_section: dict[str, dict[str, Any]] = {}
+        for key, value in overrides.items():
+            if key not in _SECTIONS:
+                per_section.setdefault(by_field[key], {})[key] = value
+        for s, kw in per_section.items():
+            sections[s] = sections.get(s, getattr(self, s)).with_overrides(**kw)
+        return replace(self, **sections)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Plain nested dict (for ``summary.json``)."""
+        return {
+            s: {f.name: getattr(getattr(self, s), f.name) for f in fields(getattr(self, s))}
+            for s in _SECTIONS
+        }
+
+
+PRESETS: dict[str, ReconstructConfig] = {
+    "fast": ReconstructConfig(
+        sfm=SfMConfig(max_image_size=1000, max_num_features=4096),
+        view_selection=ViewSelectionConfig(num_src=3),
+        depth=DepthConfig(max_size=800),
+        filter=FilterConfig(conf_threshold=0.3, min_consistent=2, sample_mode="nearest"),
+        fusion=FusionConfig(voxel_size=1.0),
+    ),
+    "default": ReconstructConfig(),
+    "strict": ReconstructConfig(
+        filter=FilterConfig(conf_threshold=0.7, max_reproj_error=0.3, max_rel_depth_diff=0.001),
+        fusion=FusionConfig(outlier_neighbors=16, outlier_std_ratio=2.0),
+    ),
+}
+
+
+def preset(name: str) -> ReconstructConfig:
+    """The named preset (``fast``, ``default`` or ``strict``)."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}"
+        ) from None

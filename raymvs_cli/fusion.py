@@ -1,0 +1,238 @@
+"""Fusion: filtered depth maps -> one coloured, oriented point cloud.
+
+Steps:
+1. Per view (:func:`depth_to_points`): the kept pixels at their averaged depth are lifted to
+   world points; colours are the image pixels; normals come from the depth map's gradients
+   (cross product of the camera-space point map's x and y differences, one-sided next to
+   invalid pixels or depth jumps), oriented towards the camera.
+2. Optional voxel downsampling (:func:`voxel_downsample`), the voxel size being a multiple of
+   the median pixel footprint (depth / focal length) so that the rule is scale-free, and
+   statistical outlier removal (:func:`remove_statistical_outliers`).
+3. The stage wrapper (:func:`fuse_views`) collects the views and writes the PLY atomically.
+
+open3d provides the same voxel / outlier filters, but its Python module cannot be imported in
+every environment (it links libusb); these are small numpy / scipy versions of the same rules.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from . import geometry
+from .config import FusionConfig
+
+log = logging.getLogger(__name__)
+
+# neighbours whose depth differs by more than this fraction are across a depth discontinuity
+_JUMP = 0.05
+
+
+@dataclass
+class PointCloud:
+    """Points with colours, normals and pixel footprints.
+
+    Attributes:
+        xyz: (N, 3) float64 world coordinates.
+        rgb: (N, 3) uint8.
+        normals: (N, 3) float32 unit normals, or None.
+        footprint: (N,) float32 size of the pixel the point came from (depth / focal length).
+    """
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    normals: np.ndarray | None
+    footprint: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    def select(self, keep: np.ndarray) -> PointCloud:
+        return PointCloud(
+            self.xyz[keep],
+            self.rgb[keep],
+            None if self.normals is None else self.normals[keep],
+            self.footprint[keep],
+        )
+
+    @staticmethod
+    def concatenate(clouds: Iterable[PointCloud]) -> PointCloud:
+        clouds = list(clouds)
+        if not clouds:
+            return PointCloud(
+                np.zeros((0, 3)), np.zeros((0, 3), np.uint8), None, np.zeros(0, np.float32)
+            )
+        normals = None
+        if all(c.normals is not None for c in clouds):
+            normals = np.concatenate([c.normals for c in clouds])
+        return PointCloud(
+            np.concatenate([c.xyz for c in clouds]),
+            np.concatenate([c.rgb for c in clouds]),
+            normals,
+            np.concatenate([c.footprint for c in clouds]),
+        )
+
+
+def depth_normals(points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Normals of a camera-space point map, oriented towards the camera.
+
+    Args:
+        points: (H, W, 3) camera-space points (z = depth).
+        valid: (H, W) bool.
+    Returns:
+        (H, W, 3) unit normals; where a direction has no valid neighbour, the normal is the
+        direction towards the camera, -points / |points|.
+    """
+    z = points[..., 2]
+
+    def diffs(dim: int) -> torch.Tensor:
+        # forward difference valid where both ends are valid and there is no depth jump
+        P = points.movedim(dim, 0)
+        m = valid.movedim(dim, 0)
+        zz = z.movedim(dim, 0)
+        fwd = P[1:] - P[:-1]  # (n-1, ..., 3)
+        ok = m[1:] & m[:-1] & ((zz[1:] - zz[:-1]).abs() <= _JUMP * zz[:-1].abs().clamp(min=1e-12))
+        okf = ok.to(points.dtype)[..., None]
+        total = torch.zeros_like(P)
+        n = torch.zeros_like(P[..., :1])
+        total[:-1] += fwd * okf  # forward difference at i
+        n[:-1] += okf
+        total[1:] += fwd * okf  # backward difference at i + 1
+        n[1:] += okf
+        d = total / n.clamp(min=1)
+        return d.movedim(0, dim), (n[..., 0] > 0).movedim(0, dim)
+
+    dx, okx = diffs(1)
+    dy, oky = diffs(0)
+    n = torch.linalg.cross(dx, dy, dim=-1)
+    norm = torch.linalg.norm(n, dim=-1, keepdim=True)
+    toward = -points / torch.linalg.norm(points, dim=-1, keepdim=True).clamp(min=1e-12)
+    good = okx & oky & (norm[..., 0] > 0)
+    n = torch.where(good[..., None], n / norm.clamp(min=1e-30), toward)
+    flip = (n * points).sum(-1, keepdim=True) > 0
+    return torch.where(flip, -n, n)
+
+
+def depth_to_points(
+    depth: np.ndarray,
+    mask: np.ndarray,
+    image: np.ndarray,
+    K: np.ndarray,
+    cam_from_world: np.ndarray,
+    normals: bool = True,
+) -> PointCloud:
+    """Lift the kept pixels of one view to coloured world points.
+
+    Args:
+        depth: (H, W) depth (camera z).
+        mask: (H, W) bool, pixels to keep (must have depth > 0).
+        image: (H, W, 3) uint8 RGB at the depth map's resolution.
+        K: (3, 3) intrinsics at that resolution; cam_from_world: (4, 4).
+        normals: also compute normals.
+    Returns:
+        the :class:`PointCloud` of the kept pixels (row-major order).
+    """
+    H, W = depth.shape
+    if mask.shape != (H, W) or image.shape[:2] != (H, W):
+        raise ValueError(
+            f"depth_to_points: depth {depth.shape}, mask {mask.shape} and image "
+            f"{image.shape} must share (H, W)"
+        )
+    d = torch.from_numpy(np.nan_to_num(np.asarray(depth, dtype=np.float32)))
+    keep = torch.from_numpy(np.asarray(mask, dtype=bool)) & (d > 0)
+    K64 = torch.as_tensor(np.asarray(K, dtype=np.float64))
+    cam = geometry.unproject_depth(d[None], K64.float()[None], torch.eye(4)[None])[0]  # (H,W,3)
+    sel = cam[keep].double()  # (N, 3)
+    T = np.linalg.inv(np.asarray(cam_from_world, dtype=np.float64))
+    xyz = sel.numpy() @ T[:3, :3].T + T[:3, 3]
+    rgb = np.asarray(image)[keep.numpy()]
+    focal = 0.5 * (float(K[0][0]) + float(K[1][1]))
+    footprint = (d[keep] / focal).numpy().astype(np.float32)
+    nrm = None
+    if normals:
+        n_cam = depth_normals(cam, keep)[keep].double().numpy()
+        nrm = (n_cam @ T[:3, :3].T).astype(np.float32)
+    return PointCloud(xyz, rgb.astype(np.uint8), nrm, footprint)
+
+
+def voxel_downsample(cloud: PointCloud, voxel: float) -> PointCloud:
+    """One point per occupied voxel of side ``voxel``: the mean position, colour, normal."""
+    if voxel <= 0 or len(cloud) == 0:
+        return cloud
+    origin = cloud.xyz.min(axis=0)
+    keys = np.floor((cloud.xyz - origin) / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    M = len(counts)
+
+    def mean(values: np.ndarray) -> np.ndarray:
+        out = np.zeros((M, values.shape[1]), dtype=np.float64)
+        np.add.at(out, inverse, values)
+        return out / counts[:, None]
+
+    normals = None
+    if cloud.normals is not None:
+        s = mean(cloud.normals.astype(np.float64))
+        normals = (s / np.maximum(np.linalg.norm(s, axis=1, keepdims=True), 1e-12)).astype(
+            np.float32
+        )
+    return PointCloud(
+        mean(cloud.xyz),
+        np.clip(np.round(mean(cloud.rgb.astype(np.float64))), 0, 255).astype(np.uint8),
+        normals,
+        mean(cloud.footprint[:, None].astype(np.float64))[:, 0].astype(np.float32),
+    )
+
+
+def remove_statistical_outliers(
+    cloud: PointCloud, neighbors: int, std_ratio: float, chunk: int = 200_000
+) -> PointCloud:
+    """Drop points whose mean distance to their ``neighbors`` nearest points exceeds the mean of
+    that distance over the cloud by ``std_ratio`` standard deviations (as open3d's filter)."""
+    if neighbors <= 0 or len(cloud) <= neighbors:
+        return cloud
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(cloud.xyz)
+    mean_dist = np.empty(len(cloud))
+    for s in range(0, len(cloud), chunk):
+        dist, _ = tree.query(cloud.xyz[s : s + chunk], k=neighbors + 1)
+        mean_dist[s : s + chunk] = dist[:, 1:].mean(axis=1)
+    threshold = mean_dist.mean() + std_ratio * mean_dist.std()
+    return cloud.select(mean_dist <= threshold)
+
+
+def postprocess(cloud: PointCloud, config: FusionConfig) -> PointCloud:
+    """Voxel downsampling then statistical outlier removal, as configured."""
+    n0 = len(cloud)
+    if config.voxel_size > 0 and len(cloud):
+        voxel = config.voxel_size * float(np.median(cloud.footprint))
+        cloud = voxel_downsample(cloud, voxel)
+        log.info("voxel downsampling (%.3g scene units): %d -> %d points", voxel, n0, len(cloud))
+    if config.outlier_neighbors > 0:
+        n1 = len(cloud)
+        cloud = remove_statistical_outliers(
+            cloud, config.outlier_neighbors, config.outlier_std_ratio
+        )
+        log.info("statistical outlier removal: %d -> %d points", n1, len(cloud))
+    return cloud
+
+
+def fuse_views(
+    clouds: Iterable[PointCloud], out_ply: str | os.PathLike, config: FusionConfig
+) -> PointCloud:
+    """Stage wrapper: concatenate per-view clouds, post-process, write ``out_ply`` atomically.
+
+    Returns:
+        the cloud that was written.
+    """
+    from .io.ply import write_ply
+
+    cloud = postprocess(PointCloud.concatenate(clouds), config)
+    write_ply(out_ply, cloud.xyz, cloud.rgb, cloud.normals if config.normals else None)
+    return cloud

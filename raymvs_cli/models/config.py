@@ -1,0 +1,89 @@
+"""Model configuration of RayMVSNet: one frozen dataclass, paper defaults, ablation switches."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+RAY_MODELS = ("lstm", "transformer", "avgpool", "maxpool")
+DEPTH_SPACINGS = ("depth", "inverse")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """RayMVSNet hyper-parameters (paper section 3 and 3.4 defaults unless noted)."""
+
+    image_channels: int = 8
+    """Channels of the full-resolution 2D feature map F^I used by the ray stage (paper: 8)."""
+    volume_feature_channels: int = 16
+    """Channels of the 1/4-resolution feature map that builds the coarse cost volume."""
+    unet_base_channels: int = 16
+    """Channels of the first encoder level of the 2D U-Net (doubled per level)."""
+    num_depth: int = 48
+    """D: fronto-parallel depth hypotheses of the coarse cost volume."""
+    depth_spacing: str = "depth"
+    """'depth' = uniform in depth (DTU-like bounded scenes); 'inverse' = uniform in 1/depth."""
+    volume_channels: int = 8
+    """Channels of the regularised volume feature F^V (output of the 3D U-Net)."""
+    num_samples: int = 16
+    """K: points sampled on each reference ray around the coarse depth (paper: 16)."""
+    sample_half_range: float = 2.0
+    """delta, in units of the coarse depth interval: samples span d_c +- delta (paper: 20 mm on DTU)."""
+    uncertainty_widening: float = 0.0
+    """If > 0, delta per ray = max(delta, this x coarse standard deviation)."""
+    transformer_layers: int = 4
+    """Self-attention layers of the epipolar transformer (paper: 4)."""
+    transformer_dim: int = 8
+    """Token width of the epipolar transformer (the fetched 8-d features are embedded to this)."""
+    transformer_ffn: int = 16
+    """Hidden width of the transformer feed-forward layers."""
+    lstm_hidden: int = 50
+    """Hidden / cell size of the ray LSTM (paper: 50)."""
+    mlp_hidden: int = 32
+    """Hidden width of the 4-layer MLP_s and MLP_l heads."""
+    ray_model: str = "lstm"
+    """Ray aggregation: 'lstm' (paper), 'transformer', 'avgpool', 'maxpool' (paper Table 3)."""
+    use_epipolar_transformer: bool = True
+    """False: aggregate fetched features by plain mean/variance (Table 3 'w/o epipolar transformer')."""
+    use_image_feature: bool = True
+    """False: drop the 2D image features from F_p ('w/o 2D image feature')."""
+    use_volume_feature: bool = True
+    """False: drop the trilinearly fetched F^V from F_p ('w/o 3D volume feature')."""
+    use_sdf_head: bool = True
+    """False: no MLP_s / SDF supervision ('w/o SDF prediction')."""
+
+    def __post_init__(self) -> None:
+        if self.ray_model not in RAY_MODELS:
+            raise ValueError(f"ray_model must be one of {RAY_MODELS}, got {self.ray_model!r}")
+        if self.depth_spacing not in DEPTH_SPACINGS:
+            raise ValueError(
+                f"depth_spacing must be one of {DEPTH_SPACINGS}, got {self.depth_spacing!r}"
+            )
+        if self.num_depth < 4 or self.num_depth % 4:
+            raise ValueError(f"num_depth must be a positive multiple of 4, got {self.num_depth}")
+        if self.num_samples < 2:
+            raise ValueError(f"num_samples must be >= 2, got {self.num_samples}")
+        if not (self.use_image_feature or self.use_volume_feature):
+            raise ValueError("at least one of use_image_feature / use_volume_feature must be on")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        valid = {f.name for f in fields(cls)}
+        unknown = set(data) - valid
+        if unknown:
+            raise ValueError(
+                f"unknown model option(s) {sorted(unknown)}; valid options: {sorted(valid)}"
+            )
+        return cls(**data)
+
+    def with_overrides(self, **overrides: Any) -> ModelConfig:
+        valid = {f.name for f in fields(self)}
+        unknown = set(overrides) - valid
+        if unknown:
+            raise ValueError(
+                f"unknown model option(s) {sorted(unknown)}; valid options: {sorted(valid)}"
+            )
+        return replace(self, **overrides)

@@ -1,0 +1,157 @@
+"""Coarse stage: variance cost volume, UNet3D regularisation, soft-argmax depth (paper section 3.1).
+
+Steps:
+1. Depth hypotheses: D fronto-parallel planes over [depth_min, depth_max], uniform in depth (or in
+   inverse depth for unbounded scenes).
+2. CostVolume: warp every view's 1/4-resolution features onto the planes of the reference
+   (homography warp, geometry.homography_warp) and take their variance across views, counting only
+   views whose warp lands inside the image.
+3. UNet3D (3 conv + 3 deconv layers) regularises the volume into F^V (kept for trilinear fetching by
+   the ray stage) and one logit per voxel; softmax over depth gives the probability volume.
+4. Coarse depth = soft-argmax; confidence = probability mass of the 4 hypotheses around it (MVSNet);
+   uncertainty = standard deviation of the depth distribution.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..geometry import homography_warp
+
+
+def depth_hypotheses(
+    depth_min: torch.Tensor, depth_max: torch.Tensor, num: int, spacing: str = "depth"
+) -> torch.Tensor:
+    """(B,), (B,) -> (B, D) plane depths, increasing."""
+    t = torch.linspace(0.0, 1.0, num, device=depth_min.device, dtype=depth_min.dtype)
+    dmin, dmax = depth_min[:, None], depth_max[:, None]
+    if spacing == "inverse":
+        return 1.0 / (1.0 / dmin + t * (1.0 / dmax - 1.0 / dmin))
+    return dmin + t * (dmax - dmin)
+
+
+def depth_to_index(
+    depth: torch.Tensor, depth_min: torch.Tensor, depth_max: torch.Tensor, num: int, spacing: str
+) -> torch.Tensor:
+    """Continuous hypothesis index in [0, D-1] of depths (B, ...) (inverse of depth_hypotheses)."""
+    shape = (-1,) + (1,) * (depth.dim() - 1)
+    dmin, dmax = depth_min.reshape(shape), depth_max.reshape(shape)
+    if spacing == "inverse":
+        t = (1.0 / depth.clamp(min=1e-12) - 1.0 / dmin) / (1.0 / dmax - 1.0 / dmin)
+    else:
+        t = (depth - dmin) / (dmax - dmin)
+    return t * (num - 1)
+
+
+def hypothesis_interval(
+    depth: torch.Tensor, depth_min: torch.Tensor, depth_max: torch.Tensor, num: int, spacing: str
+) -> torch.Tensor:
+    """Local spacing of the coarse hypotheses at ``depth`` (B, ...), in scene units."""
+    shape = (-1,) + (1,) * (depth.dim() - 1)
+    dmin, dmax = depth_min.reshape(shape), depth_max.reshape(shape)
+    if spacing == "inverse":
+        return depth.square() * (1.0 / dmin - 1.0 / dmax) / (num - 1)
+    return ((dmax - dmin) / (num - 1)).expand_as(depth)
+
+
+class CostVolume(nn.Module):
+    """Variance of the views' warped features over the reference's depth planes.
+
+    forward(features (B, V, C, h, w), K (B, V, 3, 3) in feature pixels, cam_from_world (B, V, 4, 4),
+    hypotheses (B, D)) -> (B, C, D, h, w); reference view at index 0.
+    """
+
+    def forward(
+        self,
+        features: torch.Tensor,
+        K: torch.Tensor,
+        cam_from_world: torch.Tensor,
+        hypotheses: torch.Tensor,
+    ) -> torch.Tensor:
+        B, V, C, h, w = features.shape
+        D = hypotheses.shape[1]
+        ref = features[:, 0].unsqueeze(2).expand(B, C, D, h, w)
+        total = ref.clone()
+        total_sq = ref.square()
+        count = torch.ones(B, 1, D, h, w, device=features.device, dtype=features.dtype)
+        for v in range(1, V):
+            warped, valid = homography_warp(
+                features[:, v], K[:, v], cam_from_world[:, v], K[:, 0], cam_from_world[:, 0],
+                hypotheses, ref_size=(h, w),
+            )
+            m = valid.unsqueeze(1).to(warped.dtype)
+            warped = warped * m
+            total = total + warped
+            total_sq = total_sq + warped.square()
+            count = count + m
+        mean = total / count
+        return (total_sq / count - mean.square()).clamp(min=0.0)
+
+
+def conv3d_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv3d(cin, cout, 3, stride=stride, padding=1, bias=False),
+        nn.BatchNorm3d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+def deconv3d_bn_relu(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.ConvTranspose3d(cin, cout, 3, stride=2, padding=1, output_padding=1, bias=False),
+        nn.BatchNorm3d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class UNet3D(nn.Module):
+    """3D U-Net: 3 conv + 3 deconv layers (paper section 3.4).
+
+    Input (B, C, D, h, w) with D, h, w divisible by 4. Output dict: "features" = F^V
+    (B, C_v, D, h, w) and "logits" (B, D, h, w).
+    """
+
+    def __init__(self, in_channels: int = 16, channels: int = 8):
+        super().__init__()
+        c = channels
+        self.conv0 = conv3d_bn_relu(in_channels, c)
+        self.conv1 = conv3d_bn_relu(c, 2 * c, stride=2)
+        self.conv2 = conv3d_bn_relu(2 * c, 4 * c, stride=2)
+        self.deconv2 = deconv3d_bn_relu(4 * c, 2 * c)
+        self.deconv1 = deconv3d_bn_relu(2 * c, c)
+        self.deconv0 = conv3d_bn_relu(c, c)
+        self.logits = nn.Conv3d(c, 1, 3, padding=1)
+
+    def forward(self, volume: torch.Tensor) -> dict[str, torch.Tensor]:
+        x0 = self.conv0(volume)
+        x1 = self.conv1(x0)
+        x2 = self.conv2(x1)
+        y1 = self.deconv2(x2) + x1
+        y0 = self.deconv1(y1) + x0
+        feat = self.deconv0(y0)
+        return {"features": feat, "logits": self.logits(feat).squeeze(1)}
+
+
+def regress_depth(
+    logits: torch.Tensor, hypotheses: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """Soft-argmax over depth.
+
+    Args:
+        logits: (B, D, h, w); hypotheses: (B, D).
+    Returns: "prob" (B, D, h, w), "depth", "confidence" (mass of the 4 hypotheses around the
+    expected index), "std" (standard deviation), each (B, h, w).
+    """
+    B, D, h, w = logits.shape
+    prob = torch.softmax(logits.float(), dim=1)
+    hyp = hypotheses.float().reshape(B, D, 1, 1)
+    depth = (prob * hyp).sum(1)
+    var = (prob * (hyp - depth.unsqueeze(1)).square()).sum(1)
+    idx = (prob * torch.arange(D, device=prob.device, dtype=prob.dtype).reshape(1, D, 1, 1)).sum(1)
+    # mass of hypotheses floor(idx)-1 .. floor(idx)+2 (4 planes), as in MVSNet
+    mass4 = 4.0 * F.avg_pool3d(F.pad(prob, (0, 0, 0, 0, 1, 2)).unsqueeze(1), (4, 1, 1), 1).squeeze(1)
+    start = idx.floor().long().clamp(0, D - 1)
+    confidence = mass4.gather(1, start.unsqueeze(1)).squeeze(1)
+    return {"prob": prob, "depth": depth, "confidence": confidence, "std": var.clamp(min=0).sqrt()}

@@ -1,0 +1,303 @@
+"""RayMVSNet (Xi et al., CVPR 2022): learning ray-based 1D implicit fields for accurate MVS.
+
+Steps (paper section 3), reference view at index 0 of V views:
+1. FeatureUNet: per-view full-resolution features F^I and 1/4-resolution cost-volume features.
+2. Coarse stage: variance cost volume over D planes -> UNet3D -> probability volume -> coarse depth,
+   confidence and uncertainty; the regularised volume features F^V are kept.
+3. Zero-crossing hypothesis sampling: K points on each full-resolution reference ray, uniformly in
+   [d_c - delta, d_c + delta] around the (upsampled) coarse depth, delta in coarse intervals
+   (plus Gaussian noise on d_c during training, section 4.4).
+4. EpipolarTransformer over the views' F^I fetched at each point; point feature
+   F_p = [mean(F^A), var(F^A), F^A_ref, F^V_p] (eq. 3).
+5. RayField: LSTM along the ray, MLP_s -> normalised SDF per point, MLP_l -> zero crossing l;
+   depth = start + l (end - start).
+
+Inputs are padded internally to a multiple of 16 pixels and outputs cropped back, so any image
+size works. The ray stage runs in chunks of rays so memory stays bounded at any resolution.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..geometry import fetch_point_features, pixel_grid
+from .config import ModelConfig
+from .cost_volume import (
+    CostVolume,
+    UNet3D,
+    depth_hypotheses,
+    depth_to_index,
+    hypothesis_interval,
+    regress_depth,
+)
+from .epipolar_transformer import EpipolarTransformer, masked_view_statistics, plain_statistics
+from .feature_unet import FeatureUNet
+from .ray_field import RayField, normalized_positions, sdf_zero_crossing
+
+PAD_MULTIPLE = 16
+QUARTER = 4
+
+
+def quarter_intrinsics(K: torch.Tensor) -> torch.Tensor:
+    """K (..., 3, 3) of the full image -> K of the 1/4 feature map (pixel i <-> full pixel 4i)."""
+    S = torch.diag(K.new_tensor([1.0 / QUARTER, 1.0 / QUARTER, 1.0]))
+    return S @ K
+
+
+def sample_map(maps: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Bilinear lookup of 1/4-resolution maps (B, C, h, w) at full-res pixels uv (B, R, 2) -> (B, C, R).
+
+    Border padding: full-res pixels beyond the last coarse centre take the edge value.
+    """
+    B, C, h, w = maps.shape
+    x = uv[..., 0] / QUARTER
+    y = uv[..., 1] / QUARTER
+    grid = torch.stack([2 * x / max(w - 1, 1) - 1, 2 * y / max(h - 1, 1) - 1], -1)
+    out = F.grid_sample(
+        maps, grid.unsqueeze(1).to(maps.dtype), mode="bilinear", padding_mode="border",
+        align_corners=True,
+    )
+    return out.squeeze(2)
+
+
+class RayMVSNet(nn.Module):
+    """The full network. See the module docstring for the steps and :meth:`forward` for I/O."""
+
+    def __init__(self, config: ModelConfig | None = None):
+        super().__init__()
+        self.config = cfg = config or ModelConfig()
+        self.feature_net = FeatureUNet(
+            cfg.unet_base_channels, cfg.image_channels, cfg.volume_feature_channels
+        )
+        self.cost_volume = CostVolume()
+        self.unet3d = UNet3D(cfg.volume_feature_channels, cfg.volume_channels)
+        if cfg.use_epipolar_transformer:
+            self.epipolar_transformer: EpipolarTransformer | None = EpipolarTransformer(
+                cfg.image_channels, cfg.transformer_dim, cfg.transformer_ffn, cfg.transformer_layers
+            )
+            token_dim = cfg.transformer_dim
+        else:
+            self.epipolar_transformer = None
+            token_dim = cfg.image_channels
+        self.point_features = (3 * token_dim if cfg.use_image_feature else 0) + (
+            cfg.volume_channels if cfg.use_volume_feature else 0
+        )
+        self.ray_field = RayField(
+            self.point_features,
+            cfg.num_samples,
+            cfg.lstm_hidden,
+            cfg.mlp_hidden,
+            cfg.ray_model,
+            cfg.use_sdf_head,
+        )
+
+    # ------------------------------------------------------------------ stages
+    def extract_features(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
+        """images (B, V, 3, H, W), H and W multiples of 16 -> "full" (B, V, C, H, W), "quarter"
+        (B, V, C_v, H/4, W/4)."""
+        B, V = images.shape[:2]
+        out = self.feature_net(images.flatten(0, 1))
+        return {k: v.unflatten(0, (B, V)) for k, v in out.items()}
+
+    def coarse_stage(
+        self,
+        quarter: torch.Tensor,
+        K: torch.Tensor,
+        cam_from_world: torch.Tensor,
+        depth_min: torch.Tensor,
+        depth_max: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        """quarter (B, V, C, h, w); K (B, V, 3, 3) full-res; -> coarse maps (B, h, w), "prob"
+        (B, D, h, w), "volume" = F^V (B, C_v, D, h, w), "hypotheses" (B, D)."""
+        cfg = self.config
+        hyp = depth_hypotheses(depth_min, depth_max, cfg.num_depth, cfg.depth_spacing)
+        cost = self.cost_volume(quarter, quarter_intrinsics(K), cam_from_world, hyp.to(quarter.dtype))
+        reg = self.unet3d(cost)
+        out = regress_depth(reg["logits"], hyp)
+        out["volume"] = reg["features"]
+        out["hypotheses"] = hyp
+        return out
+
+    def ray_stage(
+        self,
+        full: torch.Tensor,
+        K: torch.Tensor,
+        cam_from_world: torch.Tensor,
+        coarse: dict[str, torch.Tensor],
+        depth_min: torch.Tensor,
+        depth_max: torch.Tensor,
+        uv: torch.Tensor,
+        coarse_noise: float = 0.0,
+    ) -> dict[str, torch.Tensor]:
+        """Ray-based 1D implicit field for the reference rays through pixels ``uv``.
+
+        Args:
+            full: (B, V, C, H, W) full-resolution features F^I.
+            K, cam_from_world: (B, V, 3, 3), (B, V, 4, 4).
+            coarse: output of :meth:`coarse_stage`.
+            depth_min, depth_max: (B,).
+            uv: (B, R, 2) reference pixel coordinates of the rays.
+            coarse_noise: std of Gaussian noise added to the coarse depth, in coarse intervals.
+        Returns (each (B, R) unless noted): "depth" (from l), "depth_sdf" (zero crossing of the
+        SDF), "l", "sdf" (B, R, K) or absent, "ray_start", "ray_end", "coarse_depth",
+        "coarse_confidence", "interval", "confidence".
+        """
+        cfg = self.config
+        B, V, C, H, W = full.shape
+        R = uv.shape[1]
+        Ks = cfg.num_samples
+        maps = torch.stack([coarse["depth"], coarse["confidence"], coarse["std"]], 1)
+        d_c, conf_c, std_c = sample_map(maps.float(), uv.float()).unbind(1)  # (B, R)
+        d_c = d_c.detach()
+        interval = hypothesis_interval(d_c, depth_min, depth_max, cfg.num_depth, cfg.depth_spacing)
+        if coarse_noise > 0:
+            d_c = d_c + torch.randn_like(d_c) * coarse_noise * interval
+        delta = cfg.sample_half_range * interval
+        if cfg.uncertainty_widening > 0:
+            delta = torch.maximum(delta, cfg.uncertainty_widening * std_c.detach())
+        start = torch.maximum(d_c - delta, 1e-3 * depth_min[:, None])
+        end = start + 2 * delta
+        x = normalized_positions(Ks, d_c)  # (1, K)
+        depths = start.unsqueeze(-1) + x.unsqueeze(0) * (end - start).unsqueeze(-1)  # (B, R, K)
+
+        # world points on the reference rays
+        T_ref = cam_from_world[:, 0]
+        uv1 = torch.cat([uv, torch.ones_like(uv[..., :1])], -1)  # (B, R, 3)
+        rays = uv1 @ torch.linalg.inv(K[:, 0]).transpose(1, 2)  # z = 1
+        cam_pts = rays.unsqueeze(2) * depths.unsqueeze(-1)  # (B, R, K, 3)
+        world_from_cam = torch.linalg.inv(T_ref)
+        pts = cam_pts @ world_from_cam[:, None, :3, :3].transpose(-1, -2) + world_from_cam[
+            :, None, None, :3, 3
+        ]
+
+        parts = []
+        if cfg.use_image_feature:
+            feats, valid = [], []
+            for v in range(V):
+                f, m = fetch_point_features(full[:, v], K[:, v], cam_from_world[:, v], pts)
+                feats.append(f)
+                valid.append(m)
+            tokens = torch.stack(feats, 3).reshape(B * R * Ks, V, C)  # (N, V, C)
+            vmask = torch.stack(valid, 3).reshape(B * R * Ks, V)
+            if self.epipolar_transformer is not None:
+                fa = self.epipolar_transformer(tokens, vmask)
+                mean, var = masked_view_statistics(fa, vmask)
+                parts.append(torch.cat([mean, var, fa[:, 0]], -1))
+            else:
+                parts.append(plain_statistics(tokens, vmask))
+        if cfg.use_volume_feature:
+            vol = coarse["volume"]
+            D, h, w = vol.shape[2:]
+            zi = depth_to_index(depths, depth_min, depth_max, cfg.num_depth, cfg.depth_spacing)
+            gx = 2 * (uv[..., 0] / QUARTER) / max(w - 1, 1) - 1
+            gy = 2 * (uv[..., 1] / QUARTER) / max(h - 1, 1) - 1
+            gz = 2 * zi / max(D - 1, 1) - 1
+            grid = torch.stack(
+                [gx.unsqueeze(-1).expand_as(gz), gy.unsqueeze(-1).expand_as(gz), gz], -1
+            )
+            fv = F.grid_sample(
+                vol, grid.unsqueeze(1).to(vol.dtype), mode="bilinear", padding_mode="border",
+                align_corners=True,
+            )  # (B, C_v, 1, R, K)
+            parts.append(fv.squeeze(2).permute(0, 2, 3, 1).reshape(B * R * Ks, -1))
+        point_feat = torch.cat([p.to(parts[0].dtype) for p in parts], -1).reshape(B * R, Ks, -1)
+
+        field = self.ray_field(point_feat)
+        l = field["l"].reshape(B, R)
+        span = end - start
+        out = {
+            "l": l,
+            "depth": start + l * span,
+            "ray_start": start,
+            "ray_end": end,
+            "coarse_depth": d_c,
+            "coarse_confidence": conf_c,
+            "interval": interval,
+        }
+        if field["sdf"] is not None:
+            sdf = field["sdf"].reshape(B, R, Ks)
+            pos, found = sdf_zero_crossing(sdf.reshape(B * R, Ks), l.reshape(-1).detach())
+            pos = pos.reshape(B, R)
+            out["sdf"] = sdf
+            out["depth_sdf"] = start + pos * span
+            # agreement of the two heads, in units of the sample spacing
+            gap = (pos - l).abs() * Ks
+            agree = torch.exp(-0.5 * gap.square()) * found.reshape(B, R).float().clamp(min=0.25)
+        else:
+            out["depth_sdf"] = out["depth"]
+            agree = torch.ones_like(l)
+        out["confidence"] = conf_c.clamp(0, 1) * agree
+        return out
+
+    # ------------------------------------------------------------------ full forward
+    def forward(
+        self,
+        images: torch.Tensor,
+        K: torch.Tensor,
+        cam_from_world: torch.Tensor,
+        depth_min: torch.Tensor,
+        depth_max: torch.Tensor,
+        rays: torch.Tensor | None = None,
+        coarse_noise: float = 0.0,
+        ray_chunk: int = 65536,
+    ) -> dict[str, torch.Tensor]:
+        """Depth of the reference view (index 0).
+
+        Args:
+            images: (B, V, 3, H, W) in [0, 1]; K: (B, V, 3, 3) in pixels of these images;
+            cam_from_world: (B, V, 4, 4); depth_min, depth_max: (B,).
+            rays: optional (B, R) flat pixel indices (v * W + u) to evaluate instead of every pixel.
+            coarse_noise: training noise on the coarse depth, in coarse intervals.
+            ray_chunk: rays per chunk of the ray stage (memory bound).
+        Returns:
+            coarse maps at 1/4 resolution: "coarse_depth", "coarse_confidence", "coarse_std"
+            (B, ceil(H/4), ceil(W/4)); and per ray (B, R) or per pixel (B, H, W): "depth",
+            "depth_sdf", "confidence", "l", "ray_start", "ray_end", "coarse_depth_full",
+            "coarse_confidence_full", and "sdf" ((B, R, K) or (B, K, H, W)).
+        """
+        B, V, _, H, W = images.shape
+        if V < 2:
+            raise ValueError(f"RayMVSNet needs a reference and at least one source view, got {V}")
+        Hp = -(-H // PAD_MULTIPLE) * PAD_MULTIPLE
+        Wp = -(-W // PAD_MULTIPLE) * PAD_MULTIPLE
+        if (Hp, Wp) != (H, W):
+            images = F.pad(images.flatten(0, 1), (0, Wp - W, 0, Hp - H), mode="replicate")
+            images = images.unflatten(0, (B, V))
+        feats = self.extract_features(images)
+        coarse = self.coarse_stage(feats["quarter"], K, cam_from_world, depth_min, depth_max)
+        hq, wq = -(-H // QUARTER), -(-W // QUARTER)
+        out = {
+            "coarse_depth": coarse["depth"][:, :hq, :wq],
+            "coarse_confidence": coarse["confidence"][:, :hq, :wq],
+            "coarse_std": coarse["std"][:, :hq, :wq],
+        }
+        full = feats["full"]
+        if rays is not None:
+            uv = torch.stack([rays % W, torch.div(rays, W, rounding_mode="floor")], -1)
+            ray_out = self.ray_stage(
+                full, K, cam_from_world, coarse, depth_min, depth_max, uv.to(K.dtype), coarse_noise
+            )
+            ray_out["coarse_depth_full"] = ray_out.pop("coarse_depth")
+            ray_out["coarse_confidence_full"] = ray_out.pop("coarse_confidence")
+            out.update(ray_out)
+            return out
+        uv_all = pixel_grid(H, W, images.device, K.dtype).reshape(1, H * W, 2).expand(B, -1, -1)
+        chunks: dict[str, list[torch.Tensor]] = {}
+        for s in range(0, H * W, ray_chunk):
+            part = self.ray_stage(
+                full, K, cam_from_world, coarse, depth_min, depth_max,
+                uv_all[:, s : s + ray_chunk], coarse_noise,
+            )
+            for k, v in part.items():
+                chunks.setdefault(k, []).append(v)
+        for k, v in chunks.items():
+            t = torch.cat(v, 1)
+            if k == "sdf":
+                out[k] = t.reshape(B, H, W, -1).permute(0, 3, 1, 2)
+            else:
+                out[k if k not in ("coarse_depth", "coarse_confidence") else k + "_full"] = (
+                    t.reshape(B, H, W)
+                )
+        return out

@@ -1,0 +1,611 @@
+"""Procedural object-on-table scenes as triangle meshes with materials and lights.
+
+World frame of a synthetic scene: z up, the table top is the plane z = 0, the object region is
+centred near the origin. Sizes are drawn in millimetres (DTU-like: objects of 30-200 mm in a
+region of 160-500 mm) and then every length is multiplied by one global ``scale`` drawn
+log-uniformly (default [0.002, 5]), so that a network never learns an absolute unit:
+``world units = millimetres * scale``.
+
+Steps of :func:`random_world`:
+1. ground: an infinite-looking table plane or a finite table top; a backdrop (flat wall, curved
+   cyclorama, a three-wall room, or nothing, which leaves no-hit background pixels);
+2. 3-8 objects from :data:`OBJECT_KINDS` (primitives, noise-displaced blobs and blocks,
+   height-field mounds, thin poles and plates, concave bowls/cups/U-shapes/tori, lathed vases),
+   random sizes and poses, resting on the table, stacked on each other or intersecting;
+3. a material per surface (triplanar texture, tint, diffuse / specular weights, shininess);
+4. one or two lights (point or small area lights) above the scene, an ambient term and a
+   background gradient for rays that hit nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.ndimage import map_coordinates
+
+from .textures import random_texture
+
+OBJECT_KINDS: tuple[str, ...] = (
+    "box",
+    "sphere",
+    "cylinder",
+    "cone",
+    "torus",
+    "blob",
+    "rock_box",
+    "mound",
+    "pole",
+    "plate",
+    "bowl",
+    "cup",
+    "u_shape",
+    "vase",
+)
+_KIND_WEIGHTS = np.array([10, 8, 8, 5, 5, 9, 6, 5, 5, 5, 6, 6, 4, 8], np.float64)
+BACKDROPS: tuple[str, ...] = ("none", "wall", "cyclorama", "room")
+
+
+@dataclass
+class Material:
+    """Surface appearance.
+
+    Attributes:
+        texture: (S, S, 3) float32 albedo texture in [0, 1].
+        texture_kind: which generator made it (see ``textures.TEXTURE_KINDS``).
+        tile: size of one texture tile in the mesh's texture frame (millimetres).
+        tint: (3,) float32 multiplier on the texture.
+        kd: diffuse weight.
+        ks: specular weight (Blinn-Phong).
+        shininess: Blinn-Phong exponent.
+    """
+
+    texture: np.ndarray
+    texture_kind: str
+    tile: float
+    tint: np.ndarray
+    kd: float
+    ks: float
+    shininess: float
+
+
+@dataclass
+class Mesh:
+    """One surface of the scene.
+
+    Attributes:
+        name: e.g. ``"object_3_bowl"``, ``"table"``.
+        kind: object kind or ``"table"`` / backdrop name.
+        vertices: (V, 3) float32 world coordinates.
+        triangles: (F, 3) int32 vertex indices.
+        normals: (V, 3) float32 unit vertex normals (used when ``smooth``).
+        smooth: interpolate vertex normals (curved surfaces) or use face normals (flat ones).
+        tex_from_world: (4, 4) float64 world -> texture frame (object coordinates), so the
+            texture sticks to the object.
+        material: its appearance.
+        is_object: part of the object region (counts for the bounding box).
+    """
+
+    name: str
+    kind: str
+    vertices: np.ndarray
+    triangles: np.ndarray
+    normals: np.ndarray
+    smooth: bool
+    tex_from_world: np.ndarray
+    material: Material
+    is_object: bool
+
+
+@dataclass
+class Light:
+    """A point light, or a spherical area light when ``radius > 0``.
+
+    Attributes:
+        position: (3,) world position.
+        radius: area light radius (shadow rays aim at random points of the sphere).
+        color: (3,) float32 colour (about unit luminance).
+        irradiance: irradiance the light gives at ``World.center`` facing it (1/r^2 falloff).
+    """
+
+    position: np.ndarray
+    radius: float
+    color: np.ndarray
+    irradiance: float
+
+
+@dataclass
+class World:
+    """A complete synthetic scene (no cameras).
+
+    Attributes:
+        meshes: all surfaces.
+        lights: one or two lights.
+        ambient: (3,) float32 ambient light colour * strength.
+        background: ((3,), (3,)) float32 colours of no-hit rays looking up / down (gradient).
+        center: (3,) centre of the object region (cameras look at it).
+        radius: radius of the object region's bounding sphere.
+        bbox: ((3,), (3,)) min / max corners of the object region (objects, plus table under them).
+        scale: world units per millimetre.
+        backdrop: one of :data:`BACKDROPS`.
+        info: small JSON-able description (object kinds, texture kinds...).
+    """
+
+    meshes: list[Mesh]
+    lights: list[Light]
+    ambient: np.ndarray
+    background: tuple[np.ndarray, np.ndarray]
+    center: np.ndarray
+    radius: float
+    bbox: tuple[np.ndarray, np.ndarray]
+    scale: float
+    backdrop: str
+    info: dict = field(default_factory=dict)
+
+
+# ---- mesh helpers (local frames in millimetres) --------------------------------------------
+
+
+def _grid_faces(rows: int, cols: int, offset: int = 0) -> np.ndarray:
+    """Triangles of a (rows, cols) vertex grid stored row-major -> (2 (rows-1)(cols-1), 3)."""
+    r, c = np.mgrid[0 : rows - 1, 0 : cols - 1]
+    a = (r * cols + c).ravel() + offset
+    b, d, e = a + 1, a + cols, a + cols + 1
+    return np.concatenate([np.stack([a, d, b], 1), np.stack([b, d, e], 1)]).astype(np.int32)
+
+
+def lathe(r: np.ndarray, z: np.ndarray, segments: int) -> tuple[np.ndarray, np.ndarray]:
+    """Surface of revolution about the z axis of the profile (r[i], z[i]).
+
+    Repeat a profile point to get a sharp crease there (the degenerate ring in between adds
+    nothing to the area-weighted normals).
+    """
+    theta = np.linspace(0.0, 2 * np.pi, segments + 1)[:-1]
+    ct, st = np.cos(theta), np.sin(theta)
+    verts = np.stack(
+        [r[:, None] * ct[None], r[:, None] * st[None], np.repeat(z[:, None], segments, 1)], -1
+    ).reshape(-1, 3)
+    rows, cols = len(r), segments
+    # wrap around: build faces on a (rows, cols+1) grid and fold the last column onto the first
+    faces = _grid_faces(rows, cols + 1)
+    row, col = faces // (cols + 1), faces % (cols + 1)
+    faces = row * cols + col % cols
+    return verts, faces.astype(np.int32)
+
+
+def box_mesh(size: np.ndarray, subdiv: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned box centred on the origin, each face an (n+1)^2 grid (not welded)."""
+    n = max(1, subdiv) + 1
+    t = np.linspace(-0.5, 0.5, n)
+    uu, vv = np.meshgrid(t, t)
+    verts, faces = [], []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            p = np.zeros((n * n, 3))
+            a, b = [i for i in range(3) if i != axis]
+            p[:, axis] = 0.5 * sign
+            p[:, a], p[:, b] = uu.ravel(), vv.ravel()
+            faces.append(_grid_faces(n, n, offset=sum(len(x) for x in verts)))
+            verts.append(p)
+    return np.concatenate(verts) * np.asarray(size)[None], np.concatenate(faces)
+
+
+def weld(verts: np.ndarray, faces: np.ndarray, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """Merge coincident vertices (so that displacement and normals are continuous)."""
+    key = np.round(verts / tol).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    return verts[first], inverse.reshape(-1)[faces].astype(np.int32)
+
+
+def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) area-weighted unit vertex normals."""
+    v0, v1, v2 = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    fn = np.cross(v1 - v0, v2 - v0)
+    n = np.zeros_like(verts)
+    for k in range(3):
+        np.add.at(n, faces[:, k], fn)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.maximum(norm, 1e-20)
+
+
+def noise3(rng: np.random.Generator, pts: np.ndarray, freq: float, octaves: int = 4) -> np.ndarray:
+    """Smooth 3-D value noise in ~[-1, 1] at (N, 3) points, ``freq`` features per unit."""
+    out = np.zeros(len(pts))
+    amp, total = 1.0, 0.0
+    for _ in range(octaves):
+        lattice = rng.uniform(-1, 1, (16, 16, 16))
+        coords = (pts * freq + rng.uniform(0, 16, 3)).T
+        out += amp * map_coordinates(lattice, coords, order=3, mode="grid-wrap")
+        total += amp
+        amp *= 0.5
+        freq *= 2.0
+    return out / total
+
+
+def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+# ---- object shapes: (vertices, faces, smooth) in a local frame, base near z = 0 -------------
+
+
+def _shape(rng: np.random.Generator, kind: str, size: float) -> tuple[np.ndarray, np.ndarray, bool]:
+    s = size
+    if kind == "box":
+        dims = s * rng.uniform(0.35, 1.0, 3)
+        v, f = box_mesh(dims, 1)
+        v[:, 2] += dims[2] / 2
+        return v, f, False
+    if kind == "sphere":
+        t = np.linspace(0, np.pi, 48)
+        r0 = s / 2
+        v, f = lathe(r0 * np.sin(t), r0 * (1 - np.cos(t)), 96)
+        v *= np.array([1.0, rng.uniform(0.6, 1.0), rng.uniform(0.6, 1.2)])  # ellipsoids too
+        return v, f, True
+    if kind == "cylinder":
+        r0, h = s * rng.uniform(0.15, 0.5), s * rng.uniform(0.4, 1.3)
+        r = np.array([0, r0, r0, r0, r0, 0])
+        z = np.array([0, 0, 0, h, h, h])
+        v, f = lathe(r, z, 96)
+        return v, f, True
+    if kind == "cone":
+        r0, h = s * rng.uniform(0.2, 0.5), s * rng.uniform(0.5, 1.2)
+        r1 = r0 * (rng.uniform(0.0, 0.6) if rng.random() < 0.6 else 0.0)
+        r = np.array([0, r0, r0, r1, r1, 0])
+        z = np.array([0, 0, 0, h, h, h])
+        v, f = lathe(r, z, 96)
+        return v, f, True
+    if kind == "torus":
+        R0 = s * rng.uniform(0.25, 0.45)
+        r0 = R0 * rng.uniform(0.15, 0.5)
+        t = np.linspace(0, 2 * np.pi, 33)
+        v, f = lathe(R0 + r0 * np.cos(t), r0 * np.sin(t), 96)
+        if rng.random() < 0.5:  # standing up like a ring, else lying on the table
+            v = v @ _rot([1, 0, 0], np.pi / 2).T
+            v[:, 2] += R0 + r0
+        else:
+            v[:, 2] += r0
+        return v, f, True
+    if kind == "blob":
+        v, f = weld(*box_mesh(np.ones(3), 24))
+        v = v / np.linalg.norm(v, axis=1, keepdims=True)
+        amp = rng.uniform(0.08, 0.3)
+        v = v * (1 + amp * noise3(rng, v, rng.uniform(0.8, 2.5), 4))[:, None]
+        v *= s / 2 * rng.uniform(0.6, 1.0, 3)
+        return v, f, True
+    if kind == "rock_box":
+        dims = s * rng.uniform(0.4, 1.0, 3)
+        v, f = weld(*box_mesh(dims, 20))
+        d = noise3(rng, v / s, rng.uniform(1.5, 5.0), 4) * s * rng.uniform(0.02, 0.07)
+        v = v + vertex_normals(v, f) * d[:, None]
+        v[:, 2] -= v[:, 2].min()
+        return v, f, True
+    if kind == "mound":
+        n = 64
+        t = np.linspace(-1, 1, n)
+        xx, yy = np.meshgrid(t, t)
+        pts = np.stack([xx.ravel(), yy.ravel(), np.zeros(n * n)], 1)
+        h = 0.5 + 0.5 * noise3(rng, pts, rng.uniform(0.7, 2.0), 5)
+        window = np.clip(1 - (xx.ravel() ** 2 + yy.ravel() ** 2), 0, 1) ** 0.7
+        z = h * window * s * rng.uniform(0.15, 0.5)
+        v = np.stack([xx.ravel() * s / 2, yy.ravel() * s / 2, z], 1)
+        f = _grid_faces(n, n)
+        return v, f, True
+    if kind == "pole":
+        r0, h = s * rng.uniform(0.015, 0.05), s * rng.uniform(0.8, 2.0)
+        v, f = lathe(np.array([0, r0, r0, r0, r0, 0]), np.array([0, 0, 0, h, h, h]), 32)
+        if rng.random() < 0.4:  # leaning
+            v = v @ _rot([1, 0, 0], rng.uniform(0.1, 0.8)).T
+            v[:, 2] -= v[:, 2].min()
+        return v, f, True
+    if kind == "plate":
+        dims = np.array([s * rng.uniform(0.5, 1.2), s * rng.uniform(0.01, 0.04), s])
+        dims[2] *= rng.uniform(0.4, 1.1)
+        v, f = box_mesh(dims, 1)
+        if rng.random() < 0.35:  # lying flat
+            v = v @ _rot([1, 0, 0], np.pi / 2).T
+        elif rng.random() < 0.5:  # leaning
+            v = v @ _rot([1, 0, 0], rng.uniform(0.1, 0.5)).T
+        v[:, 2] -= v[:, 2].min()
+        return v, f, False
+    if kind == "bowl":
+        R0 = s / 2
+        th = R0 * rng.uniform(0.03, 0.1)
+        a = np.linspace(0, np.pi / 2 * rng.uniform(0.7, 1.0), 24)
+        outer_r, outer_z = R0 * np.sin(a), R0 * (1 - np.cos(a))
+        inner_r, inner_z = (R0 - th) * np.sin(a[::-1]), th + (R0 - th) * (1 - np.cos(a[::-1]))
+        inner_z = np.minimum(inner_z, outer_z[-1])
+        r = np.concatenate([outer_r, [outer_r[-1]], inner_r])
+        z = np.concatenate([outer_z, [outer_z[-1]], inner_z])
+        v, f = lathe(r, z, 96)
+        v[:, 2] *= rng.uniform(0.5, 1.0)
+        return v, f, True
+    if kind == "cup":
+        r0, h = s * rng.uniform(0.2, 0.45), s * rng.uniform(0.5, 1.2)
+        th = r0 * rng.uniform(0.05, 0.15)
+        r = np.array([0, r0, r0, r0, r0, r0 - th, r0 - th, r0 - th, r0 - th, 0])
+        z = np.array([0, 0, 0, h, h, h, h, th, th, th])
+        v, f = lathe(r, z, 96)
+        return v, f, True
+    if kind == "u_shape":
+        w, d, h = s * rng.uniform(0.6, 1.0), s * rng.uniform(0.15, 0.4), s * rng.uniform(0.5, 1.0)
+        th = s * rng.uniform(0.06, 0.15)
+        parts = [
+            (np.array([w, d, th]), np.array([0, 0, th / 2])),
+            (np.array([th, d, h]), np.array([-(w - th) / 2, 0, h / 2])),
+            (np.array([th, d, h]), np.array([(w - th) / 2, 0, h / 2])),
+        ]
+        vs, fs, off = [], [], 0
+        for dims, c in parts:
+            pv, pf = box_mesh(dims, 1)
+            vs.append(pv + c)
+            fs.append(pf + off)
+            off += len(pv)
+        v, f = np.concatenate(vs), np.concatenate(fs)
+        if rng.random() < 0.4:  # an arch: U upside down
+            v[:, 2] = h - v[:, 2]
+        return v, f, False
+    if kind == "vase":
+        h = s * rng.uniform(0.7, 1.6)
+        zz = np.linspace(0, h, 40)
+        prof = 0.5 + 0.5 * noise3(rng, np.stack([zz / h, 0 * zz, 0 * zz], 1), 1.5, 2)
+        rr = s * (0.12 + 0.3 * prof)
+        th = rr.min() * 0.15
+        r = np.concatenate([[0, rr[0]], rr, [rr[-1] - th], (rr - th)[::-1][:-3], [0]])
+        z = np.concatenate([[0, 0], zz, [h], zz[::-1][:-3], [zz[3]]])
+        v, f = lathe(r, z, 96)
+        return v, f, True
+    raise ValueError(f"unknown object kind {kind!r}; valid: {OBJECT_KINDS}")
+
+
+# ---- materials ------------------------------------------------------------------------------
+
+
+def random_material(
+    rng: np.random.Generator,
+    footprint: float,
+    split: str,
+    kind: str | None = None,
+    low_texture: float = 0.12,
+    texture_size: int = 512,
+) -> Material:
+    """A material whose texels project to roughly 0.7-4 pixels at the scene centre."""
+    tex, tex_kind = random_texture(rng, texture_size, split, kind, low_texture)
+    texel = footprint * float(np.exp(rng.uniform(np.log(0.7), np.log(4.0))))
+    tint = (1.0 - rng.uniform(0, 0.25, 3)).astype(np.float32)
+    kd = float(rng.uniform(0.6, 1.0))
+    r = rng.random()
+    if r < 0.35:  # matte
+        ks, shin = float(rng.uniform(0.0, 0.05)), float(rng.uniform(2, 10))
+    elif r < 0.8:  # satin / plastic
+        ks, shin = float(rng.uniform(0.05, 0.35)), float(rng.uniform(10, 80))
+    else:  # glossy (small sharp highlights)
+        ks, shin = float(rng.uniform(0.3, 0.8)), float(rng.uniform(80, 400))
+    return Material(tex, tex_kind, texel * tex.shape[0], tint, kd, ks, shin)
+
+
+# ---- scene assembly -------------------------------------------------------------------------
+
+
+def _make_mesh(
+    name: str,
+    kind: str,
+    verts_local: np.ndarray,
+    faces: np.ndarray,
+    smooth: bool,
+    world_from_local: np.ndarray,
+    material: Material,
+    is_object: bool,
+) -> Mesh:
+    R, t = world_from_local[:3, :3], world_from_local[:3, 3]
+    v = verts_local @ R.T + t
+    n = vertex_normals(v, faces)
+    tex_from_world = np.linalg.inv(world_from_local)
+    return Mesh(
+        name,
+        kind,
+        v.astype(np.float32),
+        faces.astype(np.int32),
+        n.astype(np.float32),
+        smooth,
+        tex_from_world,
+        material,
+        is_object,
+    )
+
+
+def _similarity(R: np.ndarray, s: float, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R * s
+    T[:3, 3] = t
+    return T
+
+
+def _quad(x0: float, x1: float, y0: float, y1: float, z: float) -> tuple[np.ndarray, np.ndarray]:
+    v = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]], np.float64)
+    return v, np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+
+
+def random_world(
+    rng: np.random.Generator,
+    num_objects: tuple[int, int] = (3, 8),
+    scale_range: tuple[float, float] = (0.002, 5.0),
+    texture_split: str = "all",
+    image_width: int = 640,
+    backdrop: str | None = None,
+    low_texture: float = 0.12,
+    scale: float | None = None,
+    front: np.ndarray | None = None,
+    region_mm: float | None = None,
+) -> World:
+    """A random scene; see the module docstring for the steps.
+
+    Args:
+        rng: the only source of randomness.
+        num_objects: inclusive range of the number of objects.
+        scale_range: global scale (world units per mm) drawn log-uniformly in this range.
+        texture_split: photographs usable for textures (``"all"``, ``"train"``, ``"test"``).
+        image_width: image width in pixels (sets texel sizes: about a pixel footprint).
+        backdrop: force one of :data:`BACKDROPS` (``None``: random).
+        low_texture: probability that a surface gets a low-texture material.
+        scale: force the global scale (e.g. to match a fixed camera rig).
+        front: (3,) unit horizontal direction from the scene towards the cameras (the backdrop
+            is put on the opposite side); default -y.
+        region_mm: force the object region radius in mm (default: uniform in [80, 250]).
+    """
+    if scale is None:
+        lo, hi = np.log(scale_range[0]), np.log(scale_range[1])
+        scale = float(np.exp(rng.uniform(lo, hi)))
+    front = np.array([0.0, -1.0, 0.0]) if front is None else np.asarray(front, np.float64)
+    front = front / np.linalg.norm(front)
+    region = float(rng.uniform(80, 250))  # object region radius in mm
+    if region_mm is not None:
+        region = float(region_mm)
+    footprint_mm = 2.8 * region / max(int(image_width), 1)  # pixel footprint at the centre
+    n_obj = int(rng.integers(num_objects[0], num_objects[1] + 1))
+    meshes: list[Mesh] = []
+    kinds: list[str] = []
+    tops: list[tuple[np.ndarray, float]] = []  # (xy centre, top z) of placed objects, mm
+
+    def mat(kind: str | None = None, lt: float = low_texture) -> Material:
+        return random_material(rng, footprint_mm, texture_split, kind, lt)
+
+    for k in range(n_obj):
+        kind = str(rng.choice(OBJECT_KINDS, p=_KIND_WEIGHTS / _KIND_WEIGHTS.sum()))
+        size = float(rng.uniform(0.25, 0.9) * region)
+        v, f, smooth = _shape(rng, kind, size)
+        R = _rot([0, 0, 1], rng.uniform(0, 2 * np.pi))
+        z0 = 0.0
+        if tops and rng.random() < 0.2:  # stacked on an earlier object
+            c, top = tops[int(rng.integers(len(tops)))]
+            xy = c + rng.normal(0, 0.1 * size, 2)
+            z0 = top - rng.uniform(0, 0.1) * size
+        else:
+            rr = region * np.sqrt(rng.random()) * 0.75
+            a = rng.uniform(0, 2 * np.pi)
+            xy = np.array([rr * np.cos(a), rr * np.sin(a)])
+            if rng.random() < 0.08:  # floating
+                z0 = rng.uniform(0.05, 0.4) * region
+        if rng.random() < 0.12 and kind not in ("mound", "plate", "pole"):
+            R = R @ random_rotation(rng)  # arbitrary pose (may intersect the table)
+        vw = v @ R.T
+        sink = rng.uniform(0, 0.15) * size if rng.random() < 0.25 else 0.0  # intersect table
+        t = np.array([xy[0], xy[1], z0 - vw[:, 2].min() - sink])
+        T = _similarity(R, scale, t * scale)
+        meshes.append(_make_mesh(f"object_{k}_{kind}", kind, v, f, smooth, T, mat(), True))
+        kinds.append(kind)
+        top = float((vw[:, 2] + t[2]).max())
+        tops.append((xy, top))
+
+    # object region bounding box (world units), with the table under it
+    allv = np.concatenate([m.vertices for m in meshes])
+    lo, hi = allv.min(0).astype(np.float64), allv.max(0).astype(np.float64)
+    lo[2] = min(lo[2], 0.0)
+    center = 0.5 * (lo + hi)
+    radius = float(0.5 * np.linalg.norm(hi - lo))
+
+    # ground and backdrop (in mm then scaled)
+    if backdrop is None:
+        backdrop = str(rng.choice(BACKDROPS, p=[0.3, 0.3, 0.2, 0.2]))
+    big = 12.0 * region
+    S = _similarity(np.eye(3), scale, np.zeros(3))
+    back_dist = region * rng.uniform(1.3, 3.5)
+    right = np.cross(front, [0, 0, 1])
+    table_mat = mat(lt=low_texture * 1.5)
+    if backdrop == "cyclorama":
+        # floor that bends up into a wall behind the objects: profile in (along -front, z)
+        bend = region * rng.uniform(0.5, 1.5)
+        a = np.linspace(0, np.pi / 2, 24)
+        along = np.concatenate([[-big], back_dist + bend * np.sin(a), [back_dist + bend]])
+        zs = np.concatenate([[0], bend * (1 - np.cos(a)), [big]])
+        across = np.linspace(-big, big, 2)
+        rows = len(along)
+        P = (
+            -front[None, None] * along[:, None, None]
+            + right[None, None] * across[None, :, None]
+            + np.array([0, 0, 1.0])[None, None] * zs[:, None, None]
+        ).reshape(-1, 3)
+        faces = _grid_faces(rows, 2)
+        meshes.append(_make_mesh("cyclorama", "cyclorama", P, faces, True, S, table_mat, False))
+    else:
+        if rng.random() < 0.25:  # finite table top (its edge and the void beyond it show)
+            half = region * rng.uniform(1.5, 4.0)
+            v, f = box_mesh(np.array([2 * half, 2 * half, region * 0.1]), 1)
+            v[:, 2] -= region * 0.05
+            meshes.append(_make_mesh("table", "table_top", v, f, False, S, table_mat, False))
+        else:
+            v, f = _quad(-big, big, -big, big, 0.0)
+            meshes.append(_make_mesh("table", "table", v, f, False, S, table_mat, False))
+        walls = []
+        if backdrop in ("wall", "room"):
+            walls.append((-front, back_dist))
+        if backdrop == "room":
+            walls += [(right, back_dist * rng.uniform(1.0, 2.0))]
+            walls += [(-right, back_dist * rng.uniform(1.0, 2.0))]
+        for i, (nrm, dist) in enumerate(walls):
+            u = np.cross(nrm, [0, 0, 1])
+            c = nrm * dist
+            corners = np.array(
+                [c - u * big, c + u * big, c + u * big + [0, 0, big], c - u * big + [0, 0, big]]
+            )
+            c0 = corners.copy()
+            c0[:2, 2] = -0.5 * region  # reach below the table top
+            f = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+            meshes.append(_make_mesh(f"wall_{i}", "wall", c0, f, False, S, mat(), False))
+
+    # lights: above the scene, in the hemisphere of the cameras
+    n_lights = 1 if rng.random() < 0.6 else 2
+    lights = []
+    cam_dist_mm = region * 3.0
+    total = rng.uniform(0.5, 1.1)
+    shares = rng.dirichlet(np.ones(n_lights) * 2.0) if n_lights > 1 else np.ones(1)
+    for j in range(n_lights):
+        az = np.arctan2(front[1], front[0]) + rng.uniform(-2.0, 2.0)
+        el = rng.uniform(np.radians(25), np.radians(80))
+        d = cam_dist_mm * rng.uniform(1.0, 3.0)
+        pos = center / scale + d * np.array(
+            [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
+        )
+        temp = rng.uniform(-0.12, 0.12)
+        color = np.array([1 + temp, 1.0, 1 - temp], np.float32)
+        radius_mm = d * (rng.uniform(0.0, 0.08) if rng.random() < 0.7 else 0.0)
+        lights.append(Light(pos * scale, radius_mm * scale, color, float(total * shares[j])))
+    amb = np.float32(rng.uniform(0.06, 0.35)) * (1 + rng.uniform(-0.08, 0.08, 3)).astype(
+        np.float32
+    )
+    top_c = np.float32(rng.uniform(0.0, 0.9)) * (1 + rng.uniform(-0.2, 0.2, 3)).astype(np.float32)
+    bot_c = np.clip(top_c * rng.uniform(0.3, 1.2), 0, 1).astype(np.float32)
+    info = {
+        "objects": kinds,
+        "region_mm": region,
+        "backdrop": backdrop,
+        "textures": [m.material.texture_kind for m in meshes],
+        "lights": n_lights,
+    }
+    return World(
+        meshes=meshes,
+        lights=lights,
+        ambient=amb.astype(np.float32),
+        background=(np.clip(top_c, 0, 1), bot_c),
+        center=center,
+        radius=radius,
+        bbox=(lo, hi),
+        scale=scale,
+        backdrop=backdrop,
+        info=info,
+    )

@@ -1,0 +1,67 @@
+import numpy as np
+import pytest
+from _planes import look_at
+
+from raymvs_cli.config import ViewSelectionConfig
+from raymvs_cli.sparse import SparsePoints
+from raymvs_cli.types import View
+from raymvs_cli.view_selection import _pairs_within_tracks, select_views, view_scores
+
+
+def G(theta, theta0=5.0):
+    sigma = 1.0 if theta <= theta0 else 10.0
+    return np.exp(-((theta - theta0) ** 2) / (2 * sigma**2))
+
+
+def _circle_views(angles_deg):
+    """Cameras on the unit circle around the origin (xz plane) looking at it."""
+    views = []
+    for i, a in enumerate(np.radians(angles_deg)):
+        c = [np.sin(a), 0.0, -np.cos(a)]
+        views.append(View(f"v{i}", None, np.eye(3), look_at(c, [0, 0, 0]), 10, 10))
+    return views
+
+
+def test_pairs_within_tracks():
+    a, b = _pairs_within_tracks(np.array([0, 0, 0, 1, 2, 2]))
+    assert sorted(zip(a.tolist(), b.tolist(), strict=True)) == [(0, 1), (0, 2), (1, 2), (4, 5)]
+
+
+def test_scores_hand_computed():
+    views = _circle_views([0, 5, 8, 20])
+    # point 0 at the origin seen by all four views, point 1 (also the origin) by views 0 and 2
+    points = SparsePoints.from_tracks(np.zeros((2, 3)), [[0, 1, 2, 3], [0, 2]])
+    centers = np.stack([v.center for v in views])
+    S = view_scores(centers, points.xyz, points.obs_point, points.obs_view)
+    expected = np.zeros((4, 4))
+    for (i, j), th in {(0, 1): 5, (0, 2): 8, (0, 3): 20, (1, 2): 3, (1, 3): 15, (2, 3): 12}.items():
+        expected[i, j] = expected[j, i] = G(th)
+    expected[0, 2] = expected[2, 0] = 2 * G(8)
+    np.testing.assert_allclose(S, expected, rtol=1e-9, atol=1e-12)
+    assert G(5) == 1.0 and np.isclose(G(3), np.exp(-2.0)) and np.isclose(G(15), np.exp(-0.5))
+
+    pairs = select_views(views, points, ViewSelectionConfig(num_src=2))
+    assert [j for j, _ in pairs[0]] == [2, 1]
+    assert pairs[0][0][1] == pytest.approx(2 * G(8))
+    assert [j for j, _ in pairs[3]] == [2, 1]  # G(12) > G(15) > G(20)
+    assert [j for j, _ in pairs[1]] == [0, 3]  # G(5) = 1 > G(15) = 0.61 > G(3) = 0.14
+
+
+def test_view_without_shared_points_falls_back_to_nearest(caplog):
+    views = _circle_views([0, 5, 8, 60])
+    points = SparsePoints.from_tracks(np.zeros((1, 3)), [[0, 1, 2]])
+    pairs = select_views(views, points, ViewSelectionConfig(num_src=2))
+    assert [j for j, _ in pairs[3]] == [2, 1]  # nearest centres, score 0
+    assert all(s == 0.0 for _, s in pairs[3])
+    assert "shares no sparse point" in caplog.text
+    # views with shared points never get zero-score sources
+    assert [j for j, _ in pairs[0]] == [1, 2]
+
+
+def test_duplicate_observations_count_once():
+    views = _circle_views([0, 5])
+    points = SparsePoints.from_tracks(np.zeros((1, 3)), [[0, 1, 1, 0]])
+    S = view_scores(
+        np.stack([v.center for v in views]), points.xyz, points.obs_point, points.obs_view
+    )
+    np.testing.assert_allclose(S, [[0, 1], [1, 0]])
