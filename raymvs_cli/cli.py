@@ -19,7 +19,11 @@ from .errors import RaymvsError
 
 # command name -> one-line help shown by `raymvs --help` (module raymvs_cli.commands.<name>)
 COMMANDS: dict[str, str] = {
+    "reconstruct": "Photos -> SfM -> RayMVSNet depth maps -> fused coloured point cloud (PLY).",
+    "depth": "Predict one view's depth map and plot the implicit field along chosen rays.",
     "synth": "Render synthetic scenes with exact ground truth (MVSNet or DTU layout).",
+    "evaluate": "Score a reconstruction against ground truth (DTU, GT cloud, Tanks, depth maps).",
+    "view": "Render a point cloud to a PNG (or open an interactive window).",
 }
 
 _state = {"debug": False}

@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
-_CAMERA_MODES = ("per_image", "per_folder", "single")
+_CAMERA_MODES = ("auto", "per_image", "per_folder", "single")
 _SAMPLE_MODES = ("nearest", "bilinear")
 
 
@@ -48,8 +48,10 @@ class SfMConfig(_Overridable):
     """Exhaustive matching up to this many images, sequential matching beyond."""
     sequential_overlap: int = 20
     """Sequential matching: match each image with this many following images (plus quadratic)."""
-    camera_mode: str = "per_image"
-    """Intrinsics sharing: ``per_image`` (any mix of cameras), ``per_folder`` or ``single``."""
+    camera_mode: str = "auto"
+    """Intrinsics sharing: ``single``, ``per_folder``, ``per_image``, or ``auto``: ``single``
+    when all photos share size and EXIF camera / focal length, else ``per_folder`` when each
+    sub-folder does, else ``per_image`` (so any mix of cameras works)."""
     camera_model: str = "SIMPLE_RADIAL"
     """COLMAP camera model estimated by SfM; images are undistorted to PINHOLE afterwards."""
     min_registered: int = 3
@@ -121,19 +123,12 @@ class DepthConfig(_Overridable):
 
     max_size: int = 1600
     """Long side of the images fed to the network (the image size if smaller)."""
-    size_multiple: int = 32
-    """Network input sides are rounded to a multiple of this (feature / 3D U-Net strides)."""
     save_png: bool = True
     """Also write colourised PNGs of depth and confidence (for inspection)."""
 
     def __post_init__(self) -> None:
-        if self.max_size < self.size_multiple:
-            raise ValueError(
-                f"DepthConfig.max_size must be >= size_multiple ({self.size_multiple}), "
-                f"got {self.max_size}"
-            )
-        if self.size_multiple < 1:
-            raise ValueError("DepthConfig.size_multiple must be >= 1")
+        if self.max_size < 16:
+            raise ValueError(f"DepthConfig.max_size must be >= 16, got {self.max_size}")
 
 
 @dataclass(frozen=True)
@@ -247,6 +242,4 @@ def preset(name: str) -> ReconstructConfig:
     try:
         return PRESETS[name]
     except KeyError:
-        raise ValueError(
-            f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}"
-        ) from None
+        raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}") from None

@@ -106,7 +106,9 @@ def estimate_depth_ranges(
     out = []
     for view, r in zip(views, ranges, strict=True):
         if r is None:
-            log.warning("view %s: no sparse points in front of it; using the scene's range", view.name)
+            log.warning(
+                "view %s: no sparse points in front of it; using the scene's range", view.name
+            )
             r = union
         out.append((float(r[0]), float(r[1])))
     return out

@@ -9,12 +9,14 @@ Steps for one reference view with depth ``d_ref`` (H, W):
    c. lift q at d_s(q) back to 3D and project it into the reference -> p', depth d'(p);
    d. s agrees with p when |p' - p| < ``max_reproj_error`` px and
       |d'(p) - d_ref(p)| / d_ref(p) < ``max_rel_depth_diff``.
-3. Keep p when it passes 1 and at least ``min(min_consistent, S)`` sources agree.
+3. Keep p when it passes 1 and at least ``min(min_consistent, S)`` sources agree (at least
+   one: without sources nothing is kept).
 4. Averaged depth: the mean of d_ref(p) and the d'(p) of the agreeing sources.
 
 The math works in the reference camera frame (relative transforms composed in float64, points
 in float32), so large world coordinates lose no precision. Source depth maps may have other
-sizes than the reference. Pure torch: :func:`filter_depth`; stage helper over the depth cache: :func:`filter_view`.
+sizes than the reference. Pure torch: :func:`filter_depth`; stage helper over the depth
+cache: :func:`filter_view`.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from . import geometry
 from .config import FilterConfig
@@ -62,40 +65,55 @@ def reproject_source(
     """
     H, W = ref_depth.shape
     Hs, Ws = src_depth.shape
-    dtype = ref_depth.dtype
-    eye = torch.eye(4, dtype=dtype)[None]
-    K_r = ref_K.to(dtype)[None]
-    K_s = src_K.to(dtype)[None]
-    T = src_from_ref.to(dtype)[None]
-    ref_from_src = torch.linalg.inv(src_from_ref.double()).to(dtype)[None]
+    dtype = torch.float32
+    # Homogeneous maps composed in float64 (pinhole K: last row [0, 0, 1]):
+    #   source pixel  ~ A [u, v, 1] d + b          A = K_s R K_r^-1, b = K_s t
+    #   back in ref   ~ B [u_s, v_s, 1] d_s + c    B = K_r R^T K_s^-1, c = -K_r R^T t
+    # Full-size temporaries are few and updated in place: at 640x512 the cost is dominated by
+    # allocating and touching memory, not by arithmetic.
+    K_r, K_s, T = ref_K.double(), src_K.double(), src_from_ref.double()
+    R, t = T[:3, :3], T[:3, 3]
+    A = K_s @ R @ torch.linalg.inv(K_r)
+    b = (K_s @ t).tolist()
+    B = (K_r @ R.T @ torch.linalg.inv(K_s)).tolist()
+    c = (-(K_r @ R.T @ t)).tolist()
+    dev = ref_depth.device
+    u = torch.arange(W, device=dev, dtype=torch.float64)
+    v = torch.arange(H, device=dev, dtype=torch.float64)
 
-    d_ref = torch.nan_to_num(ref_depth, nan=0.0, posinf=0.0, neginf=0.0)
-    ref_valid = d_ref > 0
-    # 2a: reference camera frame plays the role of "world"
-    pts_ref = geometry.unproject_depth(d_ref[None], K_r, eye)  # (1, H, W, 3)
-    uv_s, z_s = geometry.project_points(pts_ref, K_s, T)  # (1, H, W, 2), (1, H, W)
-    # 2b: source depth (and its validity, to reject interpolation with invalid neighbours)
+    def grid_affine(row: int) -> torch.Tensor:
+        # A[row] . [u, v, 1] over the pixel grid as a broadcast sum of a row and a column
+        return (A[row, 0] * u)[None, :].float() + (A[row, 1] * v + A[row, 2])[:, None].float()
+
+    d = torch.nan_to_num(ref_depth.to(dtype), nan=0.0, posinf=0.0, neginf=0.0)
+    # 2a: project the reference pixels into the source
+    z_s = grid_affine(2).mul_(d).add_(b[2])
+    safe_z = z_s.clamp(min=geometry.EPS)
+    u_s = grid_affine(0).mul_(d).add_(b[0]).div_(safe_z)
+    v_s = grid_affine(1).mul_(d).add_(b[1]).div_(safe_z)
+    # 2b: source depth and validity at (u_s, v_s); bilinear weights on an invalid (or outside)
+    # neighbour make the validity < 1, so interpolation never blends with missing depth
     d_src = torch.nan_to_num(src_depth.to(dtype), nan=0.0, posinf=0.0, neginf=0.0)
-    src_valid = (d_src > 0).to(dtype)
-    stacked = torch.stack([d_src, src_valid])[None]  # (1, 2, Hs, Ws)
-    sampled = geometry.sample_image(stacked, uv_s, mode=sample_mode)[0]  # (2, H, W)
-    d_s, v_s = sampled[0], sampled[1]
-    valid = (
-        ref_valid
-        & (z_s[0] > geometry.EPS)
-        & geometry.in_image(uv_s[0], Hs, Ws)
-        & (v_s > 0.999)
-        & (d_s > 0)
-    )
-    # 2c: lift q at d_s(q) in the source camera and project back into the reference
-    uv1 = torch.cat([uv_s[0], torch.ones_like(uv_s[0][..., :1])], dim=-1)  # (H, W, 3)
-    cam_s = (uv1 @ torch.linalg.inv(K_s[0]).T) * d_s[..., None]  # (H, W, 3)
-    uv_back, z_back = geometry.project_points(cam_s[None], K_r, ref_from_src)
-    grid = geometry.pixel_grid(H, W, ref_depth.device, dtype)
-    err = torch.linalg.norm(uv_back[0] - grid, dim=-1)
-    valid = valid & (z_back[0] > geometry.EPS)
-    err = torch.where(valid, err, torch.full_like(err, float("inf")))
-    reproj_depth = torch.where(valid, z_back[0], torch.zeros_like(err))
+    stacked = torch.stack([d_src, (d_src > 0).to(dtype)])[None]  # (1, 2, Hs, Ws)
+    grid = torch.stack(
+        [u_s * (2.0 / max(Ws - 1, 1)) - 1.0, v_s * (2.0 / max(Hs - 1, 1)) - 1.0], dim=-1
+    )[None]
+    sampled = F.grid_sample(
+        stacked, grid, mode=sample_mode, padding_mode="zeros", align_corners=True
+    )[0]
+    d_s, v_ok = sampled[0], sampled[1]
+    # 2c: lift (u_s, v_s) at d_s in the source camera, project back into the reference
+    z_r = (u_s * B[2][0]).add_(v_s, alpha=B[2][1]).add_(B[2][2]).mul_(d_s).add_(c[2])
+    safe_zr = z_r.clamp(min=geometry.EPS)
+    du = (u_s * B[0][0]).add_(v_s, alpha=B[0][1]).add_(B[0][2]).mul_(d_s).add_(c[0])
+    du = du.div_(safe_zr).sub_(u.float()[None, :])
+    dv = (u_s * B[1][0]).add_(v_s, alpha=B[1][1]).add_(B[1][2]).mul_(d_s).add_(c[1])
+    dv = dv.div_(safe_zr).sub_(v.float()[:, None])
+    err = du.square_().add_(dv.square_()).sqrt_()
+    valid = (v_ok > 0.999).logical_and_(d > 0)
+    valid.logical_and_(z_s > geometry.EPS).logical_and_(z_r > geometry.EPS)
+    err = err.masked_fill_(~valid, float("inf"))
+    reproj_depth = z_r.masked_fill_(~valid, 0.0)
     return err, reproj_depth, valid
 
 
@@ -144,16 +162,17 @@ def filter_depth(
     T_ref_inv = torch.linalg.inv(ref_cam_from_world.double())
     count = torch.zeros(H, W, dtype=torch.int64)
     depth_sum = d_ref.clone()
+    tol = d_ref * config.max_rel_depth_diff  # (H, W) depth tolerance
     for src_depth, K_s, T_s in zip(src_depths, src_Ks, src_cam_from_worlds, strict=True):
         src_from_ref = T_s.double() @ T_ref_inv
-        err, reproj_depth, valid = reproject_source(
+        err, reproj_depth, _ = reproject_source(
             d_ref, ref_K.double(), src_depth, K_s.double(), src_from_ref, config.sample_mode
         )
-        rel = (reproj_depth - d_ref).abs() / d_ref.clamp(min=1e-12)
-        ok = valid & (err < config.max_reproj_error) & (rel < config.max_rel_depth_diff)
+        # invalid pixels have err = inf and fail the first test
+        ok = (err < config.max_reproj_error).logical_and_((reproj_depth - d_ref).abs_() < tol)
         count += ok
-        depth_sum += torch.where(ok, reproj_depth, torch.zeros_like(reproj_depth))
-    need = min(config.min_consistent, S)
+        depth_sum += reproj_depth.masked_fill_(~ok, 0.0)
+    need = max(1, min(config.min_consistent, S))  # no source: nothing is verified
     geometric = count >= need
     mask = photometric & geometric
     depth = torch.where(mask, depth_sum / (1 + count), torch.zeros_like(d_ref))

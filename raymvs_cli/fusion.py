@@ -24,7 +24,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from . import geometry
 from .config import FusionConfig
 
 log = logging.getLogger(__name__)
@@ -81,41 +80,52 @@ class PointCloud:
 def depth_normals(points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Normals of a camera-space point map, oriented towards the camera.
 
+    The x (y) tangent of a pixel is the sum of its forward and backward differences to valid
+    neighbours without a depth jump (one-sided at borders and next to holes); the normal is
+    their cross product. The tangents' lengths do not matter, only their directions.
+
     Args:
-        points: (H, W, 3) camera-space points (z = depth).
+        points: (3, H, W) camera-space points (channel 2 = depth).
         valid: (H, W) bool.
     Returns:
-        (H, W, 3) unit normals; where a direction has no valid neighbour, the normal is the
+        (3, H, W) unit normals; where a direction has no valid neighbour, the normal is the
         direction towards the camera, -points / |points|.
     """
-    z = points[..., 2]
+    z = points[2]
+    limit = z.abs() * _JUMP
 
-    def diffs(dim: int) -> torch.Tensor:
-        # forward difference valid where both ends are valid and there is no depth jump
-        P = points.movedim(dim, 0)
-        m = valid.movedim(dim, 0)
-        zz = z.movedim(dim, 0)
-        fwd = P[1:] - P[:-1]  # (n-1, ..., 3)
-        ok = m[1:] & m[:-1] & ((zz[1:] - zz[:-1]).abs() <= _JUMP * zz[:-1].abs().clamp(min=1e-12))
-        okf = ok.to(points.dtype)[..., None]
-        total = torch.zeros_like(P)
-        n = torch.zeros_like(P[..., :1])
-        total[:-1] += fwd * okf  # forward difference at i
-        n[:-1] += okf
-        total[1:] += fwd * okf  # backward difference at i + 1
-        n[1:] += okf
-        d = total / n.clamp(min=1)
-        return d.movedim(0, dim), (n[..., 0] > 0).movedim(0, dim)
+    def tangent(dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+        n = points.shape[dim]
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[dim], hi[dim] = slice(0, n - 1), slice(1, n)
+        fwd = points[tuple(hi)] - points[tuple(lo)]  # (3, ...) difference i -> i + 1
+        lo2, hi2 = tuple(lo[1:]), tuple(hi[1:])
+        ok = valid[hi2] & valid[lo2] & ((z[hi2] - z[lo2]).abs_() <= limit[lo2])
+        fwd.mul_(ok)
+        g = torch.zeros_like(points)
+        g[tuple(lo)] += fwd  # forward difference at i
+        g[tuple(hi)] += fwd  # backward difference at i + 1
+        has = torch.zeros_like(valid)
+        has[lo2] |= ok
+        has[hi2] |= ok
+        return g, has
 
-    dx, okx = diffs(1)
-    dy, oky = diffs(0)
-    n = torch.linalg.cross(dx, dy, dim=-1)
-    norm = torch.linalg.norm(n, dim=-1, keepdim=True)
-    toward = -points / torch.linalg.norm(points, dim=-1, keepdim=True).clamp(min=1e-12)
-    good = okx & oky & (norm[..., 0] > 0)
-    n = torch.where(good[..., None], n / norm.clamp(min=1e-30), toward)
-    flip = (n * points).sum(-1, keepdim=True) > 0
-    return torch.where(flip, -n, n)
+    gx, hasx = tangent(2)
+    gy, hasy = tangent(1)
+    n = torch.stack(
+        [
+            gx[1] * gy[2] - gx[2] * gy[1],
+            gx[2] * gy[0] - gx[0] * gy[2],
+            gx[0] * gy[1] - gx[1] * gy[0],
+        ]
+    )
+    norm = n.square().sum(0).sqrt_()
+    good = hasx.logical_and_(hasy).logical_and_(norm > 0)
+    toward = points / -points.square().sum(0).sqrt_().clamp_(min=1e-12)
+    n = torch.where(good, n / norm.clamp_(min=1e-30), toward)
+    flip = (n * points).sum(0) > 0
+    return n.mul_(1.0 - 2.0 * flip.to(n.dtype))
 
 
 def depth_to_points(
@@ -132,7 +142,7 @@ def depth_to_points(
         depth: (H, W) depth (camera z).
         mask: (H, W) bool, pixels to keep (must have depth > 0).
         image: (H, W, 3) uint8 RGB at the depth map's resolution.
-        K: (3, 3) intrinsics at that resolution; cam_from_world: (4, 4).
+        K: (3, 3) pinhole intrinsics at that resolution; cam_from_world: (4, 4).
         normals: also compute normals.
     Returns:
         the :class:`PointCloud` of the kept pixels (row-major order).
@@ -145,19 +155,23 @@ def depth_to_points(
         )
     d = torch.from_numpy(np.nan_to_num(np.asarray(depth, dtype=np.float32)))
     keep = torch.from_numpy(np.asarray(mask, dtype=bool)) & (d > 0)
-    K64 = torch.as_tensor(np.asarray(K, dtype=np.float64))
-    cam = geometry.unproject_depth(d[None], K64.float()[None], torch.eye(4)[None])[0]  # (H,W,3)
-    sel = cam[keep].double()  # (N, 3)
+    Ki = np.linalg.inv(np.asarray(K, dtype=np.float64))
+    u = torch.arange(W, dtype=torch.float64)
+    v = torch.arange(H, dtype=torch.float64)
+    # camera-space point map: K^-1 [u, v, 1] d (rows of K^-1 as broadcast row + column sums)
+    rows = [((Ki[r, 0] * u)[None, :] + (Ki[r, 1] * v + Ki[r, 2])[:, None]).float() for r in (0, 1)]
+    cam = torch.stack([rows[0] * d, rows[1] * d, d])  # (3, H, W)
+    idx = torch.from_numpy(np.flatnonzero(keep.numpy()))  # kept pixels, row-major
+    sel = cam.reshape(3, -1).index_select(1, idx).numpy()  # (3, N)
     T = np.linalg.inv(np.asarray(cam_from_world, dtype=np.float64))
-    xyz = sel.numpy() @ T[:3, :3].T + T[:3, 3]
-    rgb = np.asarray(image)[keep.numpy()]
-    focal = 0.5 * (float(K[0][0]) + float(K[1][1]))
-    footprint = (d[keep] / focal).numpy().astype(np.float32)
+    xyz = (T[:3, :3] @ sel).T + T[:3, 3]
+    rgb = np.asarray(image).reshape(-1, 3).take(idx.numpy(), axis=0)
+    footprint = sel[2] / np.float32(0.5 * (float(K[0][0]) + float(K[1][1])))
     nrm = None
     if normals:
-        n_cam = depth_normals(cam, keep)[keep].double().numpy()
-        nrm = (n_cam @ T[:3, :3].T).astype(np.float32)
-    return PointCloud(xyz, rgb.astype(np.uint8), nrm, footprint)
+        n_cam = depth_normals(cam, keep).reshape(3, -1).index_select(1, idx).numpy()  # (3, N)
+        nrm = (T[:3, :3].astype(np.float32) @ n_cam).T
+    return PointCloud(xyz, rgb.astype(np.uint8, copy=False), nrm, footprint)
 
 
 def voxel_downsample(cloud: PointCloud, voxel: float) -> PointCloud:

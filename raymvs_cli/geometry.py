@@ -188,7 +188,9 @@ def homography_warp(
     src_uv = x[..., :2] / z.unsqueeze(-1).clamp(min=EPS)  # (B, D, HW, 2)
     valid = (z > EPS) & in_image(src_uv, Hs, Ws)
     grid = pixels_to_grid(src_uv, Hs, Ws).reshape(B, D * H, W, 2)
-    warped = F.grid_sample(src_feat, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    warped = F.grid_sample(
+        src_feat, grid, mode="bilinear", padding_mode="zeros", align_corners=True
+    )
     return warped.reshape(B, C, D, H, W), valid.reshape(B, D, H, W)
 
 

@@ -142,10 +142,13 @@ _LABELS = {
     "pct_lt_1int": "% < 1 interval",
     "pct_lt_2int": "% < 2 intervals",
     "n_valid": "valid pixels",
+    "pct_pred_missing": "% no prediction",
+    "n_views": "views",
 }
 
 
-def _label(key: str) -> str:
+def label_metric(key: str) -> str:
+    """Human-readable row label of a metric key (``pct_lt_2`` -> ``% < 2``)."""
     if key in _LABELS:
         return _LABELS[key]
     if key.startswith("pct_lt_"):
@@ -153,7 +156,8 @@ def _label(key: str) -> str:
     return key
 
 
-def _fmt(key: str, value: Any) -> str:
+def format_metric(key: str, value: Any) -> str:
+    """A metric value as table text (counts with separators, percentages with 2 decimals)."""
     if value is None:
         return "-"
     if isinstance(value, str):
@@ -184,5 +188,5 @@ def format_depth_table(results: Mapping[str, Mapping[str, Any]], title: str | No
     for r in results.values():
         keys += [k for k in r if k not in keys]
     for k in keys:
-        table.add_row(_label(k), *(_fmt(k, r.get(k)) for r in results.values()))
+        table.add_row(label_metric(k), *(format_metric(k, r.get(k)) for r in results.values()))
     return table

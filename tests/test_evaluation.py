@@ -269,3 +269,37 @@ def test_evaluate_depth_dir_resizes_and_pools(tmp_path):
 
 def test_error_curve_strictly_below():
     assert error_curve([0.0, 1.0, 2.0, 3.0], [1.0, 2.5, 10.0]).tolist() == [25.0, 75.0, 100.0]
+
+
+# ---- CLI ------------------------------------------------------------------------------------
+def _cli(args):
+    from click.testing import CliRunner
+
+    from raymvs_cli.cli import cli
+
+    return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
+
+
+def test_evaluate_depth_and_tanks_commands(tmp_path):
+    from raymvs_cli.io.pfm import write_pfm
+
+    gt = _depth_scene(tmp_path / "scene")
+    for name, offset in (("a", 0.5), ("b", 3.0)):
+        for i in range(2):
+            write_pfm(tmp_path / name / f"{i:08d}.pfm", gt + offset)
+    out = tmp_path / "depth.json"
+    r = _cli(["evaluate", "depth", tmp_path / "a", tmp_path / "b", "--scene", tmp_path / "scene",
+              "--plot", tmp_path / "curve.png", "--json", out])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    data = json.loads(out.read_text())
+    assert data["predictions"]["a"]["overall"]["mae"] == pytest.approx(0.5)
+    assert data["predictions"]["b"]["overall"]["pct_lt_2int"] == 0
+    assert (tmp_path / "curve.png").stat().st_size > 1000
+
+    write_ply(tmp_path / "gt.ply", GT)
+    write_ply(tmp_path / "half.ply", GT[GT[:, 0] < 4.9])
+    r = _cli(["evaluate", "tanks", tmp_path / "half.ply", "--gt-points", tmp_path / "gt.ply",
+              "--tau", "0.25", "--voxel", "0", "--json", "-"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout[r.stdout.index("{") :])
+    assert data["precision"] == 100 and data["recall"] == pytest.approx(100 * 10 / 21)

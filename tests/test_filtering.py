@@ -71,8 +71,8 @@ def test_plane_two_cameras_consistent(mode):
     # expected: every ref pixel whose plane point projects inside the source image (bilinear
     # needs its four neighbours inside, i.e. within [0, W-1] x [0, H-1])
     X = np.linalg.inv(T0)[:3, :3] @ (
-        np.linalg.inv(K) @ np.stack([*np.meshgrid(np.arange(W), np.arange(H)), np.ones((H, W))], 0)
-        .reshape(3, -1)
+        np.linalg.inv(K)
+        @ np.stack([*np.meshgrid(np.arange(W), np.arange(H)), np.ones((H, W))], 0).reshape(3, -1)
         * d0.reshape(1, -1)
     )
     uv, _ = project(K, T1, (X + np.linalg.inv(T0)[:3, 3:4]).T)
@@ -178,3 +178,9 @@ def test_presets_thresholds():
     assert preset("default").filter.min_consistent == 3
     assert preset("strict").filter.max_reproj_error == 0.3
     assert preset("strict").filter.max_rel_depth_diff == 0.001
+
+
+def test_no_sources_keeps_nothing():
+    ref = np.full((3, 4), 2.0)
+    out = run(ref, [], [np.eye(4)], FilterConfig(conf_threshold=0.0), K_list=[np.eye(3)])
+    assert not out["mask"].any() and out["num_consistent"].sum() == 0

@@ -45,13 +45,15 @@ def test_plane_points_and_normals():
     # normals: the plane normal, oriented towards the camera centre
     center = np.linalg.inv(T)[:3, 3]
     expected = normal if (center - cloud.xyz[0]) @ normal > 0 else -normal
-    np.testing.assert_allclose(cloud.normals, np.broadcast_to(expected, cloud.normals.shape), atol=1e-3)
+    np.testing.assert_allclose(
+        cloud.normals, np.broadcast_to(expected, cloud.normals.shape), atol=1e-3
+    )
 
 
 def test_normals_fall_back_to_view_direction_when_isolated():
-    pts = torch.tensor([[[0.0, 0.0, 2.0]]])  # a single valid pixel
+    pts = torch.tensor([0.0, 0.0, 2.0]).reshape(3, 1, 1)  # a single valid pixel
     n = depth_normals(pts, torch.tensor([[True]]))
-    np.testing.assert_allclose(n[0, 0].numpy(), [0, 0, -1])
+    np.testing.assert_allclose(n[:, 0, 0].numpy(), [0, 0, -1])
 
 
 def test_normals_ignore_depth_jumps():

@@ -36,10 +36,11 @@ MaskFn = Callable[[np.ndarray], np.ndarray]
 
 DTU_THRESHOLDS = (0.5, 1.0, 2.0, 4.0)
 
-# Scale-free defaults (`raymvs evaluate cloud` without --thresholds): multiples of the GT cloud's
-# median nearest-neighbour spacing s. On DTU (s ~ 0.2 mm) they give the DTU values:
-# downsample 1 s = 0.2 mm, thresholds 2.5 s .. 20 s = 0.5 .. 4 mm, max_dist 100 s = 20 mm.
-RELATIVE_DOWNSAMPLE = 1.0
+# Scale-free defaults (`raymvs evaluate cloud` without --thresholds / --max-dist / --downsample):
+# multiples of the GT cloud's median nearest-neighbour spacing s. Thresholds 2.5 s .. 20 s and the
+# cut at 100 s are DTU's 0.5 .. 4 mm and 20 mm for s = 0.2 mm. Downsampling uses 0.5 s, not 1 s:
+# a radius-s filter would thin a prediction that is exactly as dense as a regularly sampled GT.
+RELATIVE_DOWNSAMPLE = 0.5
 RELATIVE_THRESHOLDS = (2.5, 5.0, 10.0, 20.0)
 RELATIVE_MAX_DIST = 100.0
 

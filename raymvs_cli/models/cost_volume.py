@@ -78,8 +78,13 @@ class CostVolume(nn.Module):
         count = torch.ones(B, 1, D, h, w, device=features.device, dtype=features.dtype)
         for v in range(1, V):
             warped, valid = homography_warp(
-                features[:, v], K[:, v], cam_from_world[:, v], K[:, 0], cam_from_world[:, 0],
-                hypotheses, ref_size=(h, w),
+                features[:, v],
+                K[:, v],
+                cam_from_world[:, v],
+                K[:, 0],
+                cam_from_world[:, 0],
+                hypotheses,
+                ref_size=(h, w),
             )
             m = valid.unsqueeze(1).to(warped.dtype)
             warped = warped * m
@@ -134,9 +139,7 @@ class UNet3D(nn.Module):
         return {"features": feat, "logits": self.logits(feat).squeeze(1)}
 
 
-def regress_depth(
-    logits: torch.Tensor, hypotheses: torch.Tensor
-) -> dict[str, torch.Tensor]:
+def regress_depth(logits: torch.Tensor, hypotheses: torch.Tensor) -> dict[str, torch.Tensor]:
     """Soft-argmax over depth.
 
     Args:
@@ -151,7 +154,9 @@ def regress_depth(
     var = (prob * (hyp - depth.unsqueeze(1)).square()).sum(1)
     idx = (prob * torch.arange(D, device=prob.device, dtype=prob.dtype).reshape(1, D, 1, 1)).sum(1)
     # mass of hypotheses floor(idx)-1 .. floor(idx)+2 (4 planes), as in MVSNet
-    mass4 = 4.0 * F.avg_pool3d(F.pad(prob, (0, 0, 0, 0, 1, 2)).unsqueeze(1), (4, 1, 1), 1).squeeze(1)
+    mass4 = 4.0 * F.avg_pool3d(F.pad(prob, (0, 0, 0, 0, 1, 2)).unsqueeze(1), (4, 1, 1), 1).squeeze(
+        1
+    )
     start = idx.floor().long().clamp(0, D - 1)
     confidence = mass4.gather(1, start.unsqueeze(1)).squeeze(1)
     return {"prob": prob, "depth": depth, "confidence": confidence, "std": var.clamp(min=0).sqrt()}

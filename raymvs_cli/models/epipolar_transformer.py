@@ -78,5 +78,3 @@ def plain_statistics(tokens: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Ablation 'w/o epipolar transformer': [mean, variance, reference] of the raw features."""
     mean, var = masked_view_statistics(tokens, valid)
     return torch.cat([mean, var, tokens[:, 0]], dim=-1)
-
-

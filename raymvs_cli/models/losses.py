@@ -95,7 +95,9 @@ def raymvsnet_loss(
     if interval.dim() == 1:
         interval = interval.reshape(-1, 1, 1)
     err = (out["coarse_depth"] - gt_coarse_depth) / interval
-    terms["coarse"] = (F.smooth_l1_loss(err, torch.zeros_like(err), reduction="none") * cvalid).sum()
+    terms["coarse"] = (
+        F.smooth_l1_loss(err, torch.zeros_like(err), reduction="none") * cvalid
+    ).sum()
     terms["coarse"] = terms["coarse"] / cvalid.sum().clamp(min=1)
     terms["total"] = (
         w.sdf * terms["sdf"]

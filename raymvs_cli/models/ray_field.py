@@ -130,7 +130,9 @@ def normalized_positions(K: int, like: torch.Tensor) -> torch.Tensor:
     return ((k + 0.5) / K).unsqueeze(0)
 
 
-def sdf_zero_crossing(sdf: torch.Tensor, fallback: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def sdf_zero_crossing(
+    sdf: torch.Tensor, fallback: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Normalised position of the first negative-to-positive crossing of the predicted SDF.
 
     Args:

@@ -56,7 +56,10 @@ def sample_map(maps: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     y = uv[..., 1] / QUARTER
     grid = torch.stack([2 * x / max(w - 1, 1) - 1, 2 * y / max(h - 1, 1) - 1], -1)
     out = F.grid_sample(
-        maps, grid.unsqueeze(1).to(maps.dtype), mode="bilinear", padding_mode="border",
+        maps,
+        grid.unsqueeze(1).to(maps.dtype),
+        mode="bilinear",
+        padding_mode="border",
         align_corners=True,
     )
     return out.squeeze(2)
@@ -73,7 +76,7 @@ class RayMVSNet(nn.Module):
         )
         self.cost_volume = CostVolume()
         self.unet3d = UNet3D(cfg.volume_feature_channels, cfg.volume_channels)
-        if cfg.use_epipolar_transformer:
+        if cfg.use_epipolar_transformer and cfg.use_image_feature:
             self.epipolar_transformer: EpipolarTransformer | None = EpipolarTransformer(
                 cfg.image_channels, cfg.transformer_dim, cfg.transformer_ffn, cfg.transformer_layers
             )
@@ -113,7 +116,9 @@ class RayMVSNet(nn.Module):
         (B, D, h, w), "volume" = F^V (B, C_v, D, h, w), "hypotheses" (B, D)."""
         cfg = self.config
         hyp = depth_hypotheses(depth_min, depth_max, cfg.num_depth, cfg.depth_spacing)
-        cost = self.cost_volume(quarter, quarter_intrinsics(K), cam_from_world, hyp.to(quarter.dtype))
+        cost = self.cost_volume(
+            quarter, quarter_intrinsics(K), cam_from_world, hyp.to(quarter.dtype)
+        )
         reg = self.unet3d(cost)
         out = regress_depth(reg["logits"], hyp)
         out["volume"] = reg["features"]
@@ -168,9 +173,10 @@ class RayMVSNet(nn.Module):
         rays = uv1 @ torch.linalg.inv(K[:, 0]).transpose(1, 2)  # z = 1
         cam_pts = rays.unsqueeze(2) * depths.unsqueeze(-1)  # (B, R, K, 3)
         world_from_cam = torch.linalg.inv(T_ref)
-        pts = cam_pts @ world_from_cam[:, None, :3, :3].transpose(-1, -2) + world_from_cam[
-            :, None, None, :3, 3
-        ]
+        pts = (
+            cam_pts @ world_from_cam[:, None, :3, :3].transpose(-1, -2)
+            + world_from_cam[:, None, None, :3, 3]
+        )
 
         parts = []
         if cfg.use_image_feature:
@@ -198,7 +204,10 @@ class RayMVSNet(nn.Module):
                 [gx.unsqueeze(-1).expand_as(gz), gy.unsqueeze(-1).expand_as(gz), gz], -1
             )
             fv = F.grid_sample(
-                vol, grid.unsqueeze(1).to(vol.dtype), mode="bilinear", padding_mode="border",
+                vol,
+                grid.unsqueeze(1).to(vol.dtype),
+                mode="bilinear",
+                padding_mode="border",
                 align_corners=True,
             )  # (B, C_v, 1, R, K)
             parts.append(fv.squeeze(2).permute(0, 2, 3, 1).reshape(B * R * Ks, -1))
@@ -287,8 +296,14 @@ class RayMVSNet(nn.Module):
         chunks: dict[str, list[torch.Tensor]] = {}
         for s in range(0, H * W, ray_chunk):
             part = self.ray_stage(
-                full, K, cam_from_world, coarse, depth_min, depth_max,
-                uv_all[:, s : s + ray_chunk], coarse_noise,
+                full,
+                K,
+                cam_from_world,
+                coarse,
+                depth_min,
+                depth_max,
+                uv_all[:, s : s + ray_chunk],
+                coarse_noise,
             )
             for k, v in part.items():
                 chunks.setdefault(k, []).append(v)

@@ -129,7 +129,9 @@ def make_rig(
     front_az = float(np.arctan2(front[1], front[0]))
     hfov = float(rng.uniform(*hfov_range))
     K0 = intrinsics(width, height, hfov, rng)
-    fill = rng.uniform(0.65, 1.1) if layout != "forward" else rng.uniform(0.9, 1.5)
+    # the bounding sphere of the object region overestimates what the objects cover: "fill"
+    # > 1 makes the object group fill a DTU-like 30-70 % of the image (edges may be cut)
+    fill = rng.uniform(1.2, 2.0) if layout != "forward" else rng.uniform(1.3, 2.2)
     dist = framing_distance(radius, K0, width, height, fill)
     Ks, Ts = [], []
     if layout == "dtu":

@@ -5,11 +5,12 @@ Per view (:meth:`Renderer.render`):
    ``types.View``), direction ``R^T K^-1 [u, v, 1]`` so that the ray parameter *is* the camera z.
    The hit triangle found by embree (open3d ``RaycastingScene``) is re-intersected in float64, so
    the depth is exact up to float64 rounding. No hit -> depth 0.
-2. Colour: ``supersample^2`` stratified, jittered sub-pixel rays per pixel; at each hit
+2. Colour: the pixel-centre ray is shaded; pixels at geometric edges or in high-contrast areas
+   (adaptive supersampling) add ``supersample^2`` stratified, jittered sub-pixel rays; at each hit
    ambient + Lambertian + Blinn-Phong from each light, with a cast shadow from an occlusion
    ray towards a random point of the (area) light; albedo from the material's triplanar
-   texture in object coordinates; rays hitting nothing get a background gradient. Sub-samples
-   are averaged (box filter).
+   texture in object coordinates; rays hitting nothing get a background gradient. A pixel's
+   samples are averaged (box filter).
 3. Sensor: exposure and white balance jitter, vignetting, slight Gaussian blur, shot + read
    noise in linear space, gamma 1/2.2, 8-bit quantisation.
 
@@ -23,10 +24,22 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from ..errors import RaymvsError
 from .scene import Light, World
 from .textures import sample_triplanar
 
 _INVALID = np.uint32(0xFFFFFFFF)
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products of (N, 3) arrays (einsum: much faster than (a * b).sum(1))."""
+    return np.einsum("ij,ij->i", a, b)
+
+
+def _normalize(a: np.ndarray) -> np.ndarray:
+    """Rows of (N, 3) scaled to unit length (zero rows stay zero)."""
+    n = np.sqrt(_dot(a, a))
+    return a * (1.0 / np.maximum(n, 1e-30))[:, None]
 
 
 @dataclass(frozen=True)
@@ -42,6 +55,8 @@ class Sensor:
         shot_noise: variance per unit of linear signal (Poisson-like noise).
         read_noise: std of the signal-independent noise (linear units).
         gamma: display gamma (encoded = linear ** (1 / gamma)).
+        jpeg_quality: 0 = none, else the image goes through JPEG at this quality (artefacts of
+            real photo sets); the result is still returned as an array (stored as PNG).
     """
 
     exposure: float = 1.0
@@ -52,6 +67,7 @@ class Sensor:
     shot_noise: float = 0.001
     read_noise: float = 0.003
     gamma: float = 2.2
+    jpeg_quality: int = 0
 
 
 def random_sensor(rng: np.random.Generator) -> Sensor:
@@ -65,6 +81,7 @@ def random_sensor(rng: np.random.Generator) -> Sensor:
         shot_noise=float(np.exp(rng.uniform(np.log(1e-4), np.log(4e-3)))),
         read_noise=float(np.exp(rng.uniform(np.log(5e-4), np.log(1e-2)))),
         gamma=float(rng.uniform(1.9, 2.4)),
+        jpeg_quality=int(rng.integers(80, 99)) if rng.random() < 0.4 else 0,
     )
 
 
@@ -112,21 +129,54 @@ def lighting_variants(
     return out
 
 
+def import_open3d():
+    """Import open3d or raise a :class:`RaymvsError` saying why (e.g. a missing libusb)."""
+    try:
+        import open3d as o3d
+    except Exception as exc:  # noqa: BLE001 - ImportError / OSError from its shared libraries
+        raise RaymvsError(
+            f"open3d cannot be imported ({exc}); the synthetic renderer needs its "
+            "RaycastingScene (on Debian/Ubuntu a missing libusb-1.0.so.0 comes from the "
+            "libusb-1.0-0 package)"
+        ) from None
+    return o3d
+
+
 class Renderer:
     """Ray caster over one world (builds the BVH once, renders any number of views)."""
 
     def __init__(self, world: World) -> None:
-        import open3d as o3d
+        o3d = import_open3d()
 
         self._o3d = o3d
         self.world = world
         self.scene = o3d.t.geometry.RaycastingScene()
+        offsets = [0]
+        planes, corner_normals = [], []
         for mesh in world.meshes:
             self.scene.add_triangles(
                 o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, np.float32)),
                 o3d.core.Tensor(np.ascontiguousarray(mesh.triangles, np.uint32)),
             )
+            offsets.append(offsets[-1] + len(mesh.triangles))
+            # float64 plane (unit normal n, offset n.v0) of every triangle, for exact depths
+            tri = mesh.vertices.astype(np.float64)[mesh.triangles]
+            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+            planes.append(np.concatenate([n, np.einsum("ij,ij->i", n, tri[:, 0])[:, None]], 1))
+            # shading normals at the 3 corners (the face normal for flat meshes)
+            if mesh.smooth:
+                corner_normals.append(mesh.normals[mesh.triangles])
+            else:
+                corner_normals.append(np.repeat(n[:, None].astype(np.float32), 3, axis=1))
+        self._offsets = np.array(offsets[:-1], np.int64)
+        self._planes = np.concatenate(planes)
+        self._corner_normals = np.concatenate(corner_normals).astype(np.float32)
         self.eps = float(world.radius) * 2e-5
+
+    def _global_tri(self, gid: np.ndarray, pid: np.ndarray) -> np.ndarray:
+        """Index into the concatenated triangles of all meshes (hits only)."""
+        return self._offsets[gid.astype(np.int64)] + pid.astype(np.int64)
 
     # ---- ray casting -----------------------------------------------------------------------
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
@@ -147,7 +197,13 @@ class Renderer:
         if len(origins) == 0:
             return np.zeros(0, bool)
         rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
-        return self.scene.test_occlusions(self._o3d.core.Tensor(rays), tnear=0.0, tfar=tfar).numpy()
+        return self._occluded_rays(rays, tfar)
+
+    def _occluded_rays(self, rays: np.ndarray, tfar: float) -> np.ndarray:
+        if len(rays) == 0:
+            return np.zeros(0, bool)
+        t = self._o3d.core.Tensor(rays)
+        return self.scene.test_occlusions(t, tnear=0.0, tfar=tfar).numpy()
 
     @staticmethod
     def pixel_dirs(
@@ -162,77 +218,91 @@ class Renderer:
         d_cam /= d_cam[:, 2:3]
         return -R.T @ t, d_cam @ R  # (R^T d)^T = d^T R
 
+    @staticmethod
+    def pixel_dirs32(
+        K: np.ndarray, cam_from_world: np.ndarray, u: np.ndarray, v: np.ndarray
+    ) -> np.ndarray:
+        """Like :meth:`pixel_dirs` (directions only) in float32, for the shading rays."""
+        A = cam_from_world[:3, :3].T @ np.linalg.inv(K)  # world direction per (u, v, 1)
+        A = A.astype(np.float32)
+        out = np.empty((len(u), 3), np.float32)
+        for c in range(3):
+            out[:, c] = u * A[c, 0] + v * A[c, 1] + A[c, 2]
+        return out
+
     def exact_depth(
         self, K: np.ndarray, cam_from_world: np.ndarray, u: np.ndarray, v: np.ndarray
-    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray, np.ndarray]:
         """Camera-z depth (N,) float64 of the first surface along the rays through (u, v)
-        (0 where no surface), re-intersected in float64, plus the raw hit record."""
+        (0 where no surface), re-intersected in float64, plus the raw hit record, the ray
+        origin (3,) and directions (N, 3) (float64, camera z = 1)."""
         o, d = self.pixel_dirs(K, cam_from_world, u, v)
         hit = self.cast(np.broadcast_to(o.astype(np.float32), d.shape), d.astype(np.float32))
         depth = np.zeros(len(u), np.float64)
         ok = hit["gid"] != _INVALID
         idx = np.nonzero(ok)[0]
         if idx.size:
-            tri = np.empty((idx.size, 3, 3), np.float64)
-            gid, pid = hit["gid"][idx], hit["pid"][idx]
-            for g in np.unique(gid):
-                m = self.world.meshes[int(g)]
-                sel = gid == g
-                tri[sel] = m.vertices[m.triangles[pid[sel]]]
-            e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-            n = np.cross(e1, e2)
+            pl = self._planes[self._global_tri(hit["gid"][idx], hit["pid"][idx])]
+            n = pl[:, :3]
             denom = np.einsum("ij,ij->i", n, d[idx])
-            tt = np.einsum("ij,ij->i", n, tri[:, 0] - o[None]) / np.where(denom == 0, 1, denom)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tt = (pl[:, 3] - n @ o) / denom
             # fall back to embree's t where the plane is nearly parallel to the ray
-            bad = (np.abs(denom) < 1e-12 * np.linalg.norm(n, axis=1)) | ~np.isfinite(tt)
+            bad = (np.abs(denom) < 1e-9) | ~np.isfinite(tt)
             tt[bad] = hit["t"][idx][bad]
             depth[idx] = tt
-        return depth, hit
+        return depth, hit, o, d
 
     # ---- shading ---------------------------------------------------------------------------
     def shading_normals(self, hit: dict[str, np.ndarray], dirs: np.ndarray) -> tuple:
-        """Geometric and shading normals (N, 3) float32 facing the ray origin."""
+        """Geometric and shading normals (N, 3) float32 facing the ray origin (hits only)."""
         ng = hit["ng"].astype(np.float32)
-        ns = ng.copy()
-        gid, pid, uv = hit["gid"], hit["pid"], hit["uv"]
-        for g in np.unique(gid[gid != _INVALID]):
-            m = self.world.meshes[int(g)]
-            if not m.smooth:
-                continue
-            sel = np.nonzero(gid == g)[0]
-            tri = m.triangles[pid[sel]]
-            a, b = uv[sel, 0:1], uv[sel, 1:2]
-            n = (1 - a - b) * m.normals[tri[:, 0]] + a * m.normals[tri[:, 1]]
-            n += b * m.normals[tri[:, 2]]
-            ns[sel] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        flip = np.einsum("ij,ij->i", ng, dirs) > 0
+        cn = self._corner_normals[self._global_tri(hit["gid"], hit["pid"])]
+        a, b = hit["uv"][:, 0:1], hit["uv"][:, 1:2]
+        ns = _normalize((1 - a - b) * cn[:, 0] + a * cn[:, 1] + b * cn[:, 2])
+        return self._face_viewer(ng, ns, dirs)
+
+    @staticmethod
+    def _face_viewer(ng: np.ndarray, ns: np.ndarray, dirs: np.ndarray) -> tuple:
+        flip = _dot(ng, dirs) > 0
         ng[flip] *= -1
         ns[flip] *= -1
         # shading normals must not face away from the viewer (silhouettes of coarse meshes)
-        back = np.einsum("ij,ij->i", ns, dirs) > 0
+        back = _dot(ns, dirs) > 0
         ns[back] = ng[back]
         return ng, ns
 
-    def albedo(self, hit: dict[str, np.ndarray], points: np.ndarray, normals: np.ndarray):
-        """(N, 3) float32 albedo and (N,) kd, ks, shininess of each hit."""
-        n = len(points)
-        alb = np.zeros((n, 3), np.float32)
-        kd = np.zeros(n, np.float32)
-        ks = np.zeros(n, np.float32)
-        shin = np.ones(n, np.float32)
-        gid = hit["gid"]
-        for g in np.unique(gid[gid != _INVALID]):
-            m = self.world.meshes[int(g)]
-            mat = m.material
-            sel = np.nonzero(gid == g)[0]
+    def _surface(
+        self, segments: list[tuple[int, slice]], pid: np.ndarray, uv: np.ndarray,
+        ng: np.ndarray, p: np.ndarray, d: np.ndarray,
+    ) -> tuple[np.ndarray, ...]:  # fmt: skip
+        """Normals, albedo and material of hits sorted by mesh (``segments``: (mesh, slice)).
+
+        Returns ng, ns (N, 3) facing the viewer, albedo (N, 3), kd, ks, shininess (N,).
+        """
+        n = len(p)
+        ns = ng.copy()
+        alb = np.empty((n, 3), np.float32)
+        kd = np.empty(n, np.float32)
+        ks = np.empty(n, np.float32)
+        shin = np.empty(n, np.float32)
+        for g, sl in segments:
+            m = self.world.meshes[g]
+            if m.smooth:  # interpolated vertex normals
+                cn = self._corner_normals[self._offsets[g] + pid[sl].astype(np.int64)]
+                a, b = uv[sl, 0:1], uv[sl, 1:2]
+                ns[sl] = _normalize((1 - a - b) * cn[:, 0] + a * cn[:, 1] + b * cn[:, 2])
+            kd[sl], ks[sl], shin[sl] = m.material.kd, m.material.ks, m.material.shininess
+        ng, ns = self._face_viewer(ng, ns, d)
+        for g, sl in segments:
+            m = self.world.meshes[g]
             A = m.tex_from_world
             Rl = A[:3, :3].astype(np.float32)
-            pl = points[sel] @ Rl.T + A[:3, 3].astype(np.float32)
-            nl = normals[sel] @ Rl.T
-            col = sample_triplanar(mat.texture, pl, nl, mat.tile)
-            alb[sel] = col * mat.tint
-            kd[sel], ks[sel], shin[sel] = mat.kd, mat.ks, mat.shininess
-        return alb, kd, ks, shin
+            pl = p[sl] @ Rl.T + A[:3, 3].astype(np.float32)
+            nl = ns[sl] @ Rl.T
+            alb[sl] = sample_triplanar(m.material.texture, pl, nl, m.material.tile)
+            alb[sl] *= m.material.tint
+        return ng, ns, alb, kd, ks, shin
 
     def shade(
         self,
@@ -242,56 +312,91 @@ class Renderer:
         lights: list[Light],
         ambient: np.ndarray,
         rng: np.random.Generator,
+        normals_out: np.ndarray | None = None,
     ) -> np.ndarray:
-        """(N, 3) float32 linear radiance along rays ``origin + t dirs`` (dirs (N, 3))."""
+        """(N, 3) float32 linear radiance along rays ``origin + t dirs`` (dirs (N, 3)).
+
+        Hits are processed sorted by mesh, so that per-material work runs on contiguous
+        slices. ``normals_out`` (N, 3), when given, receives the shading normals of the hits.
+        """
         n = len(dirs)
         out = np.empty((n, 3), np.float32)
-        ok = hit["gid"] != _INVALID
-        # background gradient by the ray's world elevation
-        dn = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+        gid = hit["gid"]
+        ok = gid != _INVALID
         top, bot = self.world.background
-        s = (0.5 + 0.5 * dn[:, 2:3]).astype(np.float32)
-        out[:] = bot[None] * (1 - s) + top[None] * s
+        miss = np.nonzero(~ok)[0]
+        if miss.size:  # background gradient by the ray's world elevation
+            dm = dirs[miss]
+            s = (0.5 + 0.5 * dm[:, 2] / np.sqrt(_dot(dm, dm)))[:, None].astype(np.float32)
+            out[miss] = bot[None] * (1 - s) + top[None] * s
         idx = np.nonzero(ok)[0]
         if idx.size == 0:
             return out
-        h = {k: v[idx] for k, v in hit.items()}
-        d = dn[idx].astype(np.float32)
-        p = (origin[None].astype(np.float32) + h["t"][:, None] * dirs[idx]).astype(np.float32)
-        ng, ns = self.shading_normals(h, d)
-        alb, kd, ks, shin = self.albedo(h, p, ns)
-        rad = (ambient[None] * kd[:, None]) * alb
+        g16 = gid[idx].astype(np.uint16)  # < 65535 meshes: numpy radix-sorts 16-bit keys
+        order = np.argsort(g16, kind="stable")
+        idx = idx[order]
+        present, starts, counts = np.unique(g16[order], return_index=True, return_counts=True)
+        segments = [
+            (int(g), slice(int(a), int(a + c)))
+            for g, a, c in zip(present, starts, counts, strict=True)
+        ]
+        dh = dirs[idx]
+        d = _normalize(dh)
+        p = origin.astype(np.float32)[None] + hit["t"][idx, None] * dh
+        del dh
+        ng, ns, alb, kd, ks, shin = self._surface(
+            segments, hit["pid"][idx], hit["uv"][idx], hit["ng"][idx].astype(np.float32), p, d
+        )
+        if normals_out is not None:
+            normals_out[idx] = ns
+        spec_segments = [(g, sl) for g, sl in segments if self.world.meshes[g].material.ks > 1e-3]
+        diffuse = np.zeros((len(p), 3), np.float32)  # sum of kd * irradiance * colour
+        spec_rgb = np.zeros((len(p), 3), np.float32) if spec_segments else None
         c = self.world.center.astype(np.float32)
+        m = len(p)
+        eps = np.float32(self.eps)
         for L in lights:
             lp = L.position.astype(np.float32)
-            if L.radius > 0:  # a random point of the area light per sample: soft shadows
-                r = rng.normal(size=(idx.size, 3)).astype(np.float32)
-                r *= (L.radius * rng.random(idx.size) ** (1 / 3)).astype(np.float32)[
-                    :, None
-                ] / np.linalg.norm(r, axis=1, keepdims=True)
-                lpos = lp[None] + r
-            else:
-                lpos = np.broadcast_to(lp[None], (idx.size, 3))
-            Lv = lpos - p
-            dist2 = np.einsum("ij,ij->i", Lv, Lv)
-            ldir = Lv / np.sqrt(dist2)[:, None]
-            ndl = np.einsum("ij,ij->i", ns, ldir)
-            lit = (ndl > 0) & (np.einsum("ij,ij->i", ng, ldir) > 0)
-            li = np.nonzero(lit)[0]
-            if li.size == 0:
+            Lv = lp[None] - p
+            if L.radius > 0:  # a random point of the (cube-shaped) area light: soft shadows
+                r = rng.random((m, 3), dtype=np.float32)
+                r -= np.float32(0.5)
+                r *= np.float32(2 * L.radius)
+                Lv += r
+                del r
+            dist2 = _dot(Lv, Lv)
+            inv_dist = 1.0 / np.sqrt(dist2)
+            ldir = Lv * inv_dist[:, None]
+            ndl = _dot(ns, ldir)
+            lit = (ndl > 0) & (_dot(ng, ldir) > 0)
+            if not lit.any():
                 continue
-            orig = p[li] + ng[li] * np.float32(self.eps)
-            shadow = self.occluded(orig, lpos[li] - orig, tfar=1.0)
-            li = li[~shadow]
-            if li.size == 0:
-                continue
+            # shadow rays from every hit (cheaper than gathering the lit ones first)
+            rays = np.empty((m, 6), np.float32)
+            off = ng * eps
+            np.add(p, off, out=rays[:, :3])
+            np.subtract(Lv, off, out=rays[:, 3:])
+            del off
+            lit &= ~self._occluded_rays(rays, tfar=1.0)
+            del rays
             e0 = np.float32(L.irradiance * float(np.sum((lp - c) ** 2)))
-            E = (e0 / dist2[li])[:, None] * L.color[None]  # irradiance facing the light
-            hv = ldir[li] - d[li]
-            hv /= np.maximum(np.linalg.norm(hv, axis=1, keepdims=True), 1e-12)
-            ndh = np.maximum(np.einsum("ij,ij->i", ns[li], hv), 0)
-            spec = ks[li] * ndh ** shin[li] * (shin[li] + 8) / (8 * 8)
-            rad[li] += E * (kd[li, None] * alb[li] * ndl[li, None] + spec[:, None])
+            # irradiance facing the light, times visibility
+            w = np.where(lit, e0 * inv_dist * inv_dist, np.float32(0)).astype(np.float32)
+            col = L.color.astype(np.float32)
+            diffuse += (w * kd * np.maximum(ndl, 0))[:, None] * col[None]
+            for _, sl in spec_segments:  # Blinn-Phong lobe, normalised by (n + 8) / 8
+                hv = _normalize(ldir[sl] - d[sl])
+                ndh = np.maximum(_dot(ns[sl], hv), np.float32(0))
+                sh = shin[sl]
+                sp = w[sl] * ks[sl] * np.power(ndh, sh) * ((sh + 8) * np.float32(1 / 64))
+                spec_rgb[sl] += sp[:, None] * col[None]
+        # ambient from a sky-like hemisphere: brighter on upward-facing surfaces
+        sky = np.float32(self.world.sky)
+        amb_w = kd * ((1 - sky) + sky * (0.5 + 0.5 * ns[:, 2]))
+        diffuse += ambient[None] * amb_w[:, None]
+        rad = alb * diffuse
+        if spec_rgb is not None:
+            rad += spec_rgb
         out[idx] = rad
         return out
 
@@ -306,6 +411,7 @@ class Renderer:
         lightings: list[tuple[list[Light], np.ndarray]],
         sensor: Sensor,
         supersample: int = 2,
+        contrast_threshold: float = 0.06,
     ) -> dict[str, object]:
         """Render one camera under one or more lightings.
 
@@ -316,52 +422,93 @@ class Renderer:
             rng: randomness of this view (jitter, light samples, noise).
             lightings: list of (lights, ambient (3,)); one image is produced per entry.
             sensor: the sensor model.
-            supersample: s, s x s sub-pixel rays per pixel (1: one ray at the pixel centre).
+            supersample: s: pixels that need it (see :meth:`refine_mask`) average their
+                centre ray with s x s stratified jittered sub-pixel rays; 1: centre ray only.
+            contrast_threshold: see :meth:`refine_mask`; 0 supersamples every pixel.
 
         Returns:
             dict with ``images`` (list of (H, W, 3) uint8, one per lighting), ``depth`` (H, W)
             float32 camera z (0 = no surface), ``normals`` (H, W, 3) float32 world normals
-            facing the camera (0 where no surface), ``mesh_id`` (H, W) int32 (-1 = none).
+            facing the camera (0 where no surface), ``mesh_id`` (H, W) int32 (-1 = none),
+            ``refined`` (H, W) bool (pixels that were supersampled).
         """
         H, W = int(height), int(width)
         vv, uu = np.mgrid[0:H, 0:W]
         u = uu.ravel().astype(np.float64)
         v = vv.ravel().astype(np.float64)
-        depth, chit = self.exact_depth(K, cam_from_world, u, v)
-        o, dc = self.pixel_dirs(K, cam_from_world, u, v)
+        depth, chit, o, dc = self.exact_depth(K, cam_from_world, u, v)
         ok = chit["gid"] != _INVALID
         normals = np.zeros((H * W, 3), np.float32)
-        if ok.any():
-            sub = {k: x[ok] for k, x in chit.items()}
-            _, ns_c = self.shading_normals(sub, dc[ok].astype(np.float32))
-            normals[ok] = ns_c
         mesh_id = np.where(ok, chit["gid"].astype(np.int64), -1).astype(np.int32)
 
+        dirs_c = dc.astype(np.float32)
+        lins = [
+            self.shade(o, dirs_c, chit, ls, amb, rng, normals if k == 0 else None)
+            for k, (ls, amb) in enumerate(lightings)
+        ]
         s = max(1, int(supersample))
-        if s == 1:
-            hit, dirs = chit, dc.astype(np.float32)
-            n_sub = 1
-        else:
+        refine = np.zeros(H * W, bool)
+        if s > 1:
+            # adaptive supersampling: pixels at geometric edges or in high-contrast areas
+            refine = self.refine_mask(
+                depth.reshape(H, W), mesh_id.reshape(H, W), normals.reshape(H, W, 3),
+                lins[0].reshape(H, W, 3), contrast_threshold,
+            ).ravel()  # fmt: skip
+            ridx = np.nonzero(refine)[0]
             n_sub = s * s
-            gy, gx = np.divmod(np.arange(n_sub), s)
-            jit = rng.random((H * W, n_sub, 2))
-            su = (u[:, None] - 0.5 + (gx[None] + jit[..., 0]) / s).ravel()
-            sv = (v[:, None] - 0.5 + (gy[None] + jit[..., 1]) / s).ravel()
-            _, d_sub = self.pixel_dirs(K, cam_from_world, su, sv)
-            dirs = d_sub.astype(np.float32)
-            hit = self.cast(np.broadcast_to(o.astype(np.float32), dirs.shape), dirs)
-
-        images = []
-        for lights, ambient in lightings:
-            rad = self.shade(o, dirs, hit, lights, ambient, rng)
-            lin = rad.reshape(H * W, n_sub, 3).mean(axis=1).reshape(H, W, 3)
-            images.append(apply_sensor(lin, K, rng, sensor))
+            if ridx.size:
+                gy, gx = np.divmod(np.arange(n_sub, dtype=np.float32), s)
+                jit = rng.random((2, ridx.size, n_sub), dtype=np.float32)
+                su = (u[ridx].astype(np.float32)[:, None] - 0.5 + (gx[None] + jit[0]) / s).ravel()
+                sv = (v[ridx].astype(np.float32)[:, None] - 0.5 + (gy[None] + jit[1]) / s).ravel()
+                dirs = self.pixel_dirs32(K, cam_from_world, su, sv)
+                hit = self.cast(np.broadcast_to(o.astype(np.float32), dirs.shape), dirs)
+                for k, (ls, amb) in enumerate(lightings):
+                    rad = self.shade(o, dirs, hit, ls, amb, rng).reshape(ridx.size, n_sub, 3)
+                    acc = lins[k][ridx]  # the centre sample counts too
+                    for j in range(n_sub):
+                        acc += rad[:, j]
+                    lins[k][ridx] = acc * np.float32(1.0 / (n_sub + 1))
+        images = [apply_sensor(lin.reshape(H, W, 3), K, rng, sensor) for lin in lins]
         return {
             "images": images,
             "depth": depth.reshape(H, W).astype(np.float32),
             "normals": normals.reshape(H, W, 3),
             "mesh_id": mesh_id.reshape(H, W),
+            "refined": refine.reshape(H, W),
         }
+
+    @staticmethod
+    def refine_mask(
+        depth: np.ndarray,
+        mesh_id: np.ndarray,
+        normals: np.ndarray,
+        linear: np.ndarray,
+        contrast_threshold: float,
+    ) -> np.ndarray:
+        """(H, W) bool: pixels that need supersampling.
+
+        A pixel is refined when a 4-neighbour sees another mesh, a depth more than 1 % away or
+        a normal more than ~25 deg away (geometric edges), or when the gamma-encoded luminance
+        of its 3x3 neighbourhood spans more than ``contrast_threshold`` (texture detail, shadow
+        and highlight edges) in the one-sample-per-pixel image.
+        """
+        H, W = depth.shape
+        edge = np.zeros((H, W), bool)
+        for axis in (0, 1):
+            sl_a = (slice(None, -1), slice(None)) if axis == 0 else (slice(None), slice(None, -1))
+            sl_b = (slice(1, None), slice(None)) if axis == 0 else (slice(None), slice(1, None))
+            da, db = depth[sl_a], depth[sl_b]
+            diff = mesh_id[sl_a] != mesh_id[sl_b]
+            diff |= np.abs(da - db) > 0.01 * np.maximum(da, db)
+            diff |= np.einsum("...c,...c->...", normals[sl_a], normals[sl_b]) < 0.9
+            edge[sl_a] |= diff
+            edge[sl_b] |= diff
+        lum = linear @ np.array([0.25, 0.5, 0.25], np.float32)
+        g = np.sqrt(np.clip(lum, 0, None)).astype(np.float32)  # ~ gamma encoding
+        kernel = np.ones((3, 3), np.uint8)
+        contrast = cv2.dilate(g, kernel) - cv2.erode(g, kernel)
+        return edge | (contrast > contrast_threshold)
 
 
 def apply_sensor(
@@ -372,7 +519,7 @@ def apply_sensor(
     gain = sensor.exposure * (1 + rng.uniform(-1, 1) * sensor.exposure_jitter)
     wb = 1 + rng.normal(0, sensor.wb_jitter, 3)
     wb /= wb[1]
-    img = linear * np.float32(gain) * wb.astype(np.float32)[None, None]
+    img = linear * (np.float32(gain) * wb.astype(np.float32))[None, None]
     if sensor.vignetting > 0:
         yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
         r2 = ((xx - K[0, 2]) / (W / 2)) ** 2 + ((yy - K[1, 2]) / (H / 2)) ** 2
@@ -383,4 +530,11 @@ def apply_sensor(
     sigma = np.sqrt(sensor.shot_noise * img + sensor.read_noise**2).astype(np.float32)
     img = img + sigma * rng.standard_normal(img.shape, dtype=np.float32)
     img = np.clip(img, 0, 1) ** np.float32(1 / sensor.gamma)
-    return np.round(img * 255).astype(np.uint8)
+    out = np.round(img * 255).astype(np.uint8)
+    if sensor.jpeg_quality > 0:
+        ok, buf = cv2.imencode(
+            ".jpg", out[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, sensor.jpeg_quality]
+        )
+        if ok:
+            out = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1])
+    return out

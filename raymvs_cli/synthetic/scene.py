@@ -7,8 +7,9 @@ log-uniformly (default [0.002, 5]), so that a network never learns an absolute u
 ``world units = millimetres * scale``.
 
 Steps of :func:`random_world`:
-1. ground: an infinite-looking table plane or a finite table top; a backdrop (flat wall, curved
-   cyclorama, a three-wall room, or nothing, which leaves no-hit background pixels);
+1. ground: a large table plane or a finite table top; a backdrop (flat wall, curved cyclorama,
+   relief wall, an enclosing room, or nothing, which leaves no-hit background pixels; "void"
+   has no table either);
 2. 3-8 objects from :data:`OBJECT_KINDS` (primitives, noise-displaced blobs and blocks,
    height-field mounds, thin poles and plates, concave bowls/cups/U-shapes/tori, lathed vases),
    random sizes and poses, resting on the table, stacked on each other or intersecting;
@@ -43,7 +44,12 @@ OBJECT_KINDS: tuple[str, ...] = (
     "vase",
 )
 _KIND_WEIGHTS = np.array([10, 8, 8, 5, 5, 9, 6, 5, 5, 5, 6, 6, 4, 8], np.float64)
-BACKDROPS: tuple[str, ...] = ("none", "wall", "cyclorama", "room")
+BACKDROPS: tuple[str, ...] = ("none", "wall", "cyclorama", "room", "relief", "void")
+# "void": no table and no backdrop (an object group on a dark background, like Middlebury's
+# temple); "relief": a wall carved with a height field (facade-like, Strecha's fountain).
+_BACKDROP_WEIGHTS = {"none": 0.22, "wall": 0.22, "cyclorama": 0.16, "room": 0.14, "relief": 0.14,
+                     "void": 0.12}  # fmt: skip
+_ORBIT_BACKDROPS = ("none", "room", "void")  # cameras all around: no single wall
 
 
 @dataclass
@@ -99,11 +105,11 @@ class Mesh:
 
 @dataclass
 class Light:
-    """A point light, or a spherical area light when ``radius > 0``.
+    """A point light, or a small cube-shaped area light when ``radius > 0``.
 
     Attributes:
         position: (3,) world position.
-        radius: area light radius (shadow rays aim at random points of the sphere).
+        radius: area light half-size (shadow rays aim at random points of the cube).
         color: (3,) float32 colour (about unit luminance).
         irradiance: irradiance the light gives at ``World.center`` facing it (1/r^2 falloff).
     """
@@ -129,6 +135,8 @@ class World:
         scale: world units per millimetre.
         backdrop: one of :data:`BACKDROPS`.
         info: small JSON-able description (object kinds, texture kinds...).
+        sky: 0..1, how much the ambient light comes from above (0: uniform; 1: none from
+            below), a cheap stand-in for sky light and ambient occlusion under objects.
     """
 
     meshes: list[Mesh]
@@ -141,6 +149,7 @@ class World:
     scale: float
     backdrop: str
     info: dict = field(default_factory=dict)
+    sky: float = 0.0
 
 
 # ---- mesh helpers (local frames in millimetres) --------------------------------------------
@@ -383,10 +392,23 @@ def random_material(
     kind: str | None = None,
     low_texture: float = 0.12,
     texture_size: int = 512,
+    extent: float | None = None,
 ) -> Material:
-    """A material whose texels project to roughly 0.7-4 pixels at the scene centre."""
+    """A random material.
+
+    Args:
+        footprint: pixel footprint at the scene centre (mm).
+        extent: size of the surface (mm): one texture tile then covers 0.25-1.5 of it (so that
+            an object shows a few repetitions at most); without it texels project to 0.4-2.5
+            pixels. Either way texels stay above 0.25 pixel footprints (no extreme aliasing).
+    """
     tex, tex_kind = random_texture(rng, texture_size, split, kind, low_texture)
-    texel = footprint * float(np.exp(rng.uniform(np.log(0.7), np.log(4.0))))
+    S = tex.shape[0]
+    if extent is not None:
+        texel = extent * float(np.exp(rng.uniform(np.log(0.25), np.log(1.5)))) / S
+    else:
+        texel = footprint * float(np.exp(rng.uniform(np.log(0.4), np.log(2.5))))
+    texel = max(texel, 0.25 * footprint)
     tint = (1.0 - rng.uniform(0, 0.25, 3)).astype(np.float32)
     kd = float(rng.uniform(0.6, 1.0))
     r = rng.random()
@@ -396,7 +418,7 @@ def random_material(
         ks, shin = float(rng.uniform(0.05, 0.35)), float(rng.uniform(10, 80))
     else:  # glossy (small sharp highlights)
         ks, shin = float(rng.uniform(0.3, 0.8)), float(rng.uniform(80, 400))
-    return Material(tex, tex_kind, texel * tex.shape[0], tint, kd, ks, shin)
+    return Material(tex, tex_kind, texel * S, tint, kd, ks, shin)
 
 
 # ---- scene assembly -------------------------------------------------------------------------
@@ -452,6 +474,7 @@ def random_world(
     scale: float | None = None,
     front: np.ndarray | None = None,
     region_mm: float | None = None,
+    camera_layout: str = "dtu",
 ) -> World:
     """A random scene; see the module docstring for the steps.
 
@@ -467,6 +490,8 @@ def random_world(
         front: (3,) unit horizontal direction from the scene towards the cameras (the backdrop
             is put on the opposite side); default -y.
         region_mm: force the object region radius in mm (default: uniform in [80, 250]).
+        camera_layout: the cameras' layout; with ``"orbit"`` (cameras all around) only
+            backdrops that cannot hide the objects from some side are drawn.
     """
     if scale is None:
         lo, hi = np.log(scale_range[0]), np.log(scale_range[1])
@@ -482,8 +507,8 @@ def random_world(
     kinds: list[str] = []
     tops: list[tuple[np.ndarray, float]] = []  # (xy centre, top z) of placed objects, mm
 
-    def mat(kind: str | None = None, lt: float = low_texture) -> Material:
-        return random_material(rng, footprint_mm, texture_split, kind, lt)
+    def mat(lt: float = low_texture, extent: float | None = None) -> Material:
+        return random_material(rng, footprint_mm, texture_split, None, lt, extent=extent)
 
     for k in range(n_obj):
         kind = str(rng.choice(OBJECT_KINDS, p=_KIND_WEIGHTS / _KIND_WEIGHTS.sum()))
@@ -507,7 +532,8 @@ def random_world(
         sink = rng.uniform(0, 0.15) * size if rng.random() < 0.25 else 0.0  # intersect table
         t = np.array([xy[0], xy[1], z0 - vw[:, 2].min() - sink])
         T = _similarity(R, scale, t * scale)
-        meshes.append(_make_mesh(f"object_{k}_{kind}", kind, v, f, smooth, T, mat(), True))
+        material = mat(extent=size)
+        meshes.append(_make_mesh(f"object_{k}_{kind}", kind, v, f, smooth, T, material, True))
         kinds.append(kind)
         top = float((vw[:, 2] + t[2]).max())
         tops.append((xy, top))
@@ -520,13 +546,20 @@ def random_world(
     radius = float(0.5 * np.linalg.norm(hi - lo))
 
     # ground and backdrop (in mm then scaled)
+    choices = BACKDROPS if camera_layout != "orbit" else _ORBIT_BACKDROPS
     if backdrop is None:
-        backdrop = str(rng.choice(BACKDROPS, p=[0.3, 0.3, 0.2, 0.2]))
+        weights = np.array([_BACKDROP_WEIGHTS[b] for b in choices])
+        backdrop = str(rng.choice(choices, p=weights / weights.sum()))
+    if backdrop not in BACKDROPS:
+        raise ValueError(f"backdrop must be one of {BACKDROPS}, got {backdrop!r}")
     big = 12.0 * region
     S = _similarity(np.eye(3), scale, np.zeros(3))
     back_dist = region * rng.uniform(1.3, 3.5)
     right = np.cross(front, [0, 0, 1])
-    table_mat = mat(lt=low_texture * 1.5)
+    up = np.array([0.0, 0.0, 1.0])
+    table_mat = mat(lt=low_texture * 1.5, extent=region * 2 if rng.random() < 0.5 else None)
+    obj_radius_mm = radius / scale
+    room = np.inf
     if backdrop == "cyclorama":
         # floor that bends up into a wall behind the objects: profile in (along -front, z)
         bend = region * rng.uniform(0.5, 1.5)
@@ -534,39 +567,44 @@ def random_world(
         along = np.concatenate([[-big], back_dist + bend * np.sin(a), [back_dist + bend]])
         zs = np.concatenate([[0], bend * (1 - np.cos(a)), [big]])
         across = np.linspace(-big, big, 2)
-        rows = len(along)
         P = (
             -front[None, None] * along[:, None, None]
             + right[None, None] * across[None, :, None]
-            + np.array([0, 0, 1.0])[None, None] * zs[:, None, None]
+            + up[None, None] * zs[:, None, None]
         ).reshape(-1, 3)
-        faces = _grid_faces(rows, 2)
+        faces = _grid_faces(len(along), 2)
         meshes.append(_make_mesh("cyclorama", "cyclorama", P, faces, True, S, table_mat, False))
-    else:
-        if rng.random() < 0.25:  # finite table top (its edge and the void beyond it show)
+    elif backdrop != "void":
+        if rng.random() < 0.25 and backdrop != "room":  # finite table top: its edge shows
             half = region * rng.uniform(1.5, 4.0)
             v, f = box_mesh(np.array([2 * half, 2 * half, region * 0.1]), 1)
             v[:, 2] -= region * 0.05
             meshes.append(_make_mesh("table", "table_top", v, f, False, S, table_mat, False))
-        else:
-            v, f = _quad(-big, big, -big, big, 0.0)
+        else:  # a large table (its far edge shows where there is no backdrop)
+            half = big if backdrop != "none" else region * rng.uniform(2.5, 6.0)
+            v, f = _quad(-half, half, -half, half, 0.0)
             meshes.append(_make_mesh("table", "table", v, f, False, S, table_mat, False))
-        walls = []
-        if backdrop in ("wall", "room"):
-            walls.append((-front, back_dist))
-        if backdrop == "room":
-            walls += [(right, back_dist * rng.uniform(1.0, 2.0))]
-            walls += [(-right, back_dist * rng.uniform(1.0, 2.0))]
-        for i, (nrm, dist) in enumerate(walls):
-            u = np.cross(nrm, [0, 0, 1])
-            c = nrm * dist
-            corners = np.array(
-                [c - u * big, c + u * big, c + u * big + [0, 0, big], c - u * big + [0, 0, big]]
-            )
-            c0 = corners.copy()
-            c0[:2, 2] = -0.5 * region  # reach below the table top
-            f = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
-            meshes.append(_make_mesh(f"wall_{i}", "wall", c0, f, False, S, mat(), False))
+    walls: list[tuple[np.ndarray, float, bool]] = []  # (outward normal, distance, relief)
+    if backdrop in ("wall", "relief"):
+        walls.append((-front, back_dist, backdrop == "relief"))
+    if backdrop == "room":
+        # an enclosing room: its walls lie beyond any camera (cameras frame the region from
+        # at most ~4.6 region radii), so no wall ever stands between a camera and the objects
+        room = obj_radius_mm * rng.uniform(5.5, 8.0)
+        walls += [(n, room * rng.uniform(1.0, 1.3), False) for n in (-front, front, right, -right)]
+    for i, (nrm, dist, relief) in enumerate(walls):
+        u = np.cross(nrm, up)
+        c = nrm * dist
+        n_grid = 96 if relief else 2
+        t = np.linspace(-1, 1, n_grid)
+        gu, gz = np.meshgrid(t * big, (t + 1) / 2 * big - 0.5 * region)
+        P = c[None] + u[None] * gu.reshape(-1, 1) + up[None] * gz.reshape(-1, 1)
+        if relief:  # a carved facade: height-field relief towards the objects
+            q = np.stack([gu.ravel(), gz.ravel(), np.zeros(gu.size)], 1) / region
+            h = noise3(rng, q, rng.uniform(0.5, 2.0), 5) * region * rng.uniform(0.1, 0.35)
+            P = P - nrm[None] * np.clip(h, 0, None)[:, None]
+        f = _grid_faces(n_grid, n_grid)
+        meshes.append(_make_mesh(f"wall_{i}", "wall", P, f, relief, S, mat(), False))
 
     # lights: above the scene, in the hemisphere of the cameras
     n_lights = 1 if rng.random() < 0.6 else 2
@@ -577,7 +615,7 @@ def random_world(
     for j in range(n_lights):
         az = np.arctan2(front[1], front[0]) + rng.uniform(-2.0, 2.0)
         el = rng.uniform(np.radians(25), np.radians(80))
-        d = cam_dist_mm * rng.uniform(1.0, 3.0)
+        d = min(cam_dist_mm * rng.uniform(1.0, 3.0), 0.7 * room)  # inside a room
         pos = center / scale + d * np.array(
             [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
         )
@@ -585,10 +623,11 @@ def random_world(
         color = np.array([1 + temp, 1.0, 1 - temp], np.float32)
         radius_mm = d * (rng.uniform(0.0, 0.08) if rng.random() < 0.7 else 0.0)
         lights.append(Light(pos * scale, radius_mm * scale, color, float(total * shares[j])))
-    amb = np.float32(rng.uniform(0.06, 0.35)) * (1 + rng.uniform(-0.08, 0.08, 3)).astype(
-        np.float32
+    amb = np.float32(rng.uniform(0.06, 0.35)) * (1 + rng.uniform(-0.08, 0.08, 3)).astype(np.float32)
+    top_v = (
+        rng.uniform(0.0, 0.12) if backdrop == "void" and rng.random() < 0.8 else rng.uniform(0, 0.9)
     )
-    top_c = np.float32(rng.uniform(0.0, 0.9)) * (1 + rng.uniform(-0.2, 0.2, 3)).astype(np.float32)
+    top_c = np.float32(top_v) * (1 + rng.uniform(-0.2, 0.2, 3)).astype(np.float32)
     bot_c = np.clip(top_c * rng.uniform(0.3, 1.2), 0, 1).astype(np.float32)
     info = {
         "objects": kinds,
@@ -601,6 +640,7 @@ def random_world(
         meshes=meshes,
         lights=lights,
         ambient=amb.astype(np.float32),
+        sky=float(rng.uniform(0.2, 0.9)),
         background=(np.clip(top_c, 0, 1), bot_c),
         center=center,
         radius=radius,

@@ -135,8 +135,9 @@ def _normalise(a: np.ndarray) -> np.ndarray:
 def random_color(rng: np.random.Generator, saturation: float | None = None) -> np.ndarray:
     """(3,) float32 RGB in [0, 1] from a random hue, saturation and value."""
     h = rng.random()
-    s = rng.uniform(0.0, 0.9) if saturation is None else saturation
-    v = rng.uniform(0.15, 0.95)
+    # mostly muted colours, like real objects; sometimes saturated ones
+    s = 0.9 * rng.random() ** 1.6 if saturation is None else saturation
+    v = rng.uniform(0.12, 0.95)
     hsv = np.array([[[h * 180.0, s * 255.0, v * 255.0]]], np.float32)
     rgb = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB)[0, 0].astype(np.float32) / 255.0
     return rgb
@@ -317,6 +318,10 @@ def random_texture(
         # overlay a second, larger-scale noise layer (stains, wear)
         stain = fbm(rng, size, rng.uniform(1, 5), 4)[..., None]
         tex = tex * (1.0 - rng.uniform(0.1, 0.5) * stain)
+    if kind not in ("plain", "gradient") and rng.random() < 0.5:
+        # fine grain at the texel scale (paper, wood, plastic, ceramic surface structure)
+        grain = fbm(rng, size, size / rng.uniform(2, 8), 2)[..., None] - 0.5
+        tex = tex * (1.0 + rng.uniform(0.05, 0.35) * grain)
     return np.clip(tex, 0.0, 1.0).astype(np.float32), kind
 
 
@@ -379,18 +384,31 @@ def sample_triplanar(
     Returns:
         (N, 3) float32 albedo: the three axis-aligned projections blended by ``|n_axis|^sharpness``.
     """
-    w = np.abs(normals).astype(np.float32) ** sharpness
-    w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
+    a = np.abs(normals).astype(np.float32)
+    if sharpness == 6.0:
+        a2 = a * a
+        w = a2 * a2 * a2
+    else:
+        w = a**sharpness
+    tot = w[:, 0] + w[:, 1] + w[:, 2]
+    w *= (1.0 / np.maximum(tot, 1e-12))[:, None]
     w[w < 0.01] = 0.0
-    w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
+    tot = w[:, 0] + w[:, 1] + w[:, 2]
+    w *= (1.0 / np.maximum(tot, 1e-12))[:, None]
     q = points.astype(np.float32) / np.float32(tile)
     out = np.zeros((points.shape[0], 3), np.float32)
     # projection along x uses (y, z), along y (x, z), along z (x, y); offsets decorrelate planes
     planes = ((1, 2, 0.0), (0, 2, 0.37), (0, 1, 0.71))
+    n = len(points)
     for axis, (a, b, off) in enumerate(planes):
-        sel = np.nonzero(w[:, axis] > 0)[0]
-        if sel.size == 0:
+        used = w[:, axis] > 0
+        count = int(np.count_nonzero(used))
+        if count == 0:
             continue
+        if count > n // 2:  # most points use this plane: look all up (no gather / scatter)
+            out += w[:, axis : axis + 1] * sample_texture(tex, q[:, a] + off, q[:, b] + off)
+            continue
+        sel = np.nonzero(used)[0]
         col = sample_texture(tex, q[sel, a] + off, q[sel, b] + off)
         out[sel] += w[sel, axis : axis + 1] * col
     return out

@@ -1,0 +1,218 @@
+"""``raymvs depth SOURCE --view NAME``: one depth map, with plots of the implicit field on rays.
+
+SOURCE is a photo folder (SfM runs, or is reused, in a work folder), a ``raymvs reconstruct``
+work folder, or an MVSNet scene. Writes depth, coarse depth and confidence (PFM + PNG) and,
+per ``--ray X,Y``, a plot of the K SDF samples along that pixel's ray.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+
+from ..console import console
+from ..errors import RaymvsError
+from ._progress import RichProgress
+
+
+def _parse_rays(ctx, param, values: tuple[str, ...]) -> list[tuple[float, float]]:
+    rays = []
+    for text in values:
+        try:
+            x, y = (float(v) for v in text.split(","))
+        except ValueError:
+            raise click.BadParameter(f"expected X,Y pixel coordinates, got {text!r}") from None
+        rays.append((x, y))
+    return rays
+
+
+def _find_view(views, name: str) -> int:
+    for i, v in enumerate(views):
+        if name in (
+            v.name,
+            getattr(v.image_path, "name", None),
+            getattr(v.image_path, "stem", None),
+        ):
+            return i
+    shown = ", ".join(v.name for v in views[:8]) + (" ..." if len(views) > 8 else "")
+    raise RaymvsError(f"no view named {name!r} (views: {shown})")
+
+
+def kind_of_source(source: Path) -> str:
+    """ "work" (has views.json), "mvsnet" (has cams/ and pair.txt) or "images"."""
+    if (source / "views.json").is_file():
+        return "work"
+    if (source / "cams").is_dir() and (source / "pair.txt").is_file():
+        return "mvsnet"
+    return "images"
+
+
+def plot_ray(
+    path: Path,
+    maps: dict[str, np.ndarray],
+    pixel: tuple[int, int],
+    title: str,
+    gt_depth: float | None = None,
+) -> None:
+    """Plot the K SDF samples along the ray of network pixel (u, v) vs depth, atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..io.atomic import atomic_write
+    from ..models.ray_field import normalized_positions
+
+    u, v = pixel
+    has_ray = "ray_start" in maps and "ray_end" in maps
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    if has_ray:
+        start, end = float(maps["ray_start"][v, u]), float(maps["ray_end"][v, u])
+        if "sdf" in maps:
+            import torch
+
+            K = maps["sdf"].shape[0]
+            x = normalized_positions(K, torch.zeros(1, dtype=torch.float64))[0].numpy()
+            depths = start + x * (end - start)
+            sdf = maps["sdf"][:, v, u]
+            ax.plot(depths, sdf, "o-", color="tab:blue", label=f"SDF ({K} samples)")
+        ax.axvspan(start, end, color="tab:blue", alpha=0.06, label="ray segment")
+    ax.axhline(0.0, color="grey", lw=0.8)
+    lines = [
+        ("depth", "tab:red", "-", "predicted depth"),
+        ("depth_sdf", "tab:purple", ":", "SDF zero crossing"),
+        ("coarse_depth", "tab:orange", "--", "coarse depth"),
+    ]
+    for key, colour, style, label in lines:
+        if key in maps:
+            ax.axvline(float(maps[key][v, u]), color=colour, ls=style, label=label)
+    if gt_depth is not None and gt_depth > 0:
+        ax.axvline(gt_depth, color="tab:green", ls="-.", label="GT depth")
+    ax.set_xlabel("depth along the ray (camera z)")
+    ax.set_ylabel("normalised SDF")
+    ax.set_title(title)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    with atomic_write(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+@click.command("depth")
+@click.argument("source", type=click.Path(path_type=Path))
+@click.option(
+    "--view",
+    "view_name",
+    required=True,
+    help="Name of the reference view (image file name or stem).",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path),
+    help="Output folder (default: depth_<VIEW> in the current folder).",
+)
+@click.option(
+    "--ray",
+    "rays",
+    multiple=True,
+    callback=_parse_rays,
+    metavar="X,Y",
+    help="Plot the implicit field along the ray of this pixel of the photo (repeatable).",
+)
+@click.option(
+    "--work",
+    type=click.Path(path_type=Path),
+    help="Work folder for SfM when SOURCE is a photo folder (default: SOURCE + '_work').",
+)
+@click.option("--weights", type=click.Path(path_type=Path), help="RayMVSNet weights file.")
+@click.option(
+    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
+)
+@click.option(
+    "--max-size",
+    type=click.IntRange(16),
+    default=1600,
+    show_default=True,
+    help="Long side of the network input images.",
+)
+@click.option(
+    "--num-src", type=click.IntRange(1), default=4, show_default=True, help="Source views."
+)
+def command(
+    source: Path,
+    view_name: str,
+    out_dir: Path | None,
+    rays: list[tuple[float, float]],
+    work: Path | None,
+    weights: Path | None,
+    device: str,
+    max_size: int,
+    num_src: int,
+) -> None:
+    """Predict the depth map of one view of SOURCE and plot the 1D implicit field on rays."""
+    from ..config import preset
+    from ..depth import depth_view, infer_view, write_maps
+    from ..io.pfm import read_pfm
+    from ..pipeline import (
+        check_writable,
+        default_predictor,
+        load_prepared,
+        prepare_views,
+        resolve_device,
+    )
+
+    if not source.exists():
+        raise RaymvsError(f"{source}: not found")
+    out_dir = out_dir if out_dir is not None else Path(f"depth_{view_name}")
+    check_writable(out_dir, "output folder", is_dir=True)
+    dev = resolve_device(device)
+    predictor = default_predictor(weights, dev)
+    config = preset("default").with_overrides(max_size=max_size, num_src=num_src)
+
+    kind = kind_of_source(source)
+    if kind == "work":
+        prepared = load_prepared(source)
+    else:
+        work_dir = work if work is not None else source.with_name(source.name + "_work")
+        with RichProgress() as progress:
+            prepared = prepare_views(
+                source if kind == "images" else None,
+                work_dir,
+                config,
+                mvsnet_scene=source if kind == "mvsnet" else None,
+                device=dev,
+                progress=progress,
+            )
+    i = _find_view(prepared.views, view_name)
+    ref = prepared.views[i]
+    srcs = [prepared.views[j] for j, _ in prepared.pairs.get(i, [])[:num_src]]
+    if not srcs:
+        raise RaymvsError(f"view {ref.name} has no source views")
+    with console.status(f"depth of {ref.name} from {len(srcs)} source views"):
+        maps = infer_view(ref, srcs, predictor, dev, max_size)
+    dv = depth_view(ref, maps["depth"])
+    write_maps(out_dir, ref.name, dv, maps, png=True)
+
+    gt = None
+    if i in prepared.gt_depth_paths and prepared.gt_depth_paths[i].is_file():
+        gt = read_pfm(prepared.gt_depth_paths[i])
+    for x, y in rays:
+        if not (-0.5 <= x < ref.width - 0.5 and -0.5 <= y < ref.height - 0.5):
+            raise RaymvsError(f"--ray {x:g},{y:g} is outside the {ref.width}x{ref.height} photo")
+        sx, sy = dv.width / ref.width, dv.height / ref.height
+        u = int(np.clip(round((x + 0.5) * sx - 0.5), 0, dv.width - 1))
+        v = int(np.clip(round((y + 0.5) * sy - 0.5), 0, dv.height - 1))
+        gt_value = None
+        if gt is not None:
+            gy = int(np.clip(round((y + 0.5) * gt.shape[0] / ref.height - 0.5), 0, gt.shape[0] - 1))
+            gx = int(np.clip(round((x + 0.5) * gt.shape[1] / ref.width - 0.5), 0, gt.shape[1] - 1))
+            gt_value = float(gt[gy, gx])
+        path = out_dir / f"{ref.name}_ray_{x:g}_{y:g}.png"
+        plot_ray(path, maps, (u, v), f"{ref.name}: ray at pixel ({x:g}, {y:g})", gt_value)
+    console.print(
+        f"[bold]{ref.name}[/]: depth {dv.width}x{dv.height} from {len(srcs)} sources -> {out_dir}"
+        + (f" ({len(rays)} ray plot(s))" if rays else "")
+    )

@@ -1,0 +1,151 @@
+"""``raymvs reconstruct IMAGES OUT.ply``: photos -> coloured point cloud (the whole pipeline).
+
+Thin: parse the options, build the config, call :func:`raymvs_cli.pipeline.reconstruct`, print
+a summary table.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+from rich.table import Table
+
+from ..config import PRESETS, preset
+from ..console import console
+from ._progress import RichProgress
+
+
+def default_work_dir(out_ply: Path) -> Path:
+    """``OUT``'s stem + ``_work`` next to ``OUT`` (``scans/cloud.ply`` -> ``scans/cloud_work``)."""
+    return out_ply.with_name(out_ply.stem + "_work")
+
+
+@click.command("reconstruct")
+@click.argument("paths", nargs=-1, required=True, metavar="[IMAGES] OUT.ply")
+@click.option(
+    "--work",
+    "work",
+    type=click.Path(path_type=Path),
+    help="Work folder (cache and intermediate results). Default: OUT's stem + '_work' next to OUT.",
+)
+@click.option(
+    "--weights",
+    type=click.Path(path_type=Path),
+    help="RayMVSNet weights file (default: the shipped weights).",
+)
+@click.option(
+    "--device",
+    type=click.Choice(["auto", "cpu", "cuda"]),
+    default="auto",
+    show_default=True,
+    help="Where the network runs.",
+)
+@click.option(
+    "--max-size",
+    type=click.IntRange(16),
+    help="Long side of the network input images (default from the preset: 1600).",
+)
+@click.option(
+    "--num-src",
+    type=click.IntRange(1),
+    help="Source views per depth map (default from the preset: 4).",
+)
+@click.option(
+    "--preset",
+    "preset_name",
+    type=click.Choice(list(PRESETS)),
+    default="default",
+    show_default=True,
+    help="Quality / speed trade-off of all stages.",
+)
+@click.option("--overwrite", is_flag=True, help="Recompute cached SfM and depth maps.")
+@click.option(
+    "--colmap-model",
+    type=click.Path(path_type=Path),
+    help="Use this COLMAP model "
+    "(cameras/images/points3D, text or binary) instead of running SfM; IMAGES holds "
+    "its photos.",
+)
+@click.option(
+    "--mvsnet-scene",
+    type=click.Path(path_type=Path),
+    help="Use this MVSNet scene (images/, cams/, pair.txt) instead of SfM; IMAGES is then omitted.",
+)
+def command(
+    paths: tuple[str, ...],
+    work: Path | None,
+    weights: Path | None,
+    device: str,
+    max_size: int | None,
+    num_src: int | None,
+    preset_name: str,
+    overwrite: bool,
+    colmap_model: Path | None,
+    mvsnet_scene: Path | None,
+) -> None:
+    """Reconstruct a coloured point cloud OUT.ply from the photos in IMAGES.
+
+    Runs SfM (pycolmap), picks source views, predicts a depth map per photo with RayMVSNet,
+    keeps the geometrically consistent depths and fuses them. Finished steps are cached in the
+    work folder: rerunning after an interruption resumes.
+    """
+    from ..pipeline import reconstruct
+
+    if mvsnet_scene is not None and colmap_model is not None:
+        raise click.UsageError("use either --mvsnet-scene or --colmap-model, not both")
+    if len(paths) == 2:
+        images, out_ply = Path(paths[0]), Path(paths[1])
+    elif len(paths) == 1 and mvsnet_scene is not None:
+        images, out_ply = None, Path(paths[0])
+    elif len(paths) == 1:
+        raise click.UsageError(
+            "missing IMAGES or OUT.ply (IMAGES may be omitted only with --mvsnet-scene)"
+        )
+    else:
+        raise click.UsageError(f"expected IMAGES OUT.ply, got {len(paths)} paths")
+    if out_ply.suffix.lower() != ".ply":
+        raise click.UsageError(f"OUT must be a .ply file, got {out_ply}")
+    overrides = {k: v for k, v in (("max_size", max_size), ("num_src", num_src)) if v is not None}
+    config = preset(preset_name).with_overrides(**overrides)
+    work_dir = work if work is not None else default_work_dir(out_ply)
+
+    with RichProgress() as progress:
+        summary = reconstruct(
+            images,
+            out_ply,
+            work_dir,
+            config,
+            weights=weights,
+            device=device,
+            colmap_model=colmap_model,
+            mvsnet_scene=mvsnet_scene,
+            overwrite=overwrite,
+            progress=progress,
+        )
+
+    table = Table(title="raymvs reconstruct", show_header=False)
+    table.add_column("item", style="bold")
+    table.add_column("value", justify="right")
+    if summary.source == "sfm":
+        table.add_row("registered images", f"{len(summary.registered)}")
+        if summary.unregistered:
+            table.add_row(
+                "unregistered images",
+                ", ".join(summary.unregistered[:5])
+                + (" ..." if len(summary.unregistered) > 5 else ""),
+            )
+        if summary.skipped_images:
+            table.add_row("unreadable images", str(len(summary.skipped_images)))
+    else:
+        table.add_row("cameras from", summary.source)
+    table.add_row("views fused", f"{summary.views_fused} / {summary.views}")
+    table.add_row(
+        "depth maps computed / reused", f"{summary.depth_computed} / {summary.depth_cached}"
+    )
+    table.add_row("points", f"{summary.points:,}")
+    for stage, seconds in summary.timings.items():
+        table.add_row(f"time: {stage}", f"{seconds:.1f} s")
+    table.add_row("output", summary.out_ply)
+    table.add_row("work folder", summary.work_dir)
+    console.print(table)

@@ -1,0 +1,157 @@
+"""``raymvs view``: look at a point cloud - a PNG rendered in software, or an Open3D window."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import click
+import numpy as np
+
+from ..console import console
+from ..errors import RaymvsError
+
+
+def _parse_rgb(ctx, param, value: str) -> tuple[int, int, int]:
+    names = {"white": (255, 255, 255), "black": (0, 0, 0), "grey": (128, 128, 128)}
+    if value.lower() in names:
+        return names[value.lower()]
+    try:
+        rgb = tuple(int(v) for v in value.split(","))
+    except ValueError:
+        rgb = ()
+    if len(rgb) != 3 or not all(0 <= c <= 255 for c in rgb):
+        raise click.BadParameter(f"expected white, black, grey or R,G,B in 0-255, got {value!r}")
+    return rgb  # type: ignore[return-value]
+
+
+def _cameras(folder: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 3) centres and (M, 3) world 'up' (-y) axes of the MVSNet cams in ``folder``."""
+    from ..io.mvsnet import read_cam
+
+    files = sorted(folder.glob("*_cam.txt"))
+    if not files:
+        raise RaymvsError(f"{folder}: no MVSNet camera files (*_cam.txt)")
+    centres, ups = [], []
+    for path in files:
+        T = read_cam(path).cam_from_world
+        R, t = T[:3, :3], T[:3, 3]
+        centres.append(-R.T @ t)
+        ups.append(-R[1])
+    return np.array(centres), np.array(ups)
+
+
+def _interactive(cloud: dict, path: Path) -> None:
+    try:
+        import open3d as o3d
+    except Exception as exc:  # noqa: BLE001 - open3d fails with OSError/ImportError variants
+        raise RaymvsError(
+            f"open3d cannot be imported ({exc}); render a picture instead with --png FILE"
+        ) from None
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud["xyz"].astype(np.float64)))
+    if "rgb" in cloud:
+        pcd.colors = o3d.utility.Vector3dVector(cloud["rgb"].astype(np.float64) / 255.0)
+    if "normals" in cloud:
+        pcd.normals = o3d.utility.Vector3dVector(cloud["normals"].astype(np.float64))
+    o3d.visualization.draw_geometries([pcd], window_name=f"raymvs view: {path.name}")
+
+
+@click.command("view")
+@click.argument("ply", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option(
+    "--png",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Render to this PNG (no display needed). Without it, open an Open3D window.",
+)
+@click.option("--width", type=click.IntRange(16, 16384), default=1280, show_default=True)
+@click.option("--height", type=click.IntRange(16, 16384), default=960, show_default=True)
+@click.option(
+    "--azimuth", type=float, default=0.0, help="Degrees to orbit sideways from the automatic view."
+)
+@click.option(
+    "--elevation", type=float, default=0.0, help="Degrees to orbit upwards from the automatic view."
+)
+@click.option("--distance", type=float, help="Eye distance from the centre (scene units).")
+@click.option(
+    "--cams",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="MVSNet cams folder: look from the cameras' mean direction, their up is image up.",
+)
+@click.option(
+    "--point-size", type=float, default=1.0, show_default=True, help="Splat size multiplier."
+)
+@click.option(
+    "--background",
+    default="white",
+    callback=_parse_rgb,
+    show_default=True,
+    help="white, black, grey or R,G,B.",
+)
+@click.option(
+    "--max-points",
+    type=click.IntRange(1),
+    default=3_000_000,
+    show_default=True,
+    help="Render a random subset of this many points (speed).",
+)
+def command(
+    ply: Path,
+    png: Path | None,
+    width: int,
+    height: int,
+    azimuth: float,
+    elevation: float,
+    distance: float | None,
+    cams: Path | None,
+    point_size: float,
+    background: tuple[int, int, int],
+    max_points: int,
+) -> None:
+    """Show the point cloud PLY: render a PNG (--png), or open an interactive window.
+
+    The automatic viewpoint looks at the cloud's median from the mean camera direction (--cams)
+    or along its smallest principal axis; --azimuth / --elevation orbit from there.
+    """
+    from ..io.ply import read_ply
+    from ..render import auto_camera, render_points
+
+    cloud = read_ply(ply)
+    if len(cloud["xyz"]) == 0:
+        raise RaymvsError(f"{ply}: the point cloud is empty")
+    if png is None:
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise RaymvsError("no display to open a window: give --png FILE to render a picture")
+        _interactive(cloud, ply)
+        return
+    n = len(cloud["xyz"])
+    if n > max_points:
+        keep = np.sort(np.random.default_rng(0).choice(n, max_points, replace=False))
+        cloud = {k: v[keep] for k, v in cloud.items()}
+        console.print(f"rendering {max_points:,} of {n:,} points", highlight=False)
+    centres = ups = None
+    if cams is not None:
+        centres, ups = _cameras(cams)
+    camera = auto_camera(
+        cloud["xyz"],
+        width,
+        height,
+        normals=cloud.get("normals"),
+        cam_centres=centres,
+        cam_ups=ups,
+        azimuth=azimuth,
+        elevation=elevation,
+        distance=distance,
+    )
+    from ..io.images import write_image
+
+    with console.status(f"rendering {ply.name}"):
+        image = render_points(
+            cloud["xyz"],
+            camera,
+            rgb=cloud.get("rgb"),
+            normals=cloud.get("normals"),
+            radius_scale=point_size,
+            background=background,
+        )
+    write_image(png, image)
+    console.print(f"wrote {png} ({width}x{height})", highlight=False)

@@ -1,0 +1,237 @@
+"""Per-view depth inference, cached on disk.
+
+:func:`infer_view` is a pure function of (reference view, source views, predictor, device): it
+resizes the photos so the long side is at most ``max_size`` (sources to the reference's network
+size, K adjusted exactly by :meth:`View.resized`), calls the predictor and returns its maps. A
+distributed engine can run it per view. :func:`run_depth` loops over the views, skipping those
+already on disk (resumable), and writes per view into ``depth_dir``::
+
+    {name}.pfm         depth (H, W) at the network resolution, float32
+    {name}_conf.pfm    confidence in [0, 1]
+    {name}.png         colourised depth (turbo, within the view's depth range)
+    {name}_conf.png    confidence as grey levels
+
+The depth map's size defines its camera: ``view.resized(W, H)`` (see :func:`depth_view`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .config import DepthConfig
+from .errors import RaymvsError
+from .io.images import read_image, write_image
+from .io.pfm import read_pfm, write_pfm
+from .progress import ProgressFn, no_progress
+from .types import View
+from .visualize import colorize_depth
+
+log = logging.getLogger(__name__)
+
+Predictor = Callable[..., dict]
+"""``predictor(images (V, 3, H, W) float32 in [0, 1], K (V, 3, 3), cam_from_world (V, 4, 4),
+depth_min, depth_max, device=...) -> {"depth": (H, W), "confidence": (H, W), ...}`` for the
+reference view (index 0), e.g. ``functools.partial(inference.predict_depth, model)``."""
+
+
+def network_size(width: int, height: int, max_size: int) -> tuple[int, int]:
+    """(w, h) with the long side at most ``max_size`` (never upscaled), aspect kept."""
+    s = min(1.0, max_size / max(width, height))
+    return max(1, int(round(width * s))), max(1, int(round(height * s)))
+
+
+def load_image(view: View, width: int, height: int) -> np.ndarray:
+    """(height, width, 3) uint8 photo of ``view`` resized to the given size.
+
+    Raises:
+        RaymvsError: the file is missing or unreadable, or its size differs from the view's.
+    """
+    if view.image_path is None:
+        raise RaymvsError(f"view {view.name}: no image file")
+    image = read_image(view.image_path)
+    if image.shape[:2] != (view.height, view.width):
+        raise RaymvsError(
+            f"{view.image_path}: image is {image.shape[1]}x{image.shape[0]} but its camera is "
+            f"{view.width}x{view.height}"
+        )
+    if (width, height) == (view.width, view.height):
+        return image
+    shrink = width < view.width and height < view.height
+    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    return cv2.resize(image, (width, height), interpolation=interp)
+
+
+def infer_view(
+    ref: View,
+    srcs: Sequence[View],
+    predictor: Predictor,
+    device: str = "cpu",
+    max_size: int = 1600,
+) -> dict[str, np.ndarray]:
+    """Depth of ``ref`` from its sources.
+
+    Args:
+        ref: reference view with its depth range set (0 < depth_min < depth_max).
+        srcs: source views (at least one); resized to the reference's network size.
+        predictor: see :data:`Predictor`.
+        device: passed to the predictor.
+        max_size: long side of the network input (the photo's size if smaller).
+    Returns:
+        the predictor's maps for the reference, each (h, w) (``"sdf"``: (K, h, w)) at the
+        network size ``network_size(ref.width, ref.height, max_size)``.
+    """
+    if not srcs:
+        raise RaymvsError(f"view {ref.name}: no source views")
+    if not 0 < ref.depth_min < ref.depth_max:
+        raise RaymvsError(f"view {ref.name}: invalid depth range {ref.depth_min}..{ref.depth_max}")
+    w, h = network_size(ref.width, ref.height, max_size)
+    views = [ref, *srcs]
+    images = np.stack([load_image(v, w, h) for v in views]).astype(np.float32) / 255.0
+    resized = [v.resized(w, h) for v in views]
+    out = predictor(
+        np.ascontiguousarray(images.transpose(0, 3, 1, 2)),
+        np.stack([v.K for v in resized]).astype(np.float32),
+        np.stack([v.cam_from_world for v in resized]).astype(np.float32),
+        float(ref.depth_min),
+        float(ref.depth_max),
+        device=device,
+    )
+    for key in ("depth", "confidence"):
+        if key not in out or np.asarray(out[key]).shape != (h, w):
+            got = None if key not in out else np.asarray(out[key]).shape
+            raise RuntimeError(f"predictor returned {key} of shape {got}, expected {(h, w)}")
+    return {k: np.asarray(v, dtype=np.float32) for k, v in out.items()}
+
+
+def depth_view(view: View, depth: np.ndarray) -> View:
+    """The camera of a depth map of ``view`` (its size defines the resize)."""
+    h, w = depth.shape[:2]
+    return view if (w, h) == (view.width, view.height) else view.resized(w, h)
+
+
+def depth_paths(depth_dir: Path, name: str) -> tuple[Path, Path]:
+    """(depth PFM, confidence PFM) of view ``name``."""
+    return depth_dir / f"{name}.pfm", depth_dir / f"{name}_conf.pfm"
+
+
+def confidence_to_rgb(conf: np.ndarray) -> np.ndarray:
+    """(H, W) in [0, 1] -> (H, W, 3) uint8 grey levels (non-finite = black)."""
+    c = np.nan_to_num(np.asarray(conf, dtype=np.float64), nan=0.0, posinf=1.0, neginf=0.0)
+    g = np.round(np.clip(c, 0, 1) * 255).astype(np.uint8)
+    return np.repeat(g[..., None], 3, axis=2)
+
+
+def write_maps(
+    out_dir: Path, name: str, view: View, maps: dict[str, np.ndarray], png: bool = True
+) -> None:
+    """Write depth / confidence (and coarse depth when present) as PFM (+ PNG), atomically.
+
+    The depth PFM is written last: its presence marks the view as done.
+    """
+    depth_pfm, conf_pfm = depth_paths(out_dir, name)
+    lo, hi = view.depth_min, view.depth_max
+    rng = (lo, hi) if 0 < lo < hi else (None, None)
+    if png:
+        write_image(out_dir / f"{name}_conf.png", confidence_to_rgb(maps["confidence"]))
+        write_image(out_dir / f"{name}.png", colorize_depth(maps["depth"], None, *rng))
+    if "coarse_depth" in maps and maps["coarse_depth"].shape == maps["depth"].shape:
+        write_pfm(out_dir / f"{name}_coarse.pfm", maps["coarse_depth"])
+        if png:
+            write_image(
+                out_dir / f"{name}_coarse.png", colorize_depth(maps["coarse_depth"], None, *rng)
+            )
+    write_pfm(conf_pfm, maps["confidence"])
+    write_pfm(depth_pfm, maps["depth"])
+
+
+def load_depth(depth_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(depth, confidence) of view ``name`` from the cache."""
+    depth_pfm, conf_pfm = depth_paths(depth_dir, name)
+    depth, conf = read_pfm(depth_pfm), read_pfm(conf_pfm)
+    if depth.shape != conf.shape:
+        raise RaymvsError(f"{conf_pfm}: size {conf.shape} differs from {depth_pfm} {depth.shape}")
+    return depth, conf
+
+
+def _cached(depth_dir: Path, view: View, max_size: int) -> bool:
+    depth_pfm, conf_pfm = depth_paths(depth_dir, view.name)
+    if not (depth_pfm.is_file() and conf_pfm.is_file()):
+        return False
+    try:
+        shape = read_pfm(depth_pfm).shape
+    except RaymvsError:
+        return False
+    w, h = network_size(view.width, view.height, max_size)
+    return shape == (h, w)
+
+
+@dataclass
+class DepthStats:
+    """What :func:`run_depth` did.
+
+    Attributes:
+        computed: names of the views inferred in this run.
+        cached: names of the views found on disk.
+        skipped: names of the views without source views (no depth map).
+        seconds: inference time per computed view.
+    """
+
+    computed: list[str] = field(default_factory=list)
+    cached: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def run_depth(
+    views: Sequence[View],
+    sources: dict[int, list[int]],
+    predictor: Predictor,
+    depth_dir: str | os.PathLike,
+    config: DepthConfig,
+    device: str = "cpu",
+    overwrite: bool = False,
+    progress: ProgressFn = no_progress,
+) -> DepthStats:
+    """Infer and cache the depth of every view (views already on disk are skipped).
+
+    Args:
+        views: all views (depth ranges set); ``sources[i]`` indexes into them.
+        sources: ``{ref index: [src index, ...]}`` best first.
+        predictor: see :data:`Predictor`.
+        depth_dir: cache folder.
+        config: network input size, PNG output.
+        device: passed to the predictor.
+        overwrite: recompute views found on disk.
+        progress: progress callback.
+    """
+    depth_dir = Path(depth_dir)
+    depth_dir.mkdir(parents=True, exist_ok=True)
+    stats = DepthStats()
+    task = "depth maps"
+    progress(task, 0, len(views))
+    for i, view in enumerate(views):
+        srcs = sources.get(i, [])
+        if not srcs:
+            log.warning("view %s has no source views; no depth map", view.name)
+            stats.skipped.append(view.name)
+        elif not overwrite and _cached(depth_dir, view, config.max_size):
+            stats.cached.append(view.name)
+        else:
+            t0 = time.perf_counter()
+            maps = infer_view(view, [views[j] for j in srcs], predictor, device, config.max_size)
+            write_maps(depth_dir, view.name, depth_view(view, maps["depth"]), maps, config.save_png)
+            stats.seconds[view.name] = time.perf_counter() - t0
+            stats.computed.append(view.name)
+            log.debug("depth %s: %.2f s", view.name, stats.seconds[view.name])
+        progress(task, i + 1, len(views))
+    if stats.cached:
+        log.info("depth: %d view(s) reused from %s", len(stats.cached), depth_dir)
+    return stats

@@ -1,0 +1,73 @@
+"""Per-view depth inference: a pure function of (views' images and cameras, weights, device).
+
+:func:`predict_depth` takes the reference (index 0) and its sources as arrays, runs RayMVSNet under
+``torch.inference_mode()`` and returns numpy maps. It holds no global state, so a distributed engine
+(e.g. Ray) can call it per reference view on any worker.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from .models.raymvsnet import RayMVSNet
+
+
+def _as_tensor(x: Any, dtype=torch.float32) -> torch.Tensor:
+    return (
+        x.to(dtype) if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x), dtype=dtype)
+    )
+
+
+def predict_depth(
+    model: RayMVSNet,
+    images: Any,
+    K: Any,
+    cam_from_world: Any,
+    depth_min: float,
+    depth_max: float,
+    device: str | torch.device | None = None,
+    ray_chunk: int = 65536,
+    bf16: bool = False,
+) -> dict[str, np.ndarray]:
+    """Depth of the reference view (index 0).
+
+    Args:
+        model: a RayMVSNet (put in eval mode here).
+        images: (V, 3, H, W) float in [0, 1] (or uint8 (V, H, W, 3), converted).
+        K: (V, 3, 3) in pixels of these images; cam_from_world: (V, 4, 4).
+        depth_min, depth_max: depth range of the reference view.
+        device: where to run (default: the model's device).
+        ray_chunk: rays per chunk of the ray stage (bounds memory).
+        bf16: bfloat16 autocast (faster on CPUs with AMX and on GPUs).
+    Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
+    "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W).
+    """
+    model.eval()
+    dev = torch.device(device) if device is not None else next(model.parameters()).device
+    if isinstance(images, np.ndarray) and images.dtype == np.uint8:
+        images = images.transpose(0, 3, 1, 2).astype(np.float32) / 255.0
+    imgs = _as_tensor(images).to(dev)[None]
+    Kt = _as_tensor(K).to(dev)[None]
+    Tt = _as_tensor(cam_from_world).to(dev)[None]
+    dmin = torch.tensor([float(depth_min)], device=dev)
+    dmax = torch.tensor([float(depth_max)], device=dev)
+    with torch.inference_mode(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
+        out = model(imgs, Kt, Tt, dmin, dmax, ray_chunk=ray_chunk)
+    keys = {
+        "depth": "depth",
+        "confidence": "confidence",
+        "depth_sdf": "depth_sdf",
+        "coarse_depth": "coarse_depth_full",
+        "coarse_confidence": "coarse_confidence_full",
+        "ray_start": "ray_start",
+        "ray_end": "ray_end",
+        "sdf": "sdf",
+    }
+    result = {}
+    for name, key in keys.items():
+        if key in out:
+            result[name] = out[key][0].float().cpu().numpy()
+    return result

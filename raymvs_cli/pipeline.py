@@ -1,0 +1,386 @@
+"""The reconstruction pipeline: photos -> SfM -> view selection -> depth -> filtering -> fusion.
+
+:func:`reconstruct` chains the stages; each stage caches its result in the work folder, so an
+interrupted run resumes where it stopped. The work folder is meant to be inspected::
+
+    work/sfm/            COLMAP database, sparse model, undistorted photos + model, COLMAP log
+    work/colmap_model/   with ``colmap_model``: its photos undistorted (if not pinhole)
+    work/pairs.txt       source views per reference view (MVSNet format, ids = view indices)
+    work/views.json      the views (name, photo, K, cam_from_world, depth range) and pairs
+    work/depth/          {name}.pfm, {name}_conf.pfm + colourised PNGs per view
+    work/masks/          {name}_mask.png: pixels kept by the consistency filter
+    work/summary.json    timings per stage, points per view, (un)registered images
+
+Cameras come from SfM on the photos, from an existing COLMAP model (``colmap_model``) or from
+an MVSNet scene (``mvsnet_scene``: cams + pair.txt, SfM skipped).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import os
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .config import ReconstructConfig
+from .depth import Predictor, load_depth, network_size, run_depth
+from .depth_range import with_depth_ranges
+from .errors import RaymvsError
+from .filtering import filter_view, mask_to_rgb
+from .fusion import depth_to_points, fuse_views
+from .io.atomic import atomic_write_text
+from .io.images import read_image, write_image
+from .io.mvsnet import write_pair
+from .progress import ProgressFn, no_progress
+from .types import View
+from .view_selection import select_views
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PreparedViews:
+    """Calibrated views with depth ranges and source views (input of the depth stage).
+
+    Attributes:
+        views: views with depth ranges; ``pairs`` index into this list.
+        pairs: ``{ref index: [(src index, score), ...]}`` best first (at most num_src).
+        registered, unregistered, skipped: input image names (SfM only).
+        gt_depth_paths: ``{view index: GT depth PFM}`` (MVSNet scenes with ``depths/``).
+        source: where the cameras came from: "sfm", "colmap-model" or "mvsnet-scene".
+    """
+
+    views: list[View]
+    pairs: dict[int, list[tuple[int, float]]]
+    registered: list[str] = field(default_factory=list)
+    unregistered: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    gt_depth_paths: dict[int, Path] = field(default_factory=dict)
+    source: str = "sfm"
+
+
+@dataclass
+class RunSummary:
+    """What a :func:`reconstruct` run did (also written to ``work/summary.json``)."""
+
+    out_ply: str
+    work_dir: str
+    source: str
+    registered: list[str]
+    unregistered: list[str]
+    skipped_images: list[str]
+    views: int
+    views_fused: int
+    points: int
+    points_per_view: dict[str, int]
+    depth_computed: int
+    depth_cached: int
+    timings: dict[str, float]
+    config: dict = field(default_factory=dict)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2) + "\n"
+
+
+# ---- checks done before any long work -------------------------------------------------------
+def check_writable(path: str | os.PathLike, what: str, is_dir: bool = False) -> None:
+    """Raise RaymvsError now if ``path`` (a file, or a folder with ``is_dir``) cannot be written.
+
+    Creates nothing: the first existing ancestor must be a writable folder.
+    """
+    path = Path(path)
+    if path.exists():
+        if is_dir and not path.is_dir():
+            raise RaymvsError(f"{path}: {what} exists and is not a folder")
+        if not is_dir and path.is_dir():
+            raise RaymvsError(f"{path}: {what} is a folder, expected a file path")
+    parent = path if is_dir and path.is_dir() else path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise RaymvsError(f"{path}: cannot write the {what} ({parent} is not a folder)")
+    try:
+        with tempfile.NamedTemporaryFile(dir=parent, prefix=".raymvs-write-test-"):
+            pass
+    except OSError as exc:
+        raise RaymvsError(
+            f"{path}: cannot write the {what} ({parent}: {exc.strerror or exc})"
+        ) from None
+
+
+def default_predictor(weights: str | os.PathLike | None, device: str) -> Predictor:
+    """``predict_depth`` bound to the model of ``weights`` (None = shipped default weights)."""
+    from .inference import predict_depth
+    from .weights import load_weights
+
+    model, meta = load_weights(weights, device)
+    log.info("weights: %s", meta.get("path", weights))
+    return functools.partial(predict_depth, model)
+
+
+def resolve_device(device: str) -> str:
+    """ "auto" -> "cuda" if available else "cpu" (RaymvsError for cuda without a GPU)."""
+    from .weights import resolve_device as _resolve
+
+    return str(_resolve(device))
+
+
+# ---- stage 1: cameras, depth ranges, source views -------------------------------------------
+def prepare_views(
+    images_dir: str | os.PathLike | None,
+    work_dir: str | os.PathLike,
+    config: ReconstructConfig,
+    colmap_model: str | os.PathLike | None = None,
+    mvsnet_scene: str | os.PathLike | None = None,
+    overwrite: bool = False,
+    device: str = "cpu",
+    progress: ProgressFn = no_progress,
+) -> PreparedViews:
+    """Cameras (SfM, COLMAP model or MVSNet scene), depth ranges and source views.
+
+    Writes ``work/pairs.txt`` and ``work/views.json``.
+    """
+    work_dir = Path(work_dir)
+    num_src = config.view_selection.num_src
+    if mvsnet_scene is not None:
+        from .io.scene import load_mvsnet_scene
+
+        scene = load_mvsnet_scene(mvsnet_scene)
+        pairs = {i: scene.pairs.get(i, [])[:num_src] for i in range(len(scene.views))}
+        names = [v.name for v in scene.views]
+        prepared = PreparedViews(
+            scene.views, pairs, names, gt_depth_paths=scene.gt_depth_paths, source="mvsnet-scene"
+        )
+    else:
+        from . import sfm
+
+        if images_dir is None:
+            raise RaymvsError("an image folder is needed (or an MVSNet scene)")
+        if colmap_model is not None:
+            undistorted = work_dir / "colmap_model" / "dense"
+            result = sfm.load_colmap_model(colmap_model, images_dir, undistorted)
+            source = "colmap-model"
+        else:
+            result = sfm.run_sfm(images_dir, work_dir, config.sfm, overwrite, device, progress)
+            source = "sfm"
+        views = with_depth_ranges(result.views, result.points, config.depth_range)
+        pairs = select_views(views, result.points, config.view_selection)
+        prepared = PreparedViews(
+            views, pairs, result.registered, result.unregistered, result.skipped, source=source
+        )
+    write_pair(work_dir / "pairs.txt", prepared.pairs)
+    atomic_write_text(work_dir / "views.json", views_to_json(prepared))
+    return prepared
+
+
+def views_to_json(prepared: PreparedViews) -> str:
+    views = [
+        {
+            "name": v.name,
+            "image": None if v.image_path is None else str(v.image_path),
+            "width": v.width,
+            "height": v.height,
+            "K": v.K.tolist(),
+            "cam_from_world": v.cam_from_world.tolist(),
+            "depth_min": v.depth_min,
+            "depth_max": v.depth_max,
+        }
+        for v in prepared.views
+    ]
+    return (
+        json.dumps(
+            {
+                "source": prepared.source,
+                "views": views,
+                "pairs": {str(i): [[j, s] for j, s in p] for i, p in prepared.pairs.items()},
+                "gt_depths": {str(i): str(p) for i, p in prepared.gt_depth_paths.items()},
+                "registered": prepared.registered,
+                "unregistered": prepared.unregistered,
+                "skipped": prepared.skipped,
+            },
+            indent=1,
+        )
+        + "\n"
+    )
+
+
+def load_prepared(work_dir: str | os.PathLike) -> PreparedViews:
+    """The views of a previous run from ``work/views.json``."""
+    path = Path(work_dir) / "views.json"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        views = [
+            View(
+                d["name"],
+                None if d["image"] is None else Path(d["image"]),
+                np.array(d["K"]),
+                np.array(d["cam_from_world"]),
+                d["width"],
+                d["height"],
+                d["depth_min"],
+                d["depth_max"],
+            )
+            for d in data["views"]
+        ]
+        pairs = {int(i): [(int(j), float(s)) for j, s in p] for i, p in data["pairs"].items()}
+        gt = {int(i): Path(p) for i, p in data.get("gt_depths", {}).items()}
+    except FileNotFoundError:
+        raise RaymvsError(f"{path}: not found (is {work_dir} a raymvs work folder?)") from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise RaymvsError(f"{path}: unreadable work-folder index ({exc})") from None
+    return PreparedViews(
+        views,
+        pairs,
+        data.get("registered", []),
+        data.get("unregistered", []),
+        data.get("skipped", []),
+        gt,
+        data.get("source", "sfm"),
+    )
+
+
+# ---- the whole pipeline ---------------------------------------------------------------------
+class _Timer:
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - t0
+
+
+def reconstruct(
+    images_dir: str | os.PathLike | None,
+    out_ply: str | os.PathLike,
+    work_dir: str | os.PathLike,
+    config: ReconstructConfig,
+    weights: str | os.PathLike | None = None,
+    device: str = "auto",
+    colmap_model: str | os.PathLike | None = None,
+    mvsnet_scene: str | os.PathLike | None = None,
+    overwrite: bool = False,
+    predictor: Predictor | None = None,
+    progress: ProgressFn = no_progress,
+) -> RunSummary:
+    """Photos (or cameras) -> fused coloured point cloud ``out_ply``.
+
+    Args:
+        images_dir: photo folder (with ``colmap_model``: the model's images); None with
+            ``mvsnet_scene``.
+        out_ply: output point cloud (written atomically at the end).
+        work_dir: cache / inspection folder (see the module docstring).
+        config: pipeline configuration (``config.preset(...)``).
+        weights: RayMVSNet weights file (None = shipped default).
+        device: "auto", "cpu" or "cuda".
+        colmap_model: use this COLMAP model instead of running SfM.
+        mvsnet_scene: use this MVSNet scene's cams and pair.txt instead of SfM.
+        overwrite: recompute cached SfM and depth maps.
+        predictor: depth predictor (default: RayMVSNet with ``weights``); see depth.Predictor.
+        progress: progress callback.
+    Raises:
+        RaymvsError: bad input or unwritable output (checked before the long work).
+    """
+    out_ply, work_dir = Path(out_ply), Path(work_dir)
+    check_writable(out_ply, "output point cloud")
+    check_writable(work_dir, "work folder", is_dir=True)
+    timer = _Timer()
+    dev = resolve_device(device)
+    if predictor is None:
+        with timer("load weights"):
+            predictor = default_predictor(weights, dev)
+    work_dir.mkdir(parents=True, exist_ok=True)
+
+    with timer("cameras"):
+        prepared = prepare_views(
+            images_dir, work_dir, config, colmap_model, mvsnet_scene, overwrite, dev, progress
+        )
+    views = prepared.views
+    sources = {i: [j for j, _ in p] for i, p in prepared.pairs.items()}
+    depth_dir = work_dir / "depth"
+    with timer("depth"):
+        stats = run_depth(
+            views, sources, predictor, depth_dir, config.depth, dev, overwrite, progress
+        )
+    with_depth = {v.name for v in views} - set(stats.skipped)
+    points_per_view, clouds = _filter_and_lift(
+        views, sources, with_depth, depth_dir, work_dir / "masks", config, timer, progress
+    )
+    with timer("fusion"):
+        cloud = fuse_views(clouds, out_ply, config.fusion)
+    log.info("wrote %s: %d points from %d views", out_ply, len(cloud), len(clouds))
+    if len(cloud) == 0:
+        log.warning(
+            "no point survived filtering (confidence >= %g and %d consistent views); the "
+            "depth maps and masks in %s show where it failed",
+            config.filter.conf_threshold,
+            config.filter.min_consistent,
+            work_dir,
+        )
+    summary = RunSummary(
+        out_ply=str(out_ply),
+        work_dir=str(work_dir),
+        source=prepared.source,
+        registered=prepared.registered,
+        unregistered=prepared.unregistered,
+        skipped_images=prepared.skipped,
+        views=len(views),
+        views_fused=sum(1 for n in points_per_view.values() if n > 0),
+        points=len(cloud),
+        points_per_view=points_per_view,
+        depth_computed=len(stats.computed),
+        depth_cached=len(stats.cached),
+        timings={k: round(v, 3) for k, v in timer.seconds.items()},
+        config=config.to_dict(),
+    )
+    atomic_write_text(work_dir / "summary.json", summary.to_json())
+    return summary
+
+
+def _filter_and_lift(views, sources, with_depth, depth_dir, mask_dir, config, timer, progress):
+    """Filter every depth map against its sources and lift the kept pixels to points."""
+    depth_views = [
+        v.resized(*network_size(v.width, v.height, config.depth.max_size)) for v in views
+    ]
+    loader = functools.lru_cache(maxsize=2 * config.view_selection.num_src + 4)(
+        lambda i: load_depth(depth_dir, views[i].name)
+    )
+    points_per_view: dict[str, int] = {}
+    clouds = []
+    todo = [i for i, v in enumerate(views) if v.name in with_depth]
+    task = "filtering + fusion"
+    progress(task, 0, len(todo))
+    for k, i in enumerate(todo):
+        ref = depth_views[i]
+        srcs = [j for j in sources.get(i, []) if views[j].name in with_depth]
+        with timer("filter"):
+            filtered = filter_view(i, depth_views, srcs, loader, config.filter)
+        write_image(mask_dir / f"{ref.name}_mask.png", mask_to_rgb(filtered.mask))
+        with timer("fusion"):
+            image = read_image(views[i].image_path)
+            if image.shape[:2] != (ref.height, ref.width):
+                image = cv2.resize(image, (ref.width, ref.height), interpolation=cv2.INTER_AREA)
+            cloud = depth_to_points(
+                filtered.depth,
+                filtered.mask,
+                image,
+                ref.K,
+                ref.cam_from_world,
+                normals=config.fusion.normals,
+            )
+        points_per_view[ref.name] = len(cloud)
+        clouds.append(cloud)
+        progress(task, k + 1, len(todo))
+    return points_per_view, clouds

@@ -1,0 +1,373 @@
+"""A small software renderer for point clouds: numpy z-buffer splatting, no display needed.
+
+Steps of :func:`render_points`:
+
+1. project the points with a pinhole camera (``cam_from_world``, ``K``; x right, y down,
+   z forward, integer pixel centres) and drop those behind the near plane or off screen;
+2. give each point a disk ("splat") whose pixel radius is ``0.75 * f * s / z``, ``s`` = the
+   local point spacing (distance to the 4th nearest neighbour, clipped to 0.5-3x its median,
+   so neighbouring splats just close the gaps in sparse and dense parts alike), rounded and
+   clipped to ``[0, max_radius]``;
+3. expand every point into the pixels of its disk and keep, per pixel, the fragment nearest to
+   the camera (fragments sorted by depth; a z-buffer without a per-point loop);
+4. shade: with normals, Lambert with a headlight, ``0.35 + 0.65 |n . v|`` (``0.6 + 0.4 |n . v|``
+   on coloured clouds, whose colours already hold shading; unoriented normals are fine);
+   without normals, eye-dome lighting (pixels behind their neighbours are darkened; milder on
+   coloured clouds), which shows shape on uncoloured clouds. Uncoloured points are light grey.
+
+:func:`auto_camera` picks a viewpoint that frames the cloud: it looks at the robust centre
+(the median) from the mean direction of the given cameras, or else along the cloud's smallest
+principal axis (the normal of a mostly flat scene, on the side its normals face); azimuth and
+elevation orbit from there. Unless a distance is given, the focal length and principal point are
+then set so that the central 98 % of the points fill about 90 % of the frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_GREY = (200, 200, 200)
+
+
+@dataclass(frozen=True)
+class RenderCamera:
+    """A pinhole camera for rendering.
+
+    Attributes:
+        K: (3, 3) intrinsics in pixels, integer pixel centres.
+        cam_from_world: (4, 4) world -> camera.
+        width, height: image size in pixels.
+    """
+
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    width: int
+    height: int
+
+
+def point_spacing(xyz: np.ndarray, sample: int = 20_000, seed: int = 0) -> float:
+    """Median distance from (a sample of) the points to their nearest neighbour (0 if unknown)."""
+    if len(xyz) < 2:
+        return 0.0
+    q = xyz
+    if len(xyz) > sample:
+        q = xyz[np.random.default_rng(seed).choice(len(xyz), sample, replace=False)]
+    d, _ = cKDTree(xyz).query(q, k=2, workers=-1)
+    d = d[:, 1]
+    d = d[d > 0]
+    return float(np.median(d)) if len(d) else 0.0
+
+
+def local_spacing(xyz: np.ndarray, k: int = 4) -> np.ndarray:
+    """(N,) distance of each point to its ``k``-th nearest neighbour, clipped to 0.5-3x the median.
+
+    On a regular surface sampling with spacing s this is about s (about 1.1 s for random
+    sampling), the splat size that closes the gaps between neighbours.
+    """
+    n = len(xyz)
+    if n <= k:
+        return np.full(n, point_spacing(xyz))
+    d, _ = cKDTree(xyz).query(xyz, k=k + 1, workers=-1)
+    s = d[:, k]
+    med = float(np.median(s[s > 0])) if np.any(s > 0) else 0.0
+    return np.clip(s, 0.5 * med, 3.0 * med)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(4, 4) cam_from_world of a camera at ``eye`` looking at ``target``, ``up`` up in the image.
+
+    Camera axes: z towards the target, y down (opposite to ``up``), x = y cross z (right).
+    """
+    eye = np.asarray(eye, dtype=np.float64)
+    z = np.asarray(target, dtype=np.float64) - eye
+    norm = np.linalg.norm(z)
+    if norm == 0:
+        raise ValueError("look_at: eye and target coincide")
+    z /= norm
+    u = np.asarray(up, dtype=np.float64)
+    u = u - (u @ z) * z
+    if np.linalg.norm(u) < 1e-9:  # up parallel to the view direction: take any perpendicular
+        u = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+    y = -u / np.linalg.norm(u)
+    x = np.cross(y, z)
+    R = np.stack([x, y, z])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ eye
+    return T
+
+
+def _rotate(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues rotation of ``v`` about the unit ``axis`` by ``angle`` radians."""
+    axis = axis / np.linalg.norm(axis)
+    return (
+        v * np.cos(angle)
+        + np.cross(axis, v) * np.sin(angle)
+        + axis * (axis @ v) * (1 - np.cos(angle))
+    )
+
+
+def auto_camera(
+    xyz: np.ndarray,
+    width: int = 1280,
+    height: int = 960,
+    normals: np.ndarray | None = None,
+    cam_centres: np.ndarray | None = None,
+    cam_ups: np.ndarray | None = None,
+    azimuth: float = 0.0,
+    elevation: float = 0.0,
+    distance: float | None = None,
+    fov_deg: float = 50.0,
+) -> RenderCamera:
+    """A camera framing the cloud (module docstring).
+
+    Args:
+        xyz: (N, 3) points.
+        width, height: image size.
+        normals: optional (N, 3) normals: choose the side of the principal axis they face.
+        cam_centres: optional (M, 3) centres of the cameras that took the photos: view from their
+            mean direction as seen from the cloud centre.
+        cam_ups: optional (M, 3) world "up" of those cameras (``-y`` axis): image up.
+        azimuth, elevation: degrees, orbit from the automatic direction (about image up, then
+            about image right; positive elevation looks from higher up).
+        distance: eye distance from the centre (default: outside the cloud's robust extent).
+        fov_deg: field of view across the smaller image side when ``distance`` is given;
+            otherwise the focal length is chosen so that the central 98 % of the points fill
+            about 90 % of the image.
+    """
+    pts = np.asarray(xyz, dtype=np.float64)
+    pts = pts[np.isfinite(pts).all(1)]
+    if len(pts) == 0:
+        raise ValueError("auto_camera: no finite points")
+    centre = np.median(pts, axis=0)
+    offsets = pts - centre
+    radius = float(np.percentile(np.linalg.norm(offsets, axis=1), 98)) or 1.0
+    # principal axes of the central 98 %
+    core = offsets[np.linalg.norm(offsets, axis=1) <= radius]
+    if len(core) >= 3:
+        _, _, Vt = np.linalg.svd(core - core.mean(0), full_matrices=False)
+    else:
+        Vt = np.eye(3)
+    axis_big, axis_small = Vt[0], Vt[2]
+    up = np.cross(axis_small, axis_big)  # second principal axis: image up, longest side across
+    if cam_centres is not None and len(cam_centres):
+        direction = np.mean(np.asarray(cam_centres, dtype=np.float64) - centre, axis=0)
+        if np.linalg.norm(direction) < 1e-12:
+            direction = axis_small
+        if cam_ups is not None and len(cam_ups):
+            up = np.mean(np.asarray(cam_ups, dtype=np.float64), axis=0)
+    else:
+        direction = axis_small.copy()
+        if normals is not None and len(normals):
+            mean_n = np.nanmean(np.asarray(normals, dtype=np.float64), axis=0)
+            if np.all(np.isfinite(mean_n)) and mean_n @ direction < 0:
+                direction = -direction
+    direction = direction / np.linalg.norm(direction)
+    up = up - (up @ direction) * direction
+    if np.linalg.norm(up) < 1e-9:
+        up = np.cross(direction, [1.0, 0.0, 0.0] if abs(direction[0]) < 0.9 else [0, 1.0, 0])
+    up /= np.linalg.norm(up)
+    if azimuth:
+        direction = _rotate(direction, up, np.radians(azimuth))
+    if elevation:
+        right = np.cross(up, direction)  # rotating towards up
+        direction = _rotate(direction, right, -np.radians(elevation))
+        up = _rotate(up, right, -np.radians(elevation))
+    half = np.radians(fov_deg) / 2
+    fit = distance is None
+    if fit:
+        distance = 1.1 * radius / np.sin(half)
+    f = 0.5 * min(width, height) / np.tan(half)
+    eye = centre + distance * direction
+    T = look_at(eye, centre, up)
+    cx, cy = (width - 1) / 2, (height - 1) / 2
+    if fit:  # zoom and shift so that the robust projected extent fills ~90 % of the frame
+        cam = core @ T[:3, :3].T + (T[:3, :3] @ centre + T[:3, 3])
+        cam = cam[cam[:, 2] > 1e-9 * distance]
+        if len(cam):
+            lo_x, hi_x = np.percentile(cam[:, 0] / cam[:, 2], [1, 99])
+            lo_y, hi_y = np.percentile(cam[:, 1] / cam[:, 2], [1, 99])
+            f_fit = min(
+                0.9 * width / max(hi_x - lo_x, 1e-12), 0.9 * height / max(hi_y - lo_y, 1e-12)
+            )
+            f = float(np.clip(f_fit, 0.05 * f, 50.0 * f))
+            cx -= f * (lo_x + hi_x) / 2
+            cy -= f * (lo_y + hi_y) / 2
+    K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+    return RenderCamera(K, T, int(width), int(height))
+
+
+def _disk_offsets(r: int) -> np.ndarray:
+    """(M, 2) integer pixel offsets (dx, dy) of a disk of radius ``r``."""
+    g = np.arange(-r, r + 1)
+    dx, dy = np.meshgrid(g, g, indexing="xy")
+    keep = dx**2 + dy**2 <= r * r + r  # a slightly round-ish disk, r=1 -> a plus
+    return np.stack([dx[keep], dy[keep]], axis=1)
+
+
+def _eye_dome(
+    depth: np.ndarray, hit: np.ndarray, focal: float, strength: float = 1.0
+) -> np.ndarray:
+    """Eye-dome lighting factor (H, W) in (0, 1]: dark where neighbours are nearer.
+
+    The log-depth step to a neighbour pixel is about ``tan(slope) / focal``; the factor is
+    ``exp(-0.3 * strength * focal * sum of positive steps)``: 1 facing the camera, ~0.74 at 45
+    degrees, darker at silhouettes and creases.
+    """
+    logz = np.where(hit, np.log(np.where(hit, depth, 1.0)), np.inf)
+    h, w = depth.shape
+    acc = np.zeros((h, w))
+    pad = np.pad(logz, 1, constant_values=np.inf)
+    for dy, dx in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+        nb = pad[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+        both = np.isfinite(nb) & np.isfinite(logz)
+        diff = np.zeros((h, w))
+        diff[both] = logz[both] - nb[both]
+        acc += np.maximum(diff, 0.0)
+    # background neighbours count as a silhouette edge of fixed strength
+    edge = np.zeros((h, w), dtype=bool)
+    for dy, dx in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+        edge |= ~np.isfinite(pad[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w])
+    acc = np.where(hit, acc, 0.0)
+    shade = np.exp(-0.3 * strength * focal * acc)
+    shade[hit & edge] *= 1.0 - 0.4 * min(strength, 1.0)
+    return shade
+
+
+def render_points(
+    xyz: np.ndarray,
+    camera: RenderCamera,
+    rgb: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+    radius_scale: float = 1.0,
+    max_radius: int = 6,
+    background: tuple[int, int, int] = (255, 255, 255),
+    spacing: float | None = None,
+    return_depth: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Render a point cloud to an image (module docstring).
+
+    Args:
+        xyz: (N, 3) points (world).
+        camera: the :class:`RenderCamera`.
+        rgb: optional (N, 3) uint8 colours (default light grey).
+        normals: optional (N, 3) normals for Lambert shading.
+        radius_scale: multiplies the adaptive splat radius.
+        max_radius: largest splat radius in pixels.
+        background: RGB of empty pixels.
+        spacing: point spacing in world units, a scalar or one per point (default:
+            :func:`local_spacing` of the visible points).
+        return_depth: also return the (H, W) float depth buffer (``inf`` = empty).
+    Returns:
+        uint8 (H, W, 3) image [and the depth buffer].
+    """
+    W, H = camera.width, camera.height
+    pts = np.asarray(xyz, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"render_points: xyz must be (N, 3), got {pts.shape}")
+    n = len(pts)
+    colours = (
+        np.broadcast_to(np.array(DEFAULT_GREY, dtype=np.uint8), (n, 3))
+        if rgb is None
+        else np.asarray(rgb, dtype=np.uint8)
+    )
+    T = np.asarray(camera.cam_from_world, dtype=np.float64)
+    cam = pts @ T[:3, :3].T + T[:3, 3]
+    z = cam[:, 2]
+    finite = np.isfinite(cam).all(1)
+    near = 1e-9 if not np.any(finite & (z > 0)) else 1e-6 * float(np.median(z[finite & (z > 0)]))
+    ok = finite & (z > near)
+    K = camera.K
+    u = np.full(n, -1e9)
+    v = np.full(n, -1e9)
+    u[ok] = K[0, 0] * cam[ok, 0] / z[ok] + K[0, 1] * cam[ok, 1] / z[ok] + K[0, 2]
+    v[ok] = K[1, 1] * cam[ok, 1] / z[ok] + K[1, 2]
+    margin = max_radius + 1
+    ok &= (u > -margin) & (u < W - 1 + margin) & (v > -margin) & (v < H - 1 + margin)
+    idx = np.flatnonzero(ok)
+
+    image = np.empty((H, W, 3), dtype=np.uint8)
+    image[:] = np.asarray(background, dtype=np.uint8)
+    depth = np.full((H, W), np.inf)
+    if len(idx) == 0:
+        return (image, depth) if return_depth else image
+
+    if spacing is None:
+        spacing_v = local_spacing(pts[idx])
+    else:
+        spacing_v = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (n,))[idx]
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    radius = 0.75 * radius_scale * f * spacing_v / z[idx]
+    r_int = np.clip(np.round(radius), 0, max_radius).astype(np.int64)
+    ui = np.round(u[idx]).astype(np.int64)
+    vi = np.round(v[idx]).astype(np.int64)
+
+    frag_pix, frag_z, frag_pt = [], [], []
+    for r in np.unique(r_int):
+        sel = np.flatnonzero(r_int == r)
+        off = _disk_offsets(int(r))
+        px = ui[sel, None] + off[None, :, 0]
+        py = vi[sel, None] + off[None, :, 1]
+        inside = (px >= 0) & (px < W) & (py >= 0) & (py < H)
+        pix = (py * W + px)[inside]
+        owner = np.broadcast_to(sel[:, None], px.shape)[inside]
+        frag_pix.append(pix)
+        frag_pt.append(owner)
+        frag_z.append(z[idx][owner])
+    pix = np.concatenate(frag_pix)
+    fz = np.concatenate(frag_z)
+    owner = np.concatenate(frag_pt)
+    order = np.lexsort((fz, pix))  # by pixel, nearest first
+    pix, fz, owner = pix[order], fz[order], owner[order]
+    first = np.ones(len(pix), dtype=bool)
+    first[1:] = pix[1:] != pix[:-1]
+    pix, fz, owner = pix[first], fz[first], idx[owner[first]]
+
+    flat = image.reshape(-1, 3)
+    depth.reshape(-1)[pix] = fz
+    shade = np.ones(len(pix))
+    if normals is not None:
+        nrm = np.asarray(normals, dtype=np.float64)[owner]
+        view_dir = cam[owner] / np.linalg.norm(cam[owner], axis=1, keepdims=True)
+        nrm_cam = nrm @ T[:3, :3].T
+        lens = np.linalg.norm(nrm_cam, axis=1)
+        good = lens > 0
+        cosang = np.ones(len(pix))
+        cosang[good] = np.abs(np.sum(nrm_cam[good] * view_dir[good], axis=1) / lens[good])
+        shade = (0.35 + 0.65 * cosang) if rgb is None else (0.6 + 0.4 * cosang)
+    else:
+        hit = np.isfinite(depth)
+        strength = 1.0 if rgb is None else 0.3
+        shade = _eye_dome(depth, hit, f, strength).reshape(-1)[pix]
+    flat[pix] = np.clip(colours[owner].astype(np.float64) * shade[:, None], 0, 255).astype(np.uint8)
+    return (image, depth) if return_depth else image
+
+
+def render_png(
+    path: str | os.PathLike,
+    xyz: np.ndarray,
+    rgb: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+    width: int = 1280,
+    height: int = 960,
+    camera: RenderCamera | None = None,
+    **view: float,
+) -> RenderCamera:
+    """Render a cloud to a PNG (atomically); ``view`` goes to :func:`auto_camera` if no camera.
+
+    Returns:
+        the camera used.
+    """
+    from .io.images import write_image
+
+    if camera is None:
+        camera = auto_camera(xyz, width, height, normals=normals, **view)
+    write_image(path, render_points(xyz, camera, rgb=rgb, normals=normals))
+    return camera

@@ -1,0 +1,522 @@
+"""Structure from motion with pycolmap: photos -> calibrated, undistorted pinhole views.
+
+The only module that imports pycolmap. Steps of :func:`run_sfm` (each cached in ``work/sfm``):
+
+1. List the photos (recursively; sub-folders may hold different cameras), decode each once and
+   skip unreadable ones with a warning (at least 3 must remain).
+2. SIFT features on the CPU, images capped at ``max_image_size`` (``database.db``).
+3. Matching: exhaustive up to ``exhaustive_max_images`` photos, sequential beyond.
+4. Incremental mapping; the model with the most registered images is kept (``sparse/``).
+5. Undistortion to PINHOLE cameras (``dense/images``, ``dense/sparse``), so depth inference
+   runs on undistorted photos.
+6. Conversion, once, to :class:`~raymvs_cli.types.View` (COLMAP's principal point is shifted by
+   -0.5: raymvs puts pixel centres at integer coordinates) and :class:`SparsePoints`.
+
+COLMAP's own log (glog) goes to ``work/sfm/colmap.log.<time>``, not to the terminal.
+:func:`load_colmap_model` converts an existing COLMAP model instead (``--colmap-model``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from .config import SfMConfig
+from .errors import RaymvsError
+from .io.atomic import atomic_write_text
+from .io.images import IMAGE_EXTENSIONS, read_image
+from .progress import ProgressFn, no_progress
+from .sparse import SparsePoints
+from .types import View
+
+log = logging.getLogger(__name__)
+
+_PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
+_CAMERA_MODES = {
+    "per_image": pycolmap.CameraMode.PER_IMAGE,
+    "per_folder": pycolmap.CameraMode.PER_FOLDER,
+    "single": pycolmap.CameraMode.SINGLE,
+}
+MIN_IMAGES = 3
+
+
+@dataclass
+class SfMResult:
+    """Calibrated views and sparse points.
+
+    Attributes:
+        views: undistorted pinhole views sorted by image name; ``image_path`` points at the
+            undistorted photo.
+        points: sparse points observed by the views (view indices = positions in ``views``).
+        registered: input image names (relative paths) that got a pose.
+        unregistered: input image names SfM could not register.
+        skipped: input image names that could not be read.
+        model_dir: the undistorted COLMAP model (``cameras.bin`` ...).
+    """
+
+    views: list[View]
+    points: SparsePoints
+    registered: list[str]
+    unregistered: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    model_dir: Path | None = None
+
+
+# ---- helpers -------------------------------------------------------------------------------
+def view_name(image_name: str) -> str:
+    """View name of a COLMAP image name: the relative path without suffix, ``/`` -> ``__``."""
+    stem = image_name.rsplit(".", 1)[0] if "." in Path(image_name).name else image_name
+    return stem.replace("\\", "/").replace("/", "__")
+
+
+def _list_photos(images_dir: Path) -> list[str]:
+    """Image files under ``images_dir`` (recursive, hidden entries skipped), relative posix
+    paths sorted by name."""
+    names = []
+    for root, dirs, files in os.walk(images_dir):
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        for f in files:
+            if not f.startswith(".") and Path(f).suffix.lower() in IMAGE_EXTENSIONS:
+                names.append((Path(root) / f).relative_to(images_dir).as_posix())
+    return sorted(names)
+
+
+def collect_images(
+    images_dir: str | os.PathLike, progress: ProgressFn = no_progress
+) -> tuple[list[str], list[str]]:
+    """Readable and unreadable photos of a folder.
+
+    Returns:
+        (good, bad): relative image names.
+    Raises:
+        RaymvsError: missing folder, no images, fewer than 3 readable images, or two images
+            whose view names would collide.
+    """
+    images_dir = Path(images_dir)
+    if not images_dir.is_dir():
+        raise RaymvsError(f"{images_dir}: image folder not found")
+    names = _list_photos(images_dir)
+    if not names:
+        raise RaymvsError(
+            f"{images_dir}: no images found (looked for {', '.join(IMAGE_EXTENSIONS)})"
+        )
+    good, bad = [], []
+    for k, name in enumerate(names):
+        try:
+            read_image(images_dir / name)
+            good.append(name)
+        except RaymvsError as exc:
+            log.warning("skipping %s", exc)
+            bad.append(name)
+        progress("checking images", k + 1, len(names))
+    if len(good) < MIN_IMAGES:
+        detail = f" ({len(bad)} unreadable)" if bad else ""
+        raise RaymvsError(
+            f"{images_dir}: {len(good)} readable image(s){detail}; multi-view stereo needs at "
+            f"least {MIN_IMAGES}"
+        )
+    seen: dict[str, str] = {}
+    for name in good:
+        other = seen.setdefault(view_name(name), name)
+        if other != name:
+            raise RaymvsError(
+                f"{images_dir}: {other} and {name} would get the same view name; rename one"
+            )
+    return good, bad
+
+
+def _camera_key(path: Path) -> tuple:
+    """What identifies a physical camera setting: image size, EXIF make, model, focal length."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as img:
+            exif = img.getexif()
+            focal = exif.get_ifd(0x8769).get(0x920A)  # Exif IFD: FocalLength
+            return (img.size, exif.get(0x010F), exif.get(0x0110), str(focal))
+    except Exception:  # noqa: BLE001 - unreadable EXIF: fall back to the size only
+        return (read_image(path).shape[:2], None, None, None)
+
+
+def auto_camera_mode(images_dir: Path, names: list[str]) -> str:
+    """``single`` when every photo has the same size and EXIF camera / focal length (one
+    shared intrinsics estimate is far better constrained), ``per_folder`` when that holds
+    within each sub-folder, else ``per_image``."""
+    keys = {name: _camera_key(images_dir / name) for name in names}
+    if len(set(keys.values())) == 1:
+        return "single"
+    folders: dict[str, set] = {}
+    for name, key in keys.items():
+        folders.setdefault(str(Path(name).parent), set()).add(key)
+    if len(folders) > 1 and all(len(k) == 1 for k in folders.values()):
+        return "per_folder"
+    return "per_image"
+
+
+@contextmanager
+def colmap_log(log_base: Path) -> Iterator[None]:
+    """Send COLMAP's glog output to ``{log_base}<time>.log`` instead of the terminal."""
+    lg = pycolmap.logging
+    saved = (lg.logtostderr, lg.alsologtostderr, lg.stderrthreshold)
+    log_base.parent.mkdir(parents=True, exist_ok=True)
+    lg.logtostderr = False
+    lg.alsologtostderr = False
+    lg.stderrthreshold = 3  # only FATAL reaches the terminal
+    lg.set_log_destination(lg.INFO, str(log_base))
+    for level in (lg.WARNING, lg.ERROR, lg.FATAL):
+        lg.set_log_destination(level, "")  # everything is in the INFO file already
+    try:
+        yield
+    finally:
+        lg.set_log_destination(lg.INFO, "")
+        lg.logtostderr, lg.alsologtostderr, lg.stderrthreshold = saved
+
+
+def _device(device: str):
+    if device == "cuda" or (device == "auto" and pycolmap.has_cuda):
+        return pycolmap.Device.cuda if pycolmap.has_cuda else pycolmap.Device.cpu
+    return pycolmap.Device.cpu
+
+
+def _call(value):
+    """pycolmap 3.x exposes some accessors as properties, 4.x as methods."""
+    return value() if callable(value) else value
+
+
+def _num_registered(rec) -> int:
+    return int(rec.num_reg_images())
+
+
+def _read_model(model_dir: Path):
+    try:
+        return pycolmap.Reconstruction(str(model_dir))
+    except Exception as exc:  # noqa: BLE001 - pycolmap raises ValueError / RuntimeError
+        raise RaymvsError(f"{model_dir}: cannot read COLMAP model ({exc})") from exc
+
+
+def _undistort(model_dir: Path, images_dir: Path, out_dir: Path) -> Path:
+    """Undistort a model's images to PINHOLE; returns the undistorted model folder."""
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    tmp = out_dir.with_name(out_dir.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    pycolmap.undistort_images(str(tmp), str(model_dir), str(images_dir), output_type="COLMAP")
+    os.replace(tmp, out_dir)  # a half-undistorted folder never looks finished
+    return out_dir / "sparse"
+
+
+def views_from_reconstruction(
+    rec, images_dir: str | os.PathLike
+) -> tuple[list[View], SparsePoints, list[str]]:
+    """Convert a pinhole pycolmap reconstruction, once, to views and sparse points.
+
+    Args:
+        rec: ``pycolmap.Reconstruction`` whose cameras are PINHOLE / SIMPLE_PINHOLE.
+        images_dir: folder holding the model's images (``image_path = images_dir / name``).
+    Returns:
+        views (sorted by image name), sparse points, and the COLMAP names of the views.
+    """
+    images_dir = Path(images_dir)
+    images = sorted(
+        (img for img in rec.images.values() if _call(img.has_pose)), key=lambda im: im.name
+    )
+    views, names, index_of = [], [], {}
+    for i, img in enumerate(images):
+        cam = rec.cameras[img.camera_id]
+        if cam.model_name not in _PINHOLE_MODELS:
+            raise RaymvsError(
+                f"image {img.name}: camera model {cam.model_name} is not pinhole (undistort first)"
+            )
+        K = np.array(cam.calibration_matrix(), dtype=np.float64)
+        K[0, 2] -= 0.5  # COLMAP: first pixel centre at (0.5, 0.5); raymvs: (0, 0)
+        K[1, 2] -= 0.5
+        T = np.eye(4)
+        T[:3, :4] = np.asarray(_call(img.cam_from_world).matrix())
+        views.append(View(view_name(img.name), images_dir / img.name, K, T, cam.width, cam.height))
+        names.append(img.name)
+        index_of[img.image_id] = i
+    xyz, rgb, obs_p, obs_v = [], [], [], []
+    for p, point in enumerate(rec.points3D.values()):
+        xyz.append(point.xyz)
+        rgb.append(point.color)
+        seen = {index_of[e.image_id] for e in point.track.elements if e.image_id in index_of}
+        obs_p.extend([p] * len(seen))
+        obs_v.extend(sorted(seen))
+    if xyz:
+        points = SparsePoints(np.array(xyz), np.array(obs_p), np.array(obs_v), np.array(rgb))
+    else:
+        points = SparsePoints.empty()
+    return views, points, names
+
+
+def _check_images_exist(views: list[View], what: str) -> None:
+    missing = [v.image_path for v in views if v.image_path is None or not v.image_path.is_file()]
+    if missing:
+        more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
+        raise RaymvsError(f"{missing[0]}: image of the {what} not found{more}")
+
+
+def load_colmap_model(
+    model_dir: str | os.PathLike,
+    images_dir: str | os.PathLike,
+    undistort_dir: str | os.PathLike | None = None,
+) -> SfMResult:
+    """Views and sparse points of an existing COLMAP model (text or binary).
+
+    Args:
+        model_dir: folder with ``cameras``/``images``/``points3D`` (``.bin`` or ``.txt``).
+        images_dir: folder with the model's images (names as in the model).
+        undistort_dir: where to write undistorted images when the cameras are not pinhole.
+    Raises:
+        RaymvsError: unreadable model, missing images, fewer than 3 registered images,
+            distorted cameras without ``undistort_dir``.
+    """
+    model_dir, images_dir = Path(model_dir), Path(images_dir)
+    if not model_dir.is_dir():
+        raise RaymvsError(f"{model_dir}: COLMAP model folder not found")
+    rec = _read_model(model_dir)
+    registered = sorted(img.name for img in rec.images.values() if _call(img.has_pose))
+    unregistered = sorted(img.name for img in rec.images.values() if not _call(img.has_pose))
+    for name in registered:
+        if not (images_dir / name).is_file():
+            raise RaymvsError(f"{images_dir / name}: image of the COLMAP model not found")
+    distorted = sorted(
+        {c.model_name for c in rec.cameras.values() if c.model_name not in _PINHOLE_MODELS}
+    )
+    if distorted:
+        if undistort_dir is None:
+            raise RaymvsError(
+                f"{model_dir}: cameras are {', '.join(distorted)}, not pinhole; "
+                "undistortion needs a work folder"
+            )
+        undistort_dir = Path(undistort_dir)
+        log.info("undistorting %d images (%s cameras)", len(registered), ", ".join(distorted))
+        with colmap_log(undistort_dir.parent / "colmap.log."):
+            model_dir = _undistort(model_dir, images_dir, undistort_dir)
+        images_dir = undistort_dir / "images"
+        rec = _read_model(model_dir)
+    views, points, _ = views_from_reconstruction(rec, images_dir)
+    if len(views) < MIN_IMAGES:
+        raise RaymvsError(
+            f"{model_dir}: the model has {len(views)} registered image(s); need {MIN_IMAGES}"
+        )
+    _check_images_exist(views, "COLMAP model")
+    return SfMResult(views, points, registered, unregistered, [], model_dir)
+
+
+# ---- the stage -----------------------------------------------------------------------------
+def run_sfm(
+    images_dir: str | os.PathLike,
+    work_dir: str | os.PathLike,
+    config: SfMConfig,
+    overwrite: bool = False,
+    device: str = "auto",
+    progress: ProgressFn = no_progress,
+) -> SfMResult:
+    """Photos -> undistorted pinhole views + sparse points (module steps 1-6), cached.
+
+    Args:
+        images_dir: folder of photos (sub-folders allowed).
+        work_dir: the run's work folder; everything goes to ``work_dir / "sfm"``.
+        config: SfM options.
+        overwrite: redo every step even when cached.
+        device: "auto", "cpu" or "cuda" (pycolmap's own CUDA support, when built with it).
+        progress: progress callback.
+    Raises:
+        RaymvsError: bad image folder (see :func:`collect_images`), or SfM registered fewer
+            than ``config.min_registered`` images.
+    """
+    images_dir = Path(images_dir)
+    sfm_dir = Path(work_dir) / "sfm"
+    done_path = sfm_dir / "sfm.json"
+    dense_dir = sfm_dir / "dense"
+    if overwrite and sfm_dir.exists():
+        shutil.rmtree(sfm_dir)
+    if done_path.is_file() and (dense_dir / "sparse").is_dir():
+        try:
+            return _load_cached(images_dir, sfm_dir)
+        except (RaymvsError, ValueError, KeyError, TypeError) as exc:
+            log.warning("cached SfM in %s is unusable (%s); running SfM again", sfm_dir, exc)
+            done_path.unlink()
+
+    good, bad = collect_images(images_dir, progress)
+    if bad:
+        log.warning("%d unreadable image(s) skipped: %s", len(bad), ", ".join(bad[:5]))
+    sfm_dir.mkdir(parents=True, exist_ok=True)
+    database = sfm_dir / "database.db"
+    features_done = sfm_dir / "features.done"
+    matches_done = sfm_dir / "matches.done"
+    previous = features_done.read_text().splitlines() if features_done.is_file() else None
+    if previous != good:  # new run, or the folder changed: features must be redone
+        for path in (database, features_done, matches_done):
+            path.unlink(missing_ok=True)
+    dev = _device(device)
+    if config.camera_mode == "auto":
+        config = replace(config, camera_mode=auto_camera_mode(images_dir, good))
+        log.info("SfM camera mode: %s", config.camera_mode)
+    with colmap_log(sfm_dir / "colmap.log."):
+        if not features_done.is_file():
+            database.unlink(missing_ok=True)  # a half-written database from an interruption
+            progress(f"SfM: extracting features ({len(good)} images)", 0, None)
+            _extract(database, images_dir, good, config, dev)
+            atomic_write_text(features_done, "\n".join(good) + "\n")
+            progress(f"SfM: extracting features ({len(good)} images)", 1, 1)
+        if not matches_done.is_file():
+            progress("SfM: matching", 0, None)
+            _match(database, len(good), config, dev)
+            atomic_write_text(matches_done, "ok\n")
+            progress("SfM: matching", 1, 1)
+        rec = _map(database, images_dir, sfm_dir, config, len(good), progress)
+        reg = sorted(img.name for img in rec.images.values() if _call(img.has_pose))
+        if len(reg) < config.min_registered:
+            raise RaymvsError(
+                f"{images_dir}: SfM registered {len(reg)} of {len(good)} images; need at least "
+                f"{config.min_registered} (are the photos overlapping and textured? "
+                f"COLMAP log: {sfm_dir})"
+            )
+        sparse_dir = sfm_dir / "sparse"
+        sparse_dir.mkdir(exist_ok=True)
+        rec.write(str(sparse_dir))
+        progress("SfM: undistorting", 0, None)
+        _undistort(sparse_dir, images_dir, dense_dir)
+        progress("SfM: undistorting", 1, 1)
+    unregistered = sorted(set(good) - set(reg))
+    if unregistered:
+        log.warning(
+            "SfM could not register %d of %d images: %s",
+            len(unregistered),
+            len(good),
+            ", ".join(unregistered[:10]) + (" ..." if len(unregistered) > 10 else ""),
+        )
+    record = {
+        "images": good,
+        "registered": reg,
+        "unregistered": unregistered,
+        "skipped": bad,
+        "camera_mode": config.camera_mode,
+    }
+    atomic_write_text(done_path, json.dumps(record, indent=2) + "\n")
+    return _load_cached(images_dir, sfm_dir)
+
+
+def _load_cached(images_dir: Path, sfm_dir: Path) -> SfMResult:
+    record = json.loads((sfm_dir / "sfm.json").read_text())
+    model_dir = sfm_dir / "dense" / "sparse"
+    views, points, _ = views_from_reconstruction(
+        _read_model(model_dir), sfm_dir / "dense" / "images"
+    )
+    _check_images_exist(views, "SfM result")
+    if images_dir.is_dir():
+        now = set(_list_photos(images_dir))
+        before = set(record["images"]) | set(record["skipped"])
+        if now != before:
+            log.warning(
+                "%s changed since SfM ran (%d added, %d removed); reusing the cached SfM - "
+                "rerun with --overwrite to redo it",
+                images_dir,
+                len(now - before),
+                len(before - now),
+            )
+    log.info("reusing SfM from %s (%d views)", sfm_dir, len(views))
+    return SfMResult(
+        views, points, record["registered"], record["unregistered"], record["skipped"], model_dir
+    )
+
+
+def _extract(database: Path, images_dir: Path, names: list[str], config: SfMConfig, dev) -> None:
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = config.camera_model
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = config.max_image_size
+    extraction.num_threads = config.num_threads
+    extraction.use_gpu = dev == pycolmap.Device.cuda
+    extraction.sift.max_num_features = config.max_num_features
+    pycolmap.extract_features(
+        str(database),
+        str(images_dir),
+        image_names=names,
+        camera_mode=_CAMERA_MODES[config.camera_mode],
+        reader_options=reader,
+        extraction_options=extraction,
+        device=dev,
+    )
+
+
+def _match(database: Path, num_images: int, config: SfMConfig, dev) -> None:
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = config.num_threads
+    matching.use_gpu = dev == pycolmap.Device.cuda
+    if num_images <= config.exhaustive_max_images:
+        pycolmap.match_exhaustive(str(database), matching_options=matching, device=dev)
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = config.sequential_overlap
+        pairing.quadratic_overlap = True
+        pycolmap.match_sequential(
+            str(database), matching_options=matching, pairing_options=pairing, device=dev
+        )
+
+
+def _map(
+    database: Path,
+    images_dir: Path,
+    sfm_dir: Path,
+    config: SfMConfig,
+    num_images: int,
+    progress: ProgressFn,
+):
+    """Incremental mapping; returns the model with the most registered images."""
+    models_dir = sfm_dir / "models"
+    if models_dir.exists():
+        shutil.rmtree(models_dir)
+    models_dir.mkdir(parents=True)
+    options = pycolmap.IncrementalPipelineOptions()
+    options.min_model_size = MIN_IMAGES
+    options.num_threads = config.num_threads
+    if config.seed >= 0:
+        options.random_seed = config.seed
+    registered = [0]
+    task = "SfM: registering images"
+    progress(task, 0, num_images)
+
+    def on_first_pair() -> None:
+        registered[0] = 2
+        progress(task, registered[0], num_images)
+
+    def on_next_image() -> None:
+        registered[0] = min(registered[0] + 1, num_images)
+        progress(task, registered[0], num_images)
+
+    models = pycolmap.incremental_mapping(
+        str(database),
+        str(images_dir),
+        str(models_dir),
+        options=options,
+        initial_image_pair_callback=on_first_pair,
+        next_image_callback=on_next_image,
+    )
+    if not models:
+        raise RaymvsError(
+            f"{images_dir}: SfM registered no images (no initial image pair found; are the "
+            f"photos overlapping and textured? COLMAP log: {sfm_dir})"
+        )
+    best = max(models.values(), key=_num_registered)
+    progress(task, num_images, num_images)
+    log.info(
+        "SfM: %d model(s); the largest has %d of %d images and %d points",
+        len(models),
+        _num_registered(best),
+        num_images,
+        best.num_points3D(),
+    )
+    return best

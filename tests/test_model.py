@@ -1,0 +1,195 @@
+"""RayMVSNet: shapes, gradients, sampling geometry, chunking, determinism, ablations, overfitting."""
+
+import numpy as np
+import pytest
+import torch
+
+from raymvs_cli.geometry import fetch_point_features
+from raymvs_cli.models.config import ModelConfig
+from raymvs_cli.models.cost_volume import regress_depth
+from raymvs_cli.models.losses import raymvsnet_loss, sdf_ground_truth
+from raymvs_cli.models.raymvsnet import RayMVSNet
+from raymvs_cli.models.ray_field import sdf_zero_crossing
+
+
+def look_at(center, target):
+    c = np.asarray(center, float)
+    z = np.asarray(target, float) - c
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, -1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z])
+    T[:3, 3] = -T[:3, :3] @ c
+    return T
+
+
+def toy_batch(B=1, V=3, H=40, W=56, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    K = torch.tensor([[50.0, 0, W / 2], [0, 50.0, H / 2], [0, 0, 1]]).expand(B, V, 3, 3).clone()
+    T = torch.stack(
+        [torch.tensor(look_at([0.3 * v, 0.05 * v, 0], [0, 0, 5]), dtype=torch.float32) for v in range(V)]
+    ).expand(B, V, 4, 4).clone()
+    images = torch.rand(B, V, 3, H, W, generator=g)
+    return images, K, T, torch.full((B,), 3.0), torch.full((B,), 7.0)
+
+
+def test_forward_shapes_any_size_and_padding():
+    model = RayMVSNet().eval()
+    images, K, T, dmin, dmax = toy_batch(H=37, W=53)  # not multiples of 16
+    with torch.inference_mode():
+        out = model(images, K, T, dmin, dmax, ray_chunk=500)
+    assert out["depth"].shape == (1, 37, 53)
+    assert out["sdf"].shape == (1, 16, 37, 53)
+    assert out["coarse_depth"].shape == (1, 10, 14)
+    assert torch.isfinite(out["depth"]).all()
+    assert ((out["depth"] >= out["ray_start"] - 1e-4) & (out["depth"] <= out["ray_end"] + 1e-4)).all()
+    assert ((out["confidence"] >= 0) & (out["confidence"] <= 1)).all()
+
+
+def test_every_parameter_gets_a_gradient():
+    torch.manual_seed(0)
+    model = RayMVSNet().train()
+    images, K, T, dmin, dmax = toy_batch(B=2, H=32, W=48)
+    rays = torch.randint(0, 32 * 48, (2, 300))
+    out = model(images, K, T, dmin, dmax, rays=rays, coarse_noise=0.5)
+    gt = torch.full((2, 300), 5.0)
+    gtc = torch.full(out["coarse_depth"].shape, 5.0)
+    loss = raymvsnet_loss(out, gt, gtc, (dmax - dmin) / 47)
+    loss["total"].backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert missing == []
+
+
+def test_chunked_equals_unchunked_and_eval_is_deterministic():
+    torch.manual_seed(0)
+    model = RayMVSNet().eval()
+    images, K, T, dmin, dmax = toy_batch(H=32, W=48)
+    with torch.inference_mode():
+        a = model(images, K, T, dmin, dmax, ray_chunk=32 * 48)
+        b = model(images, K, T, dmin, dmax, ray_chunk=97)
+        c = model(images, K, T, dmin, dmax, ray_chunk=97)
+    for k in ("depth", "depth_sdf", "confidence", "sdf"):
+        assert (a[k] - b[k]).abs().max() < 1e-5, k
+        assert torch.equal(b[k], c[k]), k
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"ray_model": "transformer"},
+        {"ray_model": "avgpool"},
+        {"ray_model": "maxpool"},
+        {"use_epipolar_transformer": False},
+        {"use_image_feature": False},
+        {"use_volume_feature": False},
+        {"use_sdf_head": False},
+        {"depth_spacing": "inverse", "uncertainty_widening": 1.0},
+    ],
+)
+def test_ablations_forward_backward(overrides):
+    torch.manual_seed(0)
+    model = RayMVSNet(ModelConfig().with_overrides(**overrides)).train()
+    images, K, T, dmin, dmax = toy_batch(H=32, W=32)
+    rays = torch.randint(0, 32 * 32, (1, 64))
+    out = model(images, K, T, dmin, dmax, rays=rays)
+    loss = raymvsnet_loss(out, torch.full((1, 64), 5.0), torch.full((1, 8, 8), 5.0), dmax - dmin)
+    loss["total"].backward()
+    assert torch.isfinite(loss["total"])
+    # without 2D image features the full-resolution branch of the U-Net is unused by design
+    unused = tuple(f"feature_net.{m}" for m in ("deconv2", "fuse2", "deconv3", "out_full")) if not model.config.use_image_feature else ()
+    missing = [n for n, p in model.named_parameters() if p.grad is None and not n.startswith(unused)]
+    assert missing == []
+
+
+def test_unknown_model_option_lists_valid_ones():
+    with pytest.raises(ValueError, match="valid options"):
+        ModelConfig().with_overrides(ray_modle="lstm")
+    with pytest.raises(ValueError, match="ray_model"):
+        ModelConfig(ray_model="gru")
+
+
+def test_sdf_ground_truth_crosses_zero_at_the_surface():
+    start, end = torch.tensor([4.0]), torch.tensor([6.0])
+    s, p = sdf_ground_truth(torch.tensor([5.3]), start, end, 16)
+    assert torch.isclose(p, torch.tensor([0.65]))
+    assert s.abs().max() == 1.0
+    pos, found = sdf_zero_crossing(s, torch.tensor([0.0]))
+    assert found.item() and abs(pos.item() - 0.65) < 1e-5  # linear GT SDF: exact crossing
+    assert (s[0, :10] < 0).all() and (s[0, 11:] > 0).all()  # positive beyond the surface
+
+
+def test_epipolar_fetch_matches_across_views_at_true_depth():
+    """Features of a fronto-parallel textured plane fetched at the true depth agree across views;
+    at a wrong depth they do not."""
+    H, W = 48, 64
+    K = torch.tensor([[[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]]]).double()
+    Ts = [torch.tensor(look_at([0.3 * v, 0.0, 0.0], [0.3 * v, 0.0, 5.0])).double()[None] for v in range(3)]
+
+    def tex(x, y):
+        return torch.sin(3.1 * x) * torch.cos(2.3 * y) + 0.5 * torch.sin(7.0 * x + 4.0 * y)
+
+    feats = []
+    for T in Ts:  # plane z = 5 in front of each camera (all cameras face +z)
+        v, u = torch.meshgrid(torch.arange(H).double(), torch.arange(W).double(), indexing="ij")
+        xc = (u - 31.5) / 60 * 5 - T[0, 0, 3]
+        yc = (v - 23.5) / 60 * 5
+        feats.append(tex(xc, yc)[None, None])
+    ys, xs = torch.meshgrid(torch.linspace(-1, 1, 8).double(), torch.linspace(-1, 1, 8).double(), indexing="ij")
+    for depth, expect_match in ((5.0, True), (5.6, False)):
+        pts = torch.stack([xs, ys, torch.full_like(xs, depth)], -1).reshape(1, 64, 1, 3)
+        vals = [fetch_point_features(f, K, T, pts)[0][..., 0] for f, T in zip(feats, Ts)]
+        spread = (vals[1] - vals[0]).abs().mean() + (vals[2] - vals[0]).abs().mean()
+        if expect_match:
+            assert spread < 0.02
+        else:
+            assert spread > 0.2
+
+
+def test_coarse_confidence_of_a_peaked_distribution():
+    logits = torch.full((1, 8, 1, 1), -30.0)
+    logits[0, 3] = 0.0
+    hyp = torch.arange(8.0)[None] + 1
+    out = regress_depth(logits, hyp)
+    assert torch.isclose(out["depth"][0, 0, 0], torch.tensor(4.0))
+    assert out["confidence"][0, 0, 0] > 0.99
+    assert out["std"][0, 0, 0] < 1e-3
+
+
+@pytest.mark.slow
+def test_overfit_one_small_scene_final_beats_coarse():
+    """A few hundred Adam steps on one 3-view 128x160 synthetic scene: the ray-field depth ends
+    below the coarse depth error and far below its starting value."""
+    from raymvs_cli.synthetic.generate import SynthConfig, generate_scene
+    from raymvs_cli.train.dataset import depth_edges
+    from raymvs_cli.train.loop import TrainConfig, Trainer
+
+    torch.manual_seed(0)
+    scene = generate_scene(3, SynthConfig(views=3, width=160, height=128, supersample=1, layout="dtu"))
+    ids = [0] + [i for i, _ in scene.pairs[0][:2]]
+    gt = scene.depths[0]
+    batch = {
+        "images": torch.from_numpy(np.stack([scene.images[i] for i in ids]).transpose(0, 3, 1, 2) / 255.0).float()[None],
+        "K": torch.tensor(np.stack([scene.views[i].K for i in ids]), dtype=torch.float32)[None],
+        "cam_from_world": torch.tensor(np.stack([scene.views[i].cam_from_world for i in ids]), dtype=torch.float32)[None],
+        "depth_min": torch.tensor([scene.views[0].depth_min], dtype=torch.float32),
+        "depth_max": torch.tensor([scene.views[0].depth_max], dtype=torch.float32),
+        "depth": torch.from_numpy(gt)[None],
+        "edges": torch.from_numpy(depth_edges(gt))[None],
+    }
+
+    class OneSample:
+        layout = "mvsnet"
+
+        def __len__(self):
+            return 1
+
+    cfg = TrainConfig(lr=2e-3, warmup_steps=0, rays_per_sample=1024, precision="fp32", coarse_noise=0.0)
+    trainer = Trainer("unused", OneSample(), None, cfg, ModelConfig())
+    first = trainer.train_step(batch)
+    hist = [trainer.train_step(batch) for _ in range(250)]
+    final = np.mean([h["err_final_int"] for h in hist[-20:]])
+    coarse = np.mean([h["err_coarse_int"] for h in hist[-20:]])
+    assert final < coarse
+    assert final < 0.3 * first["err_final_int"]

@@ -1,0 +1,189 @@
+import shutil
+
+import numpy as np
+import pycolmap
+import pytest
+from _pipeline_helpers import render_textured_scene, synthetic_photos, umeyama
+from _planes import look_at
+
+from raymvs_cli import sfm
+from raymvs_cli.config import SfMConfig
+from raymvs_cli.errors import RaymvsError
+from raymvs_cli.io.images import read_image, write_image
+
+CFG = SfMConfig(num_threads=1)
+
+
+@pytest.fixture(scope="module")
+def photos():
+    return synthetic_photos()
+
+
+@pytest.fixture(scope="module")
+def sfm_run(photos, tmp_path_factory):
+    images, _ = photos
+    work = tmp_path_factory.mktemp("sfm-work")
+    return work, sfm.run_sfm(images, work, CFG)
+
+
+def test_registers_all_and_matches_gt_centres(photos, sfm_run):
+    _, gt_views = photos
+    work, result = sfm_run
+    assert result.registered == [f"{v.name}.png" for v in gt_views]
+    assert result.unregistered == [] and result.skipped == []
+    assert [v.name for v in result.views] == [v.name for v in gt_views]
+    gt = np.stack([v.center for v in gt_views])
+    est = np.stack([v.center for v in result.views])
+    s, R, t = umeyama(est, gt)
+    err = np.linalg.norm(s * est @ R.T + t - gt, axis=1)
+    extent = np.linalg.norm(gt - gt.mean(0), axis=1).mean()
+    assert err.max() < 0.02 * extent, err / extent
+    # rotations agree too: R_est R^T ~ R_gt for the same similarity
+    for v_est, v_gt in zip(result.views, gt_views, strict=True):
+        dR = v_gt.R @ (v_est.R @ R.T).T
+        angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+        assert angle < 3.0
+    # undistorted pinhole views: the image on disk has the camera's size; principal point
+    # in raymvs convention (COLMAP's centre minus 0.5) lies near the image centre
+    for v in result.views:
+        assert v.image_path.is_file() and "dense" in str(v.image_path)
+        assert read_image(v.image_path).shape[:2] == (v.height, v.width)
+        assert abs(v.K[0, 2] - (v.width - 1) / 2) < 0.02 * v.width
+        assert abs(v.K[1, 2] - (v.height - 1) / 2) < 0.02 * v.height
+        assert v.K[0, 1] == 0 and v.K[0, 0] > 0
+    # sparse points are in front of the cameras that observe them
+    assert result.points.num_points > 100
+    for i, v in enumerate(result.views):
+        X = result.points.xyz[result.points.points_of_view(i)]
+        assert ((X @ v.R.T + v.t)[:, 2] > 0).mean() > 0.99
+    assert list((work / "sfm").glob("colmap.log.*"))  # COLMAP's log is in the work folder
+
+
+def test_cached_sfm_is_reused(photos, sfm_run, monkeypatch):
+    images, _ = photos
+    work, first = sfm_run
+
+    def boom(*args, **kwargs):
+        raise AssertionError("SfM must not run again")
+
+    monkeypatch.setattr(pycolmap, "extract_features", boom)
+    monkeypatch.setattr(pycolmap, "incremental_mapping", boom)
+    again = sfm.run_sfm(images, work, CFG)
+    assert [v.name for v in again.views] == [v.name for v in first.views]
+    np.testing.assert_allclose(again.views[3].cam_from_world, first.views[3].cam_from_world)
+    assert again.points.num_points == first.points.num_points
+
+
+def test_load_colmap_model_undistorts_and_reads_text(photos, sfm_run, tmp_path):
+    images, _ = photos
+    work, result = sfm_run
+    distorted = work / "sfm" / "sparse"  # SIMPLE_RADIAL, before undistortion
+    loaded = sfm.load_colmap_model(distorted, images, tmp_path / "undistorted")
+    assert len(loaded.views) == 8
+    assert all(v.image_path.parent == tmp_path / "undistorted" / "images" for v in loaded.views)
+    np.testing.assert_allclose(loaded.views[0].K, result.views[0].K, atol=1e-6)
+    with pytest.raises(RaymvsError, match="not pinhole"):
+        sfm.load_colmap_model(distorted, images)
+    # the undistorted model as text, with the original image folder layout
+    text = tmp_path / "text"
+    text.mkdir()
+    pycolmap.Reconstruction(str(result.model_dir)).write_text(str(text))
+    assert (text / "cameras.txt").is_file()
+    from_text = sfm.load_colmap_model(text, work / "sfm" / "dense" / "images")
+    np.testing.assert_allclose(from_text.views[2].K, result.views[2].K)
+    np.testing.assert_allclose(
+        from_text.views[2].cam_from_world, result.views[2].cam_from_world, atol=1e-9
+    )
+    assert from_text.points.num_points == result.points.num_points
+
+
+def test_load_colmap_model_errors(photos, sfm_run, tmp_path):
+    images, _ = photos
+    work, result = sfm_run
+    with pytest.raises(RaymvsError, match="COLMAP model folder not found"):
+        sfm.load_colmap_model(tmp_path / "nope", images)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RaymvsError, match="cannot read COLMAP model"):
+        sfm.load_colmap_model(tmp_path / "empty", images)
+    with pytest.raises(RaymvsError, match="image of the COLMAP model not found"):
+        sfm.load_colmap_model(result.model_dir, tmp_path)
+
+
+def test_unmatchable_images_are_an_error(tmp_path):
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        write_image(tmp_path / "img" / f"{i}.png", rng.integers(0, 255, (64, 64, 3), np.uint8))
+    with pytest.raises(RaymvsError, match="SfM registered"):
+        sfm.run_sfm(tmp_path / "img", tmp_path / "work", CFG)
+
+
+def test_collect_images(tmp_path):
+    with pytest.raises(RaymvsError, match="image folder not found"):
+        sfm.collect_images(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "notes.txt").write_text("x")
+    with pytest.raises(RaymvsError, match="no images found"):
+        sfm.collect_images(tmp_path / "empty")
+    img = np.zeros((8, 8, 3), np.uint8)
+    d = tmp_path / "few"
+    write_image(d / "a.png", img)
+    write_image(d / "b.png", img)
+    (d / "c.jpg").write_bytes(b"not a jpeg")
+    with pytest.raises(RaymvsError, match=r"2 readable image\(s\) \(1 unreadable\)"):
+        sfm.collect_images(d)
+    write_image(d / "sub" / "d.png", img)
+    write_image(d / ".hidden.png", img)
+    good, bad = sfm.collect_images(d)
+    assert good == ["a.png", "b.png", "sub/d.png"] and bad == ["c.jpg"]
+    write_image(d / "a.jpg", img)
+    with pytest.raises(RaymvsError, match="same view name"):
+        sfm.collect_images(d)
+
+
+def test_view_name_and_camera_mode(tmp_path):
+    assert sfm.view_name("sub/dir/img_01.JPG") == "sub__dir__img_01"
+    assert sfm.view_name("a.b.png") == "a.b"
+    small, big = np.zeros((8, 8, 3), np.uint8), np.zeros((16, 8, 3), np.uint8)
+    write_image(tmp_path / "x" / "1.png", small)
+    write_image(tmp_path / "x" / "2.png", small)
+    assert sfm.auto_camera_mode(tmp_path, ["x/1.png", "x/2.png"]) == "single"
+    write_image(tmp_path / "y" / "3.png", big)
+    assert sfm.auto_camera_mode(tmp_path, ["x/1.png", "x/2.png", "y/3.png"]) == "per_folder"
+    write_image(tmp_path / "x" / "4.png", big)
+    assert sfm.auto_camera_mode(tmp_path, ["x/1.png", "x/4.png", "y/3.png"]) == "per_image"
+
+
+@pytest.mark.slow
+def test_two_cameras_in_two_folders(tmp_path):
+    """Photos of two cameras (sizes, focal lengths) in sub-folders: one camera per folder."""
+    gt = {}
+    for i in range(8):
+        w, h, f, sub = (320, 256, 280.0, "camA") if i % 2 == 0 else (240, 320, 300.0, "camB")
+        K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+        a = np.radians(-120 + 60 * i / 7)
+        center = np.array([4 * np.cos(a), 4 * np.sin(a), 2.2])
+        image, _ = render_textured_scene(K, look_at(center, [0, 0, 0.6], up=(0, 0, 1)), w, h)
+        write_image(tmp_path / "images" / sub / f"{i:02d}.png", image)
+        gt[f"{sub}__{i:02d}"] = (f, center)
+    result = sfm.run_sfm(tmp_path / "images", tmp_path / "work", CFG)
+    assert len(result.views) == 8
+    assert '"camera_mode": "per_folder"' in (tmp_path / "work" / "sfm" / "sfm.json").read_text()
+    for v in result.views:
+        f, _ = gt[v.name]
+        assert abs(v.K[0, 0] - f) < 0.02 * f  # each folder's focal length recovered
+        assert (v.width > v.height) == v.name.startswith("camA")
+    est = np.stack([v.center for v in result.views])
+    ref = np.stack([gt[v.name][1] for v in result.views])
+    s, R, t = umeyama(est, ref)
+    extent = np.linalg.norm(ref - ref.mean(0), axis=1).mean()
+    assert np.linalg.norm(s * est @ R.T + t - ref, axis=1).max() < 0.02 * extent
+
+
+def test_corrupt_cache_marker_reruns(photos, sfm_run, tmp_path):
+    images, _ = photos
+    work, _ = sfm_run
+    shutil.copytree(work / "sfm", tmp_path / "sfm")
+    (tmp_path / "sfm" / "sfm.json").write_text("{}")
+    again = sfm.run_sfm(images, tmp_path, CFG)  # features and matches are reused
+    assert len(again.views) == 8
+    assert "registered" in (tmp_path / "sfm" / "sfm.json").read_text()
