@@ -67,8 +67,14 @@ def main(argv: list[str] | None = None) -> None:
     except click.ClickException as exc:
         exc.show()
         sys.exit(exc.exit_code)
-    except click.exceptions.Abort:
-        console.print("[red]error:[/] aborted")
+    except click.exceptions.Abort as exc:
+        # click turns Ctrl-C into Abort; keep the resumable-work message for it
+        if isinstance(exc.__context__, KeyboardInterrupt):
+            console.print(
+                "[yellow]interrupted[/]: finished work is kept; rerun the command to resume"
+            )
+        else:
+            console.print("[red]error:[/] aborted")
         sys.exit(130)
     except KeyboardInterrupt:
         if _state["debug"]:

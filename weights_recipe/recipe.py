@@ -48,7 +48,7 @@ def render(root: Path, n: int, views: int, seed: int, width: int, height: int, *
     t = time.time()
     generate_dataset(
         root, n, seed, cfg, workers=2,
-        progress=lambda d, tot: log.info("rendered %d/%d scenes into %s", d, tot, root),
+        progress=lambda task, d, tot: log.info("rendered %d/%d scenes into %s", d, tot, root),
     )
     log.info("rendering %s took %.1f s", root, time.time() - t)
 

@@ -218,5 +218,5 @@ def _generate(root: Path, n: int, seed: int) -> None:
             n,
             seed,
             SynthConfig(views=10, layout="random"),
-            progress=lambda done, total: progress.update(task, completed=done),
+            progress=lambda _name, done, total: progress.update(task, completed=done),
         )
