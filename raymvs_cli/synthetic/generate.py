@@ -58,7 +58,11 @@ class SynthConfig:
     """Camera layout: ``"dtu"`` (spherical cap), ``"orbit"`` (360 ring), ``"forward"`` (small
     baseline) or ``"random"`` (one of the three per scene)."""
     supersample: int = 2
-    """Anti-aliasing: s x s jittered rays per pixel (1: a single pixel-centre ray)."""
+    """Anti-aliasing: pixels at edges or in high-contrast areas average their centre ray with
+    s x s stratified jittered sub-pixel rays (1: the pixel-centre ray only)."""
+    aa_contrast: float = 0.06
+    """Contrast (gamma-encoded 3x3 luminance range) above which a pixel is supersampled;
+    0 supersamples every pixel (slower, see ``Renderer.refine_mask``)."""
     texture_split: str = "all"
     """Photographs usable as textures: ``"all"``, ``"train"`` (~75 %) or ``"test"`` (held out)."""
     num_objects: tuple[int, int] = (3, 8)
@@ -371,7 +375,9 @@ def generate_scene(seed: int, cfg: SynthConfig, rig: Rig | None = None) -> Synth
     for i, (K, T) in enumerate(zip(Ks, Ts, strict=True)):
         vrng = _rng(seed, _RNG_VIEW, i)
         lightings = [(jitter_lights(ls, vrng, cfg.light_jitter), amb) for ls, amb in base_lightings]
-        out = renderer.render(K, T, cfg.width, cfg.height, vrng, lightings, sensor, cfg.supersample)
+        out = renderer.render(
+            K, T, cfg.width, cfg.height, vrng, lightings, sensor, cfg.supersample, cfg.aa_contrast
+        )
         depth = out["depth"]
         dmin, dmax = depth_range_from_depth(depth, rrng)
         view = View(f"{i:08d}", None, K, T, cfg.width, cfg.height, dmin, dmax)
@@ -448,14 +454,20 @@ def _meta_for_disk(scene: SynthScene, layout: str) -> dict:
     return meta
 
 
-def write_scene(out_dir: str | os.PathLike, scene: SynthScene, layout: str = "mvsnet") -> Path:
+def write_scene(
+    out_dir: str | os.PathLike,
+    scene: SynthScene,
+    layout: str = "mvsnet",
+    write_cameras: bool = True,
+) -> Path:
     """Write one scene.
 
     ``layout="mvsnet"``: ``images/``, ``cams/``, ``pair.txt``, ``depths/`` (via
     ``io.scene.write_mvsnet_scene``) plus ``gt/points.ply`` (xyz, rgb, normals) and
     ``gt/meta.json``. ``layout="dtu"``: the DTU training layout with ``out_dir`` as the data
     set root and this scene as ``scan{meta['scan']}`` (default 1): cameras and ``pair.txt``
-    (shared by all scans), images under every lighting, depths (see ``io.dtu``).
+    (shared by all scans; ``write_cameras=False`` leaves them to another scan), images under
+    every lighting, depths (see ``io.dtu``).
     """
     from ..io.atomic import atomic_write_text
     from ..io.ply import write_ply
@@ -474,7 +486,8 @@ def write_scene(out_dir: str | os.PathLike, scene: SynthScene, layout: str = "mv
 
         _check_dtu(len(scene.views), scene.views[0].width, scene.views[0].height, exact=False)
         scan = int(scene.meta.get("scan", 1))
-        dtu.write_dtu_cameras(out, scene.views, scene.pairs)
+        if write_cameras:
+            dtu.write_dtu_cameras(out, scene.views, scene.pairs)
         lit = scene.lit_images or [scene.images]
         for v in range(len(scene.views)):
             dtu.write_dtu_sample(out, scan, v, [imgs[v] for imgs in lit], scene.depths[v])
@@ -527,7 +540,8 @@ def _job(args: tuple) -> tuple[int, str]:
         scene.views = [v.with_depth_range(*ranges[i]) for i, v in enumerate(scene.views)]
         scene.meta["scan"] = index + 1
         scene.meta["depth_range_note"] = "cams are shared by all scans: rig-wide depth ranges"
-        write_scene(out_dir, scene, "dtu")
+        # cameras and pair.txt are shared: the first scan's view selection stands for all
+        write_scene(out_dir, scene, "dtu", write_cameras=index == 0)
         target = Path(out_dir) / "Rectified" / f"scan{index + 1}_train"
         (target / DONE_MARKER).write_text("ok\n")
     return index, str(target)
@@ -548,8 +562,9 @@ def generate_dataset(
     Scene ``i`` uses seed ``seed * 100003 + i`` (:func:`scene_seed`), so a data set can be
     grown or regenerated scene by scene. ``layout="mvsnet"``: one ``scene_{i:05d}/`` per scene.
     ``layout="dtu"``: one DTU root with scan ``i + 1`` per scene, one fixed 49-view rig
-    (from ``seed``) for all scans, each view rendered under 7 lightings, rig-wide depth ranges
-    in the shared cams, and ``lists/train.txt`` / ``lists/val.txt`` (every 10th scan is val when
+    (from ``seed``, in millimetres: scale 1 like DTU) for all scans, each view rendered under
+    7 lightings, rig-wide depth ranges in the shared cams, ``Cameras/pair.txt`` from scan 1's
+    GT depths, and ``lists/train.txt`` / ``lists/val.txt`` (every 10th scan is val when
     there are at least 10). A scene with its ``.done`` marker (written last) is skipped unless
     ``overwrite``, so an interrupted run resumes. ``workers > 1`` renders scenes in parallel
     processes; the results are identical to ``workers=1``.
