@@ -24,7 +24,8 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: setup
-	$(BIN)/raymvs synth examples/out/synth_demo --scenes 1 --views 10 --size 320x256 --seed 7
+	$(BIN)/raymvs reconstruct examples/tabletop/images examples/out/tabletop.ply
+	$(BIN)/raymvs view examples/out/tabletop.ply --png examples/out/tabletop.png
 
 test: setup
 	$(BIN)/python -m pytest -q

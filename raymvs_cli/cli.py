@@ -21,6 +21,7 @@ from .errors import RaymvsError
 COMMANDS: dict[str, str] = {
     "reconstruct": "Photos -> SfM -> RayMVSNet depth maps -> fused coloured point cloud (PLY).",
     "depth": "Predict one view's depth map and plot the implicit field along chosen rays.",
+    "train": "Train RayMVSNet on the DTU training layout or on synthetic scenes.",
     "synth": "Render synthetic scenes with exact ground truth (MVSNet or DTU layout).",
     "evaluate": "Score a reconstruction against ground truth (DTU, GT cloud, Tanks, depth maps).",
     "view": "Render a point cloud to a PNG (or open an interactive window).",

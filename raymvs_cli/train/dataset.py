@@ -136,7 +136,10 @@ class MVSDataset(Dataset):
         if not scans:
             raise RaymvsError(f"{self.root}: no {split} scans of the DTU layout present")
         pairs = dtu_io.read_dtu_pairs(self.root)
-        base = [dtu_io.dtu_view(self.root, scans[0], v) for v in range(dtu_io.DTU_NUM_VIEWS)]
+        ids = sorted(set(pairs) | {s for srcs in pairs.values() for s, _ in srcs})
+        if ids != list(range(len(ids))):
+            raise RaymvsError(f"{self.root}/Cameras/pair.txt: view ids must be 0..N-1, got {ids}")
+        base = [dtu_io.dtu_view(self.root, scans[0], v) for v in ids]
         self.full_res_depth = full_res_depth
         for scan in scans:
             self.scenes.append(_SceneViews(base, {}, [], dtu_root=self.root, dtu_scan=scan))

@@ -1,0 +1,168 @@
+"""Training: DTU-layout miniature, loss decreases, exact resume, export round trip, CLI."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from raymvs_cli.io import dtu as dtu_io
+from raymvs_cli.models.config import ModelConfig
+from raymvs_cli.train.dataset import MVSDataset
+from raymvs_cli.train.loop import TrainConfig, Trainer, learning_rate
+from raymvs_cli.weights import export_weights, load_weights
+
+SMALL = dict(unet_base_channels=8, volume_feature_channels=8, num_depth=16, volume_channels=4)
+
+
+@pytest.fixture(scope="module")
+def mini_dtu(tmp_path_factory):
+    """Two scans (2 = train, 3 = val) of 3 views each, written in the exact DTU training layout."""
+    from raymvs_cli.synthetic.generate import SynthConfig, generate_scene
+
+    root = tmp_path_factory.mktemp("dtu")
+    cfg = SynthConfig(views=3, width=640, height=512, supersample=1, layout="dtu",
+                      scale_range=(1.0, 1.0), num_objects=(2, 3))
+    scene = generate_scene(5, cfg)
+    pairs = {v: [(s, 1.0) for s in range(3) if s != v] for v in range(3)}
+    dtu_io.write_dtu_cameras(root, scene.views, pairs)
+    for scan in (2, 3):
+        for v in range(3):
+            dtu_io.write_dtu_sample(root, scan, v, scene.images[v], scene.depths[v], write_raw=False)
+    return root
+
+
+def _trainer(root, run_dir, **over):
+    cfg = TrainConfig(**{**dict(batch_size=1, crop=(128, 160), rays_per_sample=256, workers=0,
+                                val_samples=1, val_rays=256, checkpoint_every=2, log_every=1,
+                                epochs=2, steps_per_epoch=2, warmup_steps=0, precision="fp32"),
+                         **over})
+    train = MVSDataset(root, "dtu", "train", views=3, crop=cfg.crop, lights=(0,), full_res_depth=False)
+    val = MVSDataset(root, "dtu", "val", views=3, crop=cfg.crop, augment=False, lights=(0,),
+                     full_res_depth=False)
+    return Trainer(run_dir, train, val, cfg, ModelConfig(**SMALL))
+
+
+def test_dtu_layout_dataset_items(mini_dtu):
+    ds = MVSDataset(mini_dtu, "auto", "train", views=3, crop=(128, 160), lights=(0,),
+                    full_res_depth=False)
+    assert ds.layout == "dtu" and len(ds) == 3  # scan 2 only, 3 reference views, 1 light
+    item = ds[0]
+    assert item["images"].shape == (3, 3, 128, 160)
+    assert item["depth"].shape == (128, 160)
+    assert item["K"].shape == (3, 3, 3) and item["cam_from_world"].shape == (3, 4, 4)
+    assert 0 < item["depth_min"] < item["depth_max"]
+    d = item["depth"][item["depth"] > 0]
+    assert d.numel() > 0 and d.min() > 0
+
+
+def test_one_training_step_decreases_the_loss_on_its_batch(mini_dtu, tmp_path):
+    torch.manual_seed(0)
+    tr = _trainer(mini_dtu, tmp_path / "run", coarse_noise=0.0, lr=1e-3)
+    batch = {k: v[None] for k, v in tr.train_set[0].items()}
+    state = tr.generator.get_state()
+
+    def loss_now():
+        tr.generator.set_state(state)
+        tr.model.train()
+        out, gt_rays, gt_coarse, interval = tr._forward(batch, True, 256)
+        from raymvs_cli.models.losses import raymvsnet_loss
+
+        out["coarse_depth"] = out["coarse_depth_map"]
+        with torch.no_grad():
+            return float(raymvsnet_loss(out, gt_rays, gt_coarse, interval)["total"])
+
+    before = loss_now()
+    tr.generator.set_state(state)
+    tr.train_step(batch)
+    after = loss_now()
+    assert after < before
+
+
+def test_resume_continues_the_exact_schedule(mini_dtu, tmp_path):
+    torch.manual_seed(0)
+    full = _trainer(mini_dtu, tmp_path / "full")
+    full.fit()
+    torch.manual_seed(0)
+    part = _trainer(mini_dtu, tmp_path / "part", max_steps=2)
+    part.fit()
+    assert part.step == 2 and (tmp_path / "part" / "last.pt").exists()
+    torch.manual_seed(123)  # resuming must not depend on the caller's RNG
+    resumed = _trainer(mini_dtu, tmp_path / "part")
+    resumed.load(tmp_path / "part" / "last.pt")
+    assert resumed.step == 2
+    assert resumed.opt.param_groups[0]["lr"] == pytest.approx(
+        learning_rate(resumed.cfg, 1, resumed.steps_per_epoch)
+    )
+    resumed.fit()
+    assert resumed.step == full.step == 4
+    for (name, a), b in zip(full.model.state_dict().items(), resumed.model.state_dict().values()):
+        assert torch.allclose(a.float(), b.float(), atol=1e-6), name
+    rows = (tmp_path / "full" / "log.csv").read_text().splitlines()
+    assert len(rows) == 5  # header + 4 steps
+    val = [json.loads(x) for x in (tmp_path / "full" / "val.jsonl").read_text().splitlines()]
+    assert len(val) == 2 and "final" in val[-1]["val"]
+    assert (tmp_path / "full" / "best.pt").exists() and (tmp_path / "full" / "loss_curve.png").exists()
+
+
+def test_learning_rate_schedule_matches_the_paper():
+    cfg = TrainConfig(lr=5e-4, warmup_steps=0)
+    assert learning_rate(cfg, 0, 10) == 5e-4
+    assert learning_rate(cfg, 19, 10) == 5e-4  # epochs 0 and 1
+    assert learning_rate(cfg, 20, 10) == pytest.approx(5e-4 * 0.9)
+    assert learning_rate(cfg, 45, 10) == pytest.approx(5e-4 * 0.81)
+
+
+def test_export_loads_strictly_and_reproduces_outputs(tmp_path):
+    from raymvs_cli.models.raymvsnet import RayMVSNet
+
+    torch.manual_seed(0)
+    model = RayMVSNet(ModelConfig(**SMALL)).eval()
+    for p in model.parameters():
+        p.data.add_(0.01 * torch.randn_like(p))
+    export_weights(tmp_path / "w.pt", model, {"note": "test"})
+    loaded, meta = load_weights(tmp_path / "w.pt")
+    assert meta["note"] == "test"
+    images = torch.rand(1, 3, 3, 32, 48)
+    K = torch.tensor([[40.0, 0, 24], [0, 40.0, 16], [0, 0, 1]]).expand(1, 3, 3, 3)
+    T = torch.eye(4).expand(1, 3, 4, 4).clone()
+    T[0, 1, 0, 3], T[0, 2, 0, 3] = -0.2, 0.2
+    args = (images, K, T, torch.tensor([2.0]), torch.tensor([6.0]))
+    with torch.inference_mode():
+        a, b = model(*args), loaded(*args)
+    assert torch.equal(a["depth"], b["depth"]) and torch.equal(a["sdf"], b["sdf"])
+
+
+def test_corrupt_or_mismatched_weights_give_clear_errors(tmp_path):
+    from raymvs_cli.errors import RaymvsError
+
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(RaymvsError, match="bad.pt"):
+        load_weights(bad)
+    torch.save({"model": {"x": torch.zeros(1)}, "model_config": {}}, tmp_path / "m.pt")
+    with pytest.raises(RaymvsError, match="do not match"):
+        load_weights(tmp_path / "m.pt")
+    with pytest.raises(RaymvsError, match="not found"):
+        load_weights(tmp_path / "missing.pt")
+
+
+def test_train_cli_runs_and_rejects_typos(mini_dtu, tmp_path):
+    from raymvs_cli.cli import cli
+
+    runner = CliRunner()
+    res = runner.invoke(cli, ["train", "--dataset", "dtu", "--data-root", str(mini_dtu),
+                              "--model-option", "ray_modle=lstm", "--out", str(tmp_path / "r")])
+    assert res.exit_code != 0 and "ray_modle" in str(res.exception or res.output)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[train]\nbatch_size = 1\nsteps_per_epoch = 1\nepochs = 1\nworkers = 0\n"
+                   "precision = 'fp32'\nval_samples = 1\nval_rays = 64\nrays_per_sample = 64\n"
+                   "[model]\nunet_base_channels = 8\nnum_depth = 16\n")
+    res = runner.invoke(cli, ["train", "--dataset", "dtu", "--data-root", str(mini_dtu),
+                              "--config", str(cfg), "--crop", "128x160", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "r" / "last.pt").exists() and (tmp_path / "r" / "epoch_000.pt").exists()
+    res = runner.invoke(cli, ["train", "--resume", str(tmp_path / "r"), "--epochs", "2"])
+    assert res.exit_code == 0, res.output
+    assert len((tmp_path / "r" / "val.jsonl").read_text().splitlines()) == 2
