@@ -135,6 +135,7 @@ class RayMVSNet(nn.Module):
         depth_max: torch.Tensor,
         uv: torch.Tensor,
         coarse_noise: float = 0.0,
+        center: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Ray-based 1D implicit field for the reference rays through pixels ``uv``.
 
@@ -145,6 +146,9 @@ class RayMVSNet(nn.Module):
             depth_min, depth_max: (B,).
             uv: (B, R, 2) reference pixel coordinates of the rays.
             coarse_noise: std of Gaussian noise added to the coarse depth, in coarse intervals.
+            center: optional (B, R) sampling centres replacing the coarse depth where finite
+                (training curriculum: centres near the GT depth, so the ray stage learns while
+                the coarse stage is still poor).
         Returns (each (B, R) unless noted): "depth" (from l), "depth_sdf" (zero crossing of the
         SDF), "l", "sdf" (B, R, K) or absent, "ray_start", "ray_end", "coarse_depth",
         "coarse_confidence", "interval", "confidence".
@@ -156,9 +160,12 @@ class RayMVSNet(nn.Module):
         maps = torch.stack([coarse["depth"], coarse["confidence"], coarse["std"]], 1)
         d_c, conf_c, std_c = sample_map(maps.float(), uv.float()).unbind(1)  # (B, R)
         d_c = d_c.detach()
+        d_coarse = d_c
         interval = hypothesis_interval(d_c, depth_min, depth_max, cfg.num_depth, cfg.depth_spacing)
         if coarse_noise > 0:
             d_c = d_c + torch.randn_like(d_c) * coarse_noise * interval
+        if center is not None:
+            d_c = torch.where(torch.isfinite(center), center.to(d_c.dtype), d_c)
         delta = cfg.sample_half_range * interval
         if cfg.uncertainty_widening > 0:
             delta = torch.maximum(delta, cfg.uncertainty_widening * std_c.detach())
@@ -221,7 +228,7 @@ class RayMVSNet(nn.Module):
             "depth": start + l * span,
             "ray_start": start,
             "ray_end": end,
-            "coarse_depth": d_c,
+            "coarse_depth": d_coarse,
             "coarse_confidence": conf_c,
             "interval": interval,
         }

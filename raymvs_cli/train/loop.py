@@ -73,6 +73,10 @@ class TrainConfig:
     """Extra sampling weight of rays whose coarse depth is more than 2 intervals off."""
     coarse_noise: float = 0.5
     """Std of the Gaussian noise on the coarse depth, in coarse intervals (paper section 4.4)."""
+    teacher_fraction: float = 0.5
+    """Fraction of training rays sampled around the GT depth (offset uniformly within +-0.9
+    delta) instead of the coarse depth: the ray stage learns to find the zero crossing anywhere
+    in its range from the first step, without waiting for the coarse stage to converge."""
     loss: LossWeights = field(default_factory=LossWeights)
     """Loss weights."""
     grad_clip: float = 5.0
@@ -274,20 +278,26 @@ class Trainer:
                     dev
                 )
         uv = torch.stack([idx % W, idx // W], -1).float()
+        gt_rays = gt.reshape(B, -1).gather(1, idx)
+        center = None
+        if train and cfg.teacher_fraction > 0:
+            iv = hypothesis_interval(
+                gt_rays.clamp(min=1e-6), dmin, dmax, self.model_cfg.num_depth,
+                self.model_cfg.depth_spacing,
+            )
+            half = self.model_cfg.sample_half_range * iv
+            offset = (torch.rand(gt_rays.shape, generator=self.generator) * 2 - 1).to(dev)
+            center = gt_rays + 0.9 * half * offset
+            pick = torch.rand(gt_rays.shape, generator=self.generator).to(dev)
+            pick = (pick < cfg.teacher_fraction) & (gt_rays > 0)
+            center = torch.where(pick, center, torch.full_like(center, math.nan))
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=use_bf16):
             out = m.ray_stage(
-                feats["full"],
-                K,
-                T,
-                coarse,
-                dmin,
-                dmax,
-                uv,
-                cfg.coarse_noise if train else 0.0,
+                feats["full"], K, T, coarse, dmin, dmax, uv,
+                cfg.coarse_noise if train else 0.0, center,
             )
         out = {k: v.float() for k, v in out.items()}
         out["coarse_depth_map"] = coarse["depth"].float()
-        gt_rays = gt.reshape(B, -1).gather(1, idx)
         gt_coarse = gt[:, ::4, ::4]
         out["coarse_depth_map"] = out["coarse_depth_map"][
             :, : gt_coarse.shape[1], : gt_coarse.shape[2]
