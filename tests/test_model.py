@@ -1,4 +1,4 @@
-"""RayMVSNet: shapes, gradients, sampling geometry, chunking, determinism, ablations, overfitting."""
+"""RayMVSNet: shapes, gradients, sampling geometry, chunking, determinism, ablations, overfit."""
 
 import numpy as np
 import pytest
@@ -8,8 +8,8 @@ from raymvs_cli.geometry import fetch_point_features
 from raymvs_cli.models.config import ModelConfig
 from raymvs_cli.models.cost_volume import regress_depth
 from raymvs_cli.models.losses import raymvsnet_loss, sdf_ground_truth
-from raymvs_cli.models.raymvsnet import RayMVSNet
 from raymvs_cli.models.ray_field import sdf_zero_crossing
+from raymvs_cli.models.raymvsnet import RayMVSNet
 
 
 def look_at(center, target):
@@ -28,9 +28,16 @@ def look_at(center, target):
 def toy_batch(B=1, V=3, H=40, W=56, seed=0):
     g = torch.Generator().manual_seed(seed)
     K = torch.tensor([[50.0, 0, W / 2], [0, 50.0, H / 2], [0, 0, 1]]).expand(B, V, 3, 3).clone()
-    T = torch.stack(
-        [torch.tensor(look_at([0.3 * v, 0.05 * v, 0], [0, 0, 5]), dtype=torch.float32) for v in range(V)]
-    ).expand(B, V, 4, 4).clone()
+    T = (
+        torch.stack(
+            [
+                torch.tensor(look_at([0.3 * v, 0.05 * v, 0], [0, 0, 5]), dtype=torch.float32)
+                for v in range(V)
+            ]
+        )
+        .expand(B, V, 4, 4)
+        .clone()
+    )
     images = torch.rand(B, V, 3, H, W, generator=g)
     return images, K, T, torch.full((B,), 3.0), torch.full((B,), 7.0)
 
@@ -44,7 +51,9 @@ def test_forward_shapes_any_size_and_padding():
     assert out["sdf"].shape == (1, 16, 37, 53)
     assert out["coarse_depth"].shape == (1, 10, 14)
     assert torch.isfinite(out["depth"]).all()
-    assert ((out["depth"] >= out["ray_start"] - 1e-4) & (out["depth"] <= out["ray_end"] + 1e-4)).all()
+    assert (
+        (out["depth"] >= out["ray_start"] - 1e-4) & (out["depth"] <= out["ray_end"] + 1e-4)
+    ).all()
     assert ((out["confidence"] >= 0) & (out["confidence"] <= 1)).all()
 
 
@@ -58,7 +67,9 @@ def test_every_parameter_gets_a_gradient():
     gtc = torch.full(out["coarse_depth"].shape, 5.0)
     loss = raymvsnet_loss(out, gt, gtc, (dmax - dmin) / 47)
     loss["total"].backward()
-    missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    missing = [
+        n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0
+    ]
     assert missing == []
 
 
@@ -98,8 +109,14 @@ def test_ablations_forward_backward(overrides):
     loss["total"].backward()
     assert torch.isfinite(loss["total"])
     # without 2D image features the full-resolution branch of the U-Net is unused by design
-    unused = tuple(f"feature_net.{m}" for m in ("deconv2", "fuse2", "deconv3", "out_full")) if not model.config.use_image_feature else ()
-    missing = [n for n, p in model.named_parameters() if p.grad is None and not n.startswith(unused)]
+    unused = (
+        tuple(f"feature_net.{m}" for m in ("deconv2", "fuse2", "deconv3", "out_full"))
+        if not model.config.use_image_feature
+        else ()
+    )
+    missing = [
+        n for n, p in model.named_parameters() if p.grad is None and not n.startswith(unused)
+    ]
     assert missing == []
 
 
@@ -125,7 +142,10 @@ def test_epipolar_fetch_matches_across_views_at_true_depth():
     at a wrong depth they do not."""
     H, W = 48, 64
     K = torch.tensor([[[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]]]).double()
-    Ts = [torch.tensor(look_at([0.3 * v, 0.0, 0.0], [0.3 * v, 0.0, 5.0])).double()[None] for v in range(3)]
+    Ts = [
+        torch.tensor(look_at([0.3 * v, 0.0, 0.0], [0.3 * v, 0.0, 5.0])).double()[None]
+        for v in range(3)
+    ]
 
     def tex(x, y):
         return torch.sin(3.1 * x) * torch.cos(2.3 * y) + 0.5 * torch.sin(7.0 * x + 4.0 * y)
@@ -136,10 +156,12 @@ def test_epipolar_fetch_matches_across_views_at_true_depth():
         xc = (u - 31.5) / 60 * 5 - T[0, 0, 3]
         yc = (v - 23.5) / 60 * 5
         feats.append(tex(xc, yc)[None, None])
-    ys, xs = torch.meshgrid(torch.linspace(-1, 1, 8).double(), torch.linspace(-1, 1, 8).double(), indexing="ij")
+    ys, xs = torch.meshgrid(
+        torch.linspace(-1, 1, 8).double(), torch.linspace(-1, 1, 8).double(), indexing="ij"
+    )
     for depth, expect_match in ((5.0, True), (5.6, False)):
         pts = torch.stack([xs, ys, torch.full_like(xs, depth)], -1).reshape(1, 64, 1, 3)
-        vals = [fetch_point_features(f, K, T, pts)[0][..., 0] for f, T in zip(feats, Ts)]
+        vals = [fetch_point_features(f, K, T, pts)[0][..., 0] for f, T in zip(feats, Ts, strict=True)]
         spread = (vals[1] - vals[0]).abs().mean() + (vals[2] - vals[0]).abs().mean()
         if expect_match:
             assert spread < 0.02
@@ -166,13 +188,19 @@ def test_overfit_one_small_scene_final_beats_coarse():
     from raymvs_cli.train.loop import TrainConfig, Trainer
 
     torch.manual_seed(0)
-    scene = generate_scene(3, SynthConfig(views=3, width=160, height=128, supersample=1, layout="dtu"))
+    scene = generate_scene(
+        3, SynthConfig(views=3, width=160, height=128, supersample=1, layout="dtu")
+    )
     ids = [0] + [i for i, _ in scene.pairs[0][:2]]
     gt = scene.depths[0]
     batch = {
-        "images": torch.from_numpy(np.stack([scene.images[i] for i in ids]).transpose(0, 3, 1, 2) / 255.0).float()[None],
+        "images": torch.from_numpy(
+            np.stack([scene.images[i] for i in ids]).transpose(0, 3, 1, 2) / 255.0
+        ).float()[None],
         "K": torch.tensor(np.stack([scene.views[i].K for i in ids]), dtype=torch.float32)[None],
-        "cam_from_world": torch.tensor(np.stack([scene.views[i].cam_from_world for i in ids]), dtype=torch.float32)[None],
+        "cam_from_world": torch.tensor(
+            np.stack([scene.views[i].cam_from_world for i in ids]), dtype=torch.float32
+        )[None],
         "depth_min": torch.tensor([scene.views[0].depth_min], dtype=torch.float32),
         "depth_max": torch.tensor([scene.views[0].depth_max], dtype=torch.float32),
         "depth": torch.from_numpy(gt)[None],
@@ -185,7 +213,9 @@ def test_overfit_one_small_scene_final_beats_coarse():
         def __len__(self):
             return 1
 
-    cfg = TrainConfig(lr=2e-3, warmup_steps=0, rays_per_sample=1024, precision="fp32", coarse_noise=0.0)
+    cfg = TrainConfig(
+        lr=2e-3, warmup_steps=0, rays_per_sample=1024, precision="fp32", coarse_noise=0.0
+    )
     trainer = Trainer("unused", OneSample(), None, cfg, ModelConfig())
     first = trainer.train_step(batch)
     hist = [trainer.train_step(batch) for _ in range(250)]

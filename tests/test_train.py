@@ -2,7 +2,6 @@
 
 import json
 
-import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
@@ -22,31 +21,59 @@ def mini_dtu(tmp_path_factory):
     from raymvs_cli.synthetic.generate import SynthConfig, generate_scene
 
     root = tmp_path_factory.mktemp("dtu")
-    cfg = SynthConfig(views=3, width=640, height=512, supersample=1, layout="dtu",
-                      scale_range=(1.0, 1.0), num_objects=(2, 3))
+    cfg = SynthConfig(
+        views=3,
+        width=640,
+        height=512,
+        supersample=1,
+        layout="dtu",
+        scale_range=(1.0, 1.0),
+        num_objects=(2, 3),
+    )
     scene = generate_scene(5, cfg)
     pairs = {v: [(s, 1.0) for s in range(3) if s != v] for v in range(3)}
     dtu_io.write_dtu_cameras(root, scene.views, pairs)
     for scan in (2, 3):
         for v in range(3):
-            dtu_io.write_dtu_sample(root, scan, v, scene.images[v], scene.depths[v], write_raw=False)
+            dtu_io.write_dtu_sample(
+                root, scan, v, scene.images[v], scene.depths[v], write_raw=False
+            )
     return root
 
 
 def _trainer(root, run_dir, **over):
-    cfg = TrainConfig(**{**dict(batch_size=1, crop=(128, 160), rays_per_sample=256, workers=0,
-                                val_samples=1, val_rays=256, checkpoint_every=2, log_every=1,
-                                epochs=2, steps_per_epoch=2, warmup_steps=0, precision="fp32"),
-                         **over})
-    train = MVSDataset(root, "dtu", "train", views=3, crop=cfg.crop, lights=(0,), full_res_depth=False)
-    val = MVSDataset(root, "dtu", "val", views=3, crop=cfg.crop, augment=False, lights=(0,),
-                     full_res_depth=False)
+    cfg = TrainConfig(
+        **{
+            **dict(
+                batch_size=1,
+                crop=(128, 160),
+                rays_per_sample=256,
+                workers=0,
+                val_samples=1,
+                val_rays=256,
+                checkpoint_every=2,
+                log_every=1,
+                epochs=2,
+                steps_per_epoch=2,
+                warmup_steps=0,
+                precision="fp32",
+            ),
+            **over,
+        }
+    )
+    train = MVSDataset(
+        root, "dtu", "train", views=3, crop=cfg.crop, lights=(0,), full_res_depth=False
+    )
+    val = MVSDataset(
+        root, "dtu", "val", views=3, crop=cfg.crop, augment=False, lights=(0,), full_res_depth=False
+    )
     return Trainer(run_dir, train, val, cfg, ModelConfig(**SMALL))
 
 
 def test_dtu_layout_dataset_items(mini_dtu):
-    ds = MVSDataset(mini_dtu, "auto", "train", views=3, crop=(128, 160), lights=(0,),
-                    full_res_depth=False)
+    ds = MVSDataset(
+        mini_dtu, "auto", "train", views=3, crop=(128, 160), lights=(0,), full_res_depth=False
+    )
     assert ds.layout == "dtu" and len(ds) == 3  # scan 2 only, 3 reference views, 1 light
     item = ds[0]
     assert item["images"].shape == (3, 3, 128, 160)
@@ -97,13 +124,17 @@ def test_resume_continues_the_exact_schedule(mini_dtu, tmp_path):
     )
     resumed.fit()
     assert resumed.step == full.step == 4
-    for (name, a), b in zip(full.model.state_dict().items(), resumed.model.state_dict().values()):
+    for (name, a), b in zip(
+        full.model.state_dict().items(), resumed.model.state_dict().values(), strict=True
+    ):
         assert torch.allclose(a.float(), b.float(), atol=1e-6), name
     rows = (tmp_path / "full" / "log.csv").read_text().splitlines()
     assert len(rows) == 5  # header + 4 steps
     val = [json.loads(x) for x in (tmp_path / "full" / "val.jsonl").read_text().splitlines()]
     assert len(val) == 2 and "final" in val[-1]["val"]
-    assert (tmp_path / "full" / "best.pt").exists() and (tmp_path / "full" / "loss_curve.png").exists()
+    assert (tmp_path / "full" / "best.pt").exists() and (
+        tmp_path / "full" / "loss_curve.png"
+    ).exists()
 
 
 def test_learning_rate_schedule_matches_the_paper():
@@ -152,15 +183,43 @@ def test_train_cli_runs_and_rejects_typos(mini_dtu, tmp_path):
     from raymvs_cli.cli import cli
 
     runner = CliRunner()
-    res = runner.invoke(cli, ["train", "--dataset", "dtu", "--data-root", str(mini_dtu),
-                              "--model-option", "ray_modle=lstm", "--out", str(tmp_path / "r")])
+    res = runner.invoke(
+        cli,
+        [
+            "train",
+            "--dataset",
+            "dtu",
+            "--data-root",
+            str(mini_dtu),
+            "--model-option",
+            "ray_modle=lstm",
+            "--out",
+            str(tmp_path / "r"),
+        ],
+    )
     assert res.exit_code != 0 and "ray_modle" in str(res.exception or res.output)
     cfg = tmp_path / "c.toml"
-    cfg.write_text("[train]\nbatch_size = 1\nsteps_per_epoch = 1\nepochs = 1\nworkers = 0\n"
-                   "precision = 'fp32'\nval_samples = 1\nval_rays = 64\nrays_per_sample = 64\n"
-                   "[model]\nunet_base_channels = 8\nnum_depth = 16\n")
-    res = runner.invoke(cli, ["train", "--dataset", "dtu", "--data-root", str(mini_dtu),
-                              "--config", str(cfg), "--crop", "128x160", "--out", str(tmp_path / "r")])
+    cfg.write_text(
+        "[train]\nbatch_size = 1\nsteps_per_epoch = 1\nepochs = 1\nworkers = 0\n"
+        "precision = 'fp32'\nval_samples = 1\nval_rays = 64\nrays_per_sample = 64\n"
+        "[model]\nunet_base_channels = 8\nnum_depth = 16\n"
+    )
+    res = runner.invoke(
+        cli,
+        [
+            "train",
+            "--dataset",
+            "dtu",
+            "--data-root",
+            str(mini_dtu),
+            "--config",
+            str(cfg),
+            "--crop",
+            "128x160",
+            "--out",
+            str(tmp_path / "r"),
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert (tmp_path / "r" / "last.pt").exists() and (tmp_path / "r" / "epoch_000.pt").exists()
     res = runner.invoke(cli, ["train", "--resume", str(tmp_path / "r"), "--epochs", "2"])

@@ -20,23 +20,23 @@ import platform
 import shutil
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
+import tomllib
 import torch
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from raymvs_cli.io.pfm import read_pfm  # noqa: E402
+from raymvs_cli.inference import predict_depth  # noqa: E402
 from raymvs_cli.io.images import read_image  # noqa: E402
+from raymvs_cli.io.pfm import read_pfm  # noqa: E402
 from raymvs_cli.io.scene import load_mvsnet_scene  # noqa: E402
 from raymvs_cli.metrics import depth_metrics, format_depth_table, merge_depth_metrics  # noqa: E402
 from raymvs_cli.models.config import ModelConfig  # noqa: E402
 from raymvs_cli.train.loop import TrainConfig, Trainer, build_datasets  # noqa: E402
 from raymvs_cli.weights import DEFAULT_WEIGHTS, export_weights, load_weights  # noqa: E402
-from raymvs_cli.inference import predict_depth  # noqa: E402
 
 log = logging.getLogger("recipe")
 
@@ -47,7 +47,11 @@ def render(root: Path, n: int, views: int, seed: int, width: int, height: int, *
     cfg = SynthConfig(views=views, width=width, height=height, **kw)
     t = time.time()
     generate_dataset(
-        root, n, seed, cfg, workers=2,
+        root,
+        n,
+        seed,
+        cfg,
+        workers=2,
         progress=lambda task, d, tot: log.info("rendered %d/%d scenes into %s", d, tot, root),
     )
     log.info("rendering %s took %.1f s", root, time.time() - t)
@@ -75,8 +79,14 @@ def final_evaluation(weights: Path, val_root: Path, views: int, max_refs: int) -
         interval = (v.depth_max - v.depth_min) / (model.config.num_depth - 1)
         for name, key in (("coarse", "coarse_depth"), ("final", "depth"), ("sdf", "depth_sdf")):
             per[name].append(depth_metrics(out[key], gt, interval=interval))
-        log.info("eval %s view %d: coarse MAE %.3f final MAE %.3f (%.1f s)", scene_dir.name, ref,
-                 per["coarse"][-1]["mae"], per["final"][-1]["mae"], seconds[-1])
+        log.info(
+            "eval %s view %d: coarse MAE %.3f final MAE %.3f (%.1f s)",
+            scene_dir.name,
+            ref,
+            per["coarse"][-1]["mae"],
+            per["final"][-1]["mae"],
+            seconds[-1],
+        )
     res = {k: merge_depth_metrics(v) for k, v in per.items()}
     res["seconds_per_view"] = float(np.median(seconds))
     res["evaluated"] = [f"{s.name}:{r}" for s, r in refs]
@@ -97,18 +107,41 @@ def main() -> None:
     t0 = time.time()
 
     train_root, val_root = work / "train_data", work / "val_data"
-    render(train_root, d["train_scenes"], d["train_views"], d["train_seed"], d["width"],
-           d["height"], layout="random", texture_split="train", gt_points=False)
-    render(val_root, d["val_scenes"], d["val_views"], d["val_seed"], d["width"], d["height"],
-           layout="dtu", texture_split="test", scale_range=(1.0, 1.0), gt_points=False)
+    render(
+        train_root,
+        d["train_scenes"],
+        d["train_views"],
+        d["train_seed"],
+        d["width"],
+        d["height"],
+        layout="random",
+        texture_split="train",
+        gt_points=False,
+    )
+    render(
+        val_root,
+        d["val_scenes"],
+        d["val_views"],
+        d["val_seed"],
+        d["width"],
+        d["height"],
+        layout="dtu",
+        texture_split="test",
+        scale_range=(1.0, 1.0),
+        gt_points=False,
+    )
     t_data = time.time() - t0
 
     cfg = TrainConfig.from_dict(conf["train"])
     model_cfg = ModelConfig.from_dict(conf.get("model", {}))
     run = work / "run"
     train_set, val_set = build_datasets(train_root, "mvsnet", cfg, val_root)
-    meta = {"data_root": str(train_root), "val_root": str(val_root), "layout": "mvsnet",
-            "dataset": "synthetic"}
+    meta = {
+        "data_root": str(train_root),
+        "val_root": str(val_root),
+        "layout": "mvsnet",
+        "dataset": "synthetic",
+    }
     trainer = Trainer(run, train_set, val_set, cfg, model_cfg, meta)
     if (run / "last.pt").exists():
         trainer.load(run / "last.pt")
@@ -117,8 +150,15 @@ def main() -> None:
 
     def on_step(r: dict) -> None:
         if r["step"] % 25 == 0:
-            log.info("step %d/%d loss %.4f err coarse %.3f final %.3f int (%.2f it/s)", r["step"],
-                     r["total_steps"], r["total"], r["err_coarse_int"], r["err_final_int"], r["it_s"])
+            log.info(
+                "step %d/%d loss %.4f err coarse %.3f final %.3f int (%.2f it/s)",
+                r["step"],
+                r["total_steps"],
+                r["total"],
+                r["err_coarse_int"],
+                r["err_final_int"],
+                r["it_s"],
+            )
 
     result = trainer.fit(on_step)
     t_train = time.time() - t1
@@ -130,8 +170,12 @@ def main() -> None:
     t_eval = time.time() - t2
     from rich.console import Console
 
-    Console().print(format_depth_table({k: final[k] for k in ("coarse", "final", "sdf")},
-                                       title="held-out synthetic scenes, 640x512, 5 views"))
+    Console().print(
+        format_depth_table(
+            {k: final[k] for k in ("coarse", "final", "sdf")},
+            title="held-out synthetic scenes, 640x512, 5 views",
+        )
+    )
     model, _ = load_weights(best)
     meta_out = {
         "recipe": "python weights_recipe/recipe.py",
@@ -143,15 +187,23 @@ def main() -> None:
         "val_history": result["history"],
         "machine": f"{platform.machine()} {platform.processor()} {torch.get_num_threads()} threads",
         "torch": torch.__version__,
-        "timings_s": {"data": t_data, "train": t_train, "final_eval": t_eval,
-                      "total": time.time() - t0},
+        "timings_s": {
+            "data": t_data,
+            "train": t_train,
+            "final_eval": t_eval,
+            "total": time.time() - t0,
+        },
     }
     export_weights(args.export, model, meta_out)
     (HERE / "results.json").write_text(json.dumps(meta_out, indent=2, default=float))
     if (run / "loss_curve.png").exists():
         shutil.copy(run / "loss_curve.png", HERE / "loss_curve.png")
-    log.info("exported %s (%.1f MB); total %.1f min", args.export,
-             args.export.stat().st_size / 1e6, (time.time() - t0) / 60)
+    log.info(
+        "exported %s (%.1f MB); total %.1f min",
+        args.export,
+        args.export.stat().st_size / 1e6,
+        (time.time() - t0) / 60,
+    )
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ class ModelConfig:
     num_samples: int = 16
     """K: points sampled on each reference ray around the coarse depth (paper: 16)."""
     sample_half_range: float = 2.0
-    """delta, in units of the coarse depth interval: samples span d_c +- delta (paper: 20 mm on DTU)."""
+    """delta in coarse depth intervals: samples span d_c +- delta (paper: 20 mm on DTU)."""
     uncertainty_widening: float = 0.0
     """If > 0, delta per ray = max(delta, this x coarse standard deviation)."""
     transformer_layers: int = 4
@@ -42,7 +42,7 @@ class ModelConfig:
     mlp_hidden: int = 32
     """Hidden width of the 4-layer MLP_s and MLP_l heads."""
     ray_model: str = "lstm"
-    """Ray aggregation: 'lstm' (paper), 'transformer', 'avgpool', 'maxpool' (paper Table 3)."""
+    """Ray aggregation: 'lstm' (paper), 'transformer', 'avgpool', 'maxpool' (Table 3)."""
     use_epipolar_transformer: bool = True
     """False: aggregate fetched features by plain mean/variance (Table 3 'w/o epipolar transformer')."""
     use_image_feature: bool = True

@@ -1,9 +1,9 @@
 """RayField: the ray-based 1D implicit field (paper section 3.3).
 
 Steps, for every reference ray with K hypothesised points in order of increasing depth:
-1. Ray model: an LSTM (hidden 50, eq. 4, c_0 = h_0 = 0) reads the point features F_k sequentially;
-   its final cell state c_K is the ray feature. Ablations (Table 3): a transformer over the K points,
-   or average / max pooling.
+1. Ray model: an LSTM (hidden 50, eq. 4, c_0 = h_0 = 0) reads the point features F_k
+   sequentially; its final cell state c_K is the ray feature. Ablations (Table 3): a
+   transformer over the K points, or average / max pooling.
 2. MLP_s([c_K, F_k, k/K]) -> normalised SDF s_k in [-1, 1] per point (eq. 5), positive beyond the
    surface.
 3. MLP_l(c_K) -> zero-crossing position l in [0, 1] on the normalised ray (eq. 6); the depth is

@@ -47,7 +47,7 @@ def quarter_intrinsics(K: torch.Tensor) -> torch.Tensor:
 
 
 def sample_map(maps: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """Bilinear lookup of 1/4-resolution maps (B, C, h, w) at full-res pixels uv (B, R, 2) -> (B, C, R).
+    """Bilinear lookup of 1/4-res maps (B, C, h, w) at full-res pixels uv (B, R, 2) -> (B, C, R).
 
     Border padding: full-res pixels beyond the last coarse centre take the edge value.
     """

@@ -8,8 +8,8 @@ Steps per iteration:
 4. Multi-task loss (models/losses.py), Adam, learning rate x ``lr_decay`` every ``lr_decay_every``
    epochs (paper: 5e-4, x0.9 every 2 epochs).
 
-Run folder: ``last.pt`` (resumable, written every ``checkpoint_every`` steps, at each epoch end and on
-Ctrl-C), ``epoch_XXX.pt``, ``best.pt`` (best validation final-depth MAE in intervals), ``log.csv``
+Run folder: ``last.pt`` (resumable, written every ``checkpoint_every`` steps, at each epoch end
+and on Ctrl-C), ``epoch_XXX.pt``, ``best.pt`` (best validation final-depth MAE in intervals), ``log.csv``
 (per logged step), ``val.jsonl`` (per epoch), ``loss_curve.png``, ``config.json``.
 """
 
@@ -282,7 +282,10 @@ class Trainer:
         center = None
         if train and cfg.teacher_fraction > 0:
             iv = hypothesis_interval(
-                gt_rays.clamp(min=1e-6), dmin, dmax, self.model_cfg.num_depth,
+                gt_rays.clamp(min=1e-6),
+                dmin,
+                dmax,
+                self.model_cfg.num_depth,
                 self.model_cfg.depth_spacing,
             )
             half = self.model_cfg.sample_half_range * iv
@@ -293,8 +296,15 @@ class Trainer:
             center = torch.where(pick, center, torch.full_like(center, math.nan))
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=use_bf16):
             out = m.ray_stage(
-                feats["full"], K, T, coarse, dmin, dmax, uv,
-                cfg.coarse_noise if train else 0.0, center,
+                feats["full"],
+                K,
+                T,
+                coarse,
+                dmin,
+                dmax,
+                uv,
+                cfg.coarse_noise if train else 0.0,
+                center,
             )
         out = {k: v.float() for k, v in out.items()}
         out["coarse_depth_map"] = coarse["depth"].float()
@@ -476,7 +486,7 @@ def plot_loss_curve(run_dir: Path) -> Path:
         for name in ("coarse", "final", "sdf"):
             pts = [(r["step"], r["val"][name]["mae_int"]) for r in recs if r.get("val")]
             if pts:
-                axes[1].plot(*zip(*pts), marker="o", label=f"val {name}")
+                axes[1].plot(*zip(*pts, strict=True), marker="o", label=f"val {name}")
     axes[1].set_yscale("log")
     axes[1].set_xlabel("step")
     axes[1].set_title("depth error (coarse intervals)")

@@ -1,0 +1,380 @@
+"""Depth and fused-cloud quality on held-out synthetic DTU-like scenes (millimetres, 640x512).
+
+Usage::
+
+    python benchmarks/bench_quality.py [--seeds 102 103 104] [--views 20] [--ref-views 4]
+                                       [--depth-views 5] [--max-size N] [--preset default]
+                                       [--threads 2] [--weights PATH] [--out JSON] [--quick]
+
+Scenes: ``generate_scene(seed, SynthConfig(views, 640, 512, texture_split="test",
+scale_range=(1, 1)))`` - seeds the weights never saw (checked against the weights' recipe
+metadata), photo textures held out from training, cached under ``benchmarks/_data/scenes/``.
+
+(a) Depth: on ``--ref-views`` reference views per scene (spread over the rig), each with its
+    best ``--depth-views - 1`` GT sources (``pair.txt``), ``raymvs_cli.inference.predict_depth``;
+    the coarse depth (upsampled 1/4 map), the final ray-field depth (``l``) and the SDF zero
+    crossing are scored with ``raymvs_cli.metrics.depth_metrics`` against the exact GT depth:
+    thresholds 1, 2, 4 mm and 1, 2 coarse depth intervals; pixel-weighted over all views.
+(b) Fused cloud: ``raymvs_cli.pipeline.reconstruct`` twice per scene, with the GT cameras
+    (``mvsnet_scene=``) and from the images alone (SfM). The SfM cameras (``work/views.json``)
+    are aligned to the GT cameras by a Umeyama similarity on the camera centres
+    (``raymvs_cli.evaluation.align``) and the SfM cloud is mapped into GT coordinates. Both
+    clouds are scored against the scene's GT points inside its bbox, DTU-style
+    (``evaluate_cloud``: downsample 0.2 mm, max_dist 20 mm, thresholds 1, 2, 4 mm): accuracy,
+    completeness, overall (mm), and the SfM / GT-cameras ratio of accuracy and completeness.
+    Target: SfM no more than 25 % worse, i.e. both ratios <= 1.25.
+
+Prints the tables, writes everything as JSON to ``--out`` (default
+``benchmarks/results/bench_quality.json``, ``..._quick.json`` with ``--quick``). Without shipped
+weights a random network is used and said so: the numbers are then meaningless (smoke test).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from bench_depth import (  # helpers shared by the benchmark scripts
+    apply_defaults,
+    command_line,
+    default_out,
+    load_model,
+    machine_info,
+    make_console,
+    parse_size,
+    quick_help,
+    set_threads,
+    write_json,
+)
+from bench_pipeline import (
+    DATA_DIR,
+    cached_scene,
+    held_out_check,
+    make_predictor,
+    pipeline_config,
+    run_reconstruct,
+    synth_config,
+)
+
+ABS_THRESHOLDS = (1.0, 2.0, 4.0)  # mm, depth maps and clouds
+CLOUD = {"thresholds": ABS_THRESHOLDS, "max_dist": 20.0, "downsample": 0.2}  # DTU, mm
+RATIO_TARGET = 1.25
+DEPTH_KEYS = {"coarse": "coarse_depth", "final": "depth", "sdf": "depth_sdf"}
+# options whose default differs in --quick smoke mode: name -> (default, quick default)
+DEFAULTS = {
+    "seeds": ([102, 103, 104], [102]),
+    "views": (20, 8),
+    "ref_views": (4, 1),
+    "depth_views": (5, 3),
+    "supersample": (2, 1),
+    "max_size": (None, 96),
+    "threads": (2, 1),
+}
+
+
+# ---- (a) depth maps --------------------------------------------------------------------------
+def resize_nearest(depth: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Nearest-neighbour resize with pixel-centre alignment (GT depth to the network size)."""
+    h, w = depth.shape
+    ys = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
+    xs = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
+    return depth[ys[:, None], xs[None, :]]
+
+
+def coarse_interval(model, gt: np.ndarray, depth_min: float, depth_max: float) -> np.ndarray:
+    """(H, W) spacing of the model's coarse depth hypotheses at the GT depth (scene units)."""
+    import torch
+
+    from raymvs_cli.models.cost_volume import hypothesis_interval
+
+    cfg = model.config
+    iv = hypothesis_interval(
+        torch.from_numpy(gt)[None].double(),
+        torch.tensor([depth_min], dtype=torch.float64),
+        torch.tensor([depth_max], dtype=torch.float64),
+        cfg.num_depth,
+        cfg.depth_spacing,
+    )
+    return iv[0].numpy()
+
+
+def evaluate_depth(model, scene_dir: Path, ref_views: int, views: int, max_size: int | None):
+    """Per reference view: depth_metrics of the coarse / final / SDF depth, and the time."""
+    from raymvs_cli.depth import load_image, network_size
+    from raymvs_cli.inference import predict_depth
+    from raymvs_cli.io.pfm import read_pfm
+    from raymvs_cli.io.scene import load_mvsnet_scene
+    from raymvs_cli.metrics import depth_metrics
+
+    scene = load_mvsnet_scene(scene_dir)
+    n = len(scene.views)
+    refs = sorted({int(round(x)) for x in np.linspace(0, n - 1, min(ref_views, n))})
+    per_view = []
+    for ref in refs:
+        ids = [ref, *(j for j, _ in scene.pairs.get(ref, [])[: views - 1])]
+        v = scene.views[ref]
+        w, h = network_size(v.width, v.height, max_size or max(v.width, v.height))
+        imgs = np.stack([load_image(scene.views[i], w, h) for i in ids])
+        K = np.stack([scene.views[i].resized(w, h).K for i in ids])
+        T = np.stack([scene.views[i].cam_from_world for i in ids])
+        t0 = time.perf_counter()
+        out = predict_depth(model, imgs, K, T, v.depth_min, v.depth_max)
+        seconds = time.perf_counter() - t0
+        gt = read_pfm(scene.gt_depth_paths[ref]).astype(np.float64)
+        if gt.shape != (h, w):
+            gt = resize_nearest(gt, w, h)
+        iv = coarse_interval(model, gt, v.depth_min, v.depth_max)
+        metrics = {
+            name: depth_metrics(out[key], gt, interval=iv, abs_thresholds=ABS_THRESHOLDS)
+            for name, key in DEPTH_KEYS.items()
+        }
+        per_view.append(
+            {
+                "scene": scene_dir.name,
+                "ref": ref,
+                "sources": ids[1:],
+                "size": [w, h],
+                "interval_mm": float(np.median(iv[gt > 0])) if (gt > 0).any() else None,
+                "seconds": seconds,
+                "metrics": metrics,
+            }
+        )
+    return per_view
+
+
+# ---- (b) fused clouds ------------------------------------------------------------------------
+def sfm_to_gt(work_dir: Path, scene_dir: Path) -> tuple[np.ndarray, dict[str, float]]:
+    """Similarity gt_from_sfm from the camera centres of the SfM run (views.json) and the GT."""
+    from raymvs_cli.evaluation.align import apply_similarity, decompose_similarity, umeyama
+    from raymvs_cli.io.scene import load_mvsnet_scene
+    from raymvs_cli.pipeline import load_prepared
+
+    est = {v.name: v.center for v in load_prepared(work_dir).views}
+    gt = {v.name: v.center for v in load_mvsnet_scene(scene_dir).views}
+    names = sorted(set(est) & set(gt))
+    if len(names) < 3:
+        raise ValueError(f"only {len(names)} SfM cameras match GT view names, need 3")
+    src = np.stack([est[n] for n in names])
+    dst = np.stack([gt[n] for n in names])
+    T = umeyama(src, dst)
+    res = np.linalg.norm(apply_similarity(src, T) - dst, axis=1)
+    info = {
+        "n_cams": len(names),
+        "scale": decompose_similarity(T)[0],
+        "centre_rms_mm": float(np.sqrt(np.mean(res**2))),
+        "centre_max_mm": float(res.max()),
+    }
+    return T, info
+
+
+def evaluate_clouds(model, scene_dir: Path, config) -> dict[str, Any]:
+    """Both reconstructions of one scene and their cloud scores (see the module docstring)."""
+    from raymvs_cli.errors import RaymvsError
+    from raymvs_cli.evaluation.align import apply_similarity
+    from raymvs_cli.evaluation.cloud import evaluate_cloud
+    from raymvs_cli.io.ply import read_ply
+
+    gt_xyz = read_ply(scene_dir / "gt" / "points.ply")["xyz"]
+    bbox = np.asarray(json.loads((scene_dir / "gt" / "meta.json").read_text())["bbox"])
+    predictor = make_predictor(model)
+    out: dict[str, Any] = {"scene": scene_dir.name, "gt_points": len(gt_xyz)}
+    for mode, gt_cameras in (("gt_cameras", True), ("sfm", False)):
+        work = DATA_DIR / "runs" / "bench_quality" / f"{scene_dir.name}_{mode}"
+        try:
+            summary, wall, ply = run_reconstruct(
+                scene_dir, work, config, predictor, gt_cameras, progress=lambda *a: None
+            )
+        except RaymvsError as exc:
+            out[mode] = {"error": str(exc)}
+            continue
+        xyz = read_ply(ply)["xyz"] if summary.points else np.zeros((0, 3), np.float32)
+        entry: dict[str, Any] = {
+            "seconds": wall,
+            "registered": len(summary.registered),
+            "views_fused": summary.views_fused,
+            "points": summary.points,
+        }
+        if not gt_cameras:
+            try:
+                T, entry["alignment"] = sfm_to_gt(work / "work", scene_dir)
+            except ValueError as exc:
+                out[mode] = {**entry, "error": f"alignment failed: {exc}"}
+                continue
+            xyz = apply_similarity(xyz, T)
+        entry["cloud"] = evaluate_cloud(xyz, gt_xyz, bbox, **CLOUD)
+        out[mode] = entry
+    gt_c, sfm_c = out["gt_cameras"].get("cloud"), out["sfm"].get("cloud")
+    if gt_c and sfm_c:
+        out["ratio"] = {k: ratio(sfm_c[k], gt_c[k]) for k in ("accuracy", "completeness")}
+    return out
+
+
+def ratio(a: float, b: float) -> float:
+    return a / b if b > 0 and np.isfinite(a) and np.isfinite(b) else float("nan")
+
+
+# ---- driver ----------------------------------------------------------------------------------
+def parse_args() -> argparse.Namespace:
+    from raymvs_cli.config import PRESETS
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", help="held-out scene seeds (102 103 104)")
+    ap.add_argument("--views", type=int, help="views per scene (20)")
+    ap.add_argument("--ref-views", type=int, help="reference views per scene for (a) (4)")
+    ap.add_argument("--depth-views", type=int, help="views per depth map for (a), ref + src (5)")
+    ap.add_argument("--size", default="640x512", help="image size WxH (640x512)")
+    ap.add_argument("--supersample", type=int, help="renderer anti-aliasing (2)")
+    ap.add_argument("--max-size", type=int, help="network input long side (full image size)")
+    ap.add_argument("--preset", default="default", choices=list(PRESETS), help="preset for (b)")
+    ap.add_argument("--threads", type=int, help="torch / OpenCV / COLMAP threads (2)")
+    ap.add_argument("--weights", help="weights file (default: the shipped weights)")
+    ap.add_argument("--out", type=Path, help="JSON output (default: benchmarks/results/...)")
+    ap.add_argument("--quick", action="store_true", help=quick_help(DEFAULTS))
+    args = ap.parse_args()
+    apply_defaults(args, DEFAULTS)
+    if args.depth_views < 2:
+        ap.error("--depth-views must be >= 2")
+    return args
+
+
+def fmt(v: Any, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "n/a"
+    return f"{v:.{digits}f}"
+
+
+def cloud_table(scenes: list[dict], mean: dict):
+    from rich.table import Table
+
+    table = Table(title="fused cloud vs GT points (mm; DTU-style, 0.2 mm downsample, 20 mm cut)")
+    for col in ("scene", "cameras", "accuracy", "completeness", "overall", "F@2mm", "points"):
+        table.add_column(col, justify="right")
+    table.add_column("SfM/GT acc.", justify="right")
+    table.add_column("SfM/GT comp.", justify="right")
+    table.add_column("SfM registered, align rms", justify="right")
+    for s in [*scenes, mean]:
+        for mode in ("gt_cameras", "sfm"):
+            e = s.get(mode, {})
+            c = e.get("cloud", {})
+            r = s.get("ratio", {}) if mode == "sfm" else {}
+            extra = ""
+            if mode == "sfm" and "alignment" in e:
+                extra = f"{e['registered']}, {fmt(e['alignment']['centre_rms_mm'])} mm"
+            cells = [
+                (f"seed {s['seed']}" if "seed" in s else s["scene"])
+                if mode == "gt_cameras"
+                else "",
+                "GT" if mode == "gt_cameras" else "SfM",
+                *(fmt(c.get(k)) for k in ("accuracy", "completeness", "overall")),
+                fmt(c.get("fscore_2"), 1),
+                f"{e['points']:,}" if "points" in e else e.get("error", "-")[:40],
+                fmt(r.get("accuracy"), 2),
+                fmt(r.get("completeness"), 2),
+                extra,
+            ]
+            table.add_row(*cells)
+    return table
+
+
+def mean_clouds(scenes: list[dict]) -> dict[str, Any]:
+    """Mean accuracy / completeness / overall / F@2 per mode over the scored scenes."""
+    keys = ("accuracy", "completeness", "overall", "fscore_2")
+    ok = [s for s in scenes if s["gt_cameras"].get("cloud") and s["sfm"].get("cloud")]
+    out: dict[str, Any] = {"scene": f"mean ({len(ok)})", "scenes_scored": len(ok)}
+    for mode in ("gt_cameras", "sfm"):
+        out[mode] = {
+            "cloud": {k: float(np.mean([s[mode]["cloud"][k] for s in ok])) for k in keys}
+            if ok
+            else {},
+            "points": int(np.mean([s[mode]["points"] for s in ok])) if ok else 0,
+        }
+    if ok:
+        gt_c, sfm_c = out["gt_cameras"]["cloud"], out["sfm"]["cloud"]
+        out["ratio"] = {k: ratio(sfm_c[k], gt_c[k]) for k in ("accuracy", "completeness")}
+        out["within_target"] = bool(
+            all(np.isfinite(v) and v <= RATIO_TARGET for v in out["ratio"].values())
+        )
+    return out
+
+
+def main() -> None:
+    from raymvs_cli.console import setup_logging
+    from raymvs_cli.metrics import format_depth_table, merge_depth_metrics
+
+    args = parse_args()
+    setup_logging(quiet=True)
+    set_threads(args.threads)
+    console = make_console()
+    width, height = parse_size(args.size)
+    model, weights_info = load_model(args.weights)
+    held_out_check(args.seeds, weights_info)
+    cfg = synth_config(args.views, width, height, args.supersample)
+    config = pipeline_config(args.preset, args.threads, args.max_size)
+
+    depth_views, clouds = [], []
+    for seed in args.seeds:
+        with console.status(f"seed {seed}: scene, depth maps, two reconstructions"):
+            scene_dir = cached_scene(seed, cfg)
+            depth_views += evaluate_depth(
+                model, scene_dir, args.ref_views, args.depth_views, args.max_size
+            )
+            clouds.append({"seed": seed, **evaluate_clouds(model, scene_dir, config)})
+    depth = {
+        name: merge_depth_metrics([v["metrics"][name] for v in depth_views]) for name in DEPTH_KEYS
+    }
+    mean = mean_clouds(clouds)
+
+    console.print(format_depth_table(depth, title="depth maps vs GT (mm)"))
+    intervals = [v["interval_mm"] for v in depth_views if v["interval_mm"]]
+    console.print(
+        f"{len(depth_views)} reference views x {args.depth_views} views, pixel-weighted; "
+        f"1 interval = 1 coarse depth interval (median {fmt(float(np.median(intervals)), 2)} mm)"
+        if intervals
+        else "no reference view has GT depth",
+        highlight=False,
+    )
+    console.print(cloud_table(clouds, mean))
+    if "ratio" in mean:
+        verdict = "[green]met[/green]" if mean["within_target"] else "[red]not met[/red]"
+        console.print(f"target SfM/GT <= {RATIO_TARGET} for accuracy and completeness: {verdict}")
+    console.print(f"weights: {weights_info['description']}", highlight=False)
+    if weights_info["random_init"]:
+        console.print("[yellow]random weights: the quality numbers are meaningless[/yellow]")
+    if args.quick:
+        console.print("[yellow]--quick: smoke-test scenes, not a measurement[/yellow]")
+
+    result = {
+        "benchmark": "bench_quality",
+        "quick": args.quick,
+        "config": {
+            "seeds": args.seeds,
+            "synth": asdict(cfg),
+            "ref_views": args.ref_views,
+            "depth_views": args.depth_views,
+            "max_size": args.max_size,
+            "preset": args.preset,
+            "threads": args.threads,
+            "cloud_eval": CLOUD,
+            "depth_abs_thresholds_mm": ABS_THRESHOLDS,
+            "ratio_target": RATIO_TARGET,
+        },
+        "weights": weights_info,
+        "machine": machine_info(args.threads),
+        "command": command_line(),
+        "depth": depth,
+        "depth_per_view": depth_views,
+        "clouds": clouds,
+        "clouds_mean": mean,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+    path = write_json(args.out or default_out("bench_quality", args.quick), result)
+    console.print(f"written {path}", highlight=False)
+
+
+if __name__ == "__main__":
+    main()
