@@ -225,3 +225,23 @@ def test_train_cli_runs_and_rejects_typos(mini_dtu, tmp_path):
     res = runner.invoke(cli, ["train", "--resume", str(tmp_path / "r"), "--epochs", "2"])
     assert res.exit_code == 0, res.output
     assert len((tmp_path / "r" / "val.jsonl").read_text().splitlines()) == 2
+
+
+def test_shipped_default_weights_load_strictly_and_run():
+    """The packaged weights load with weights_only=True / strict=True, carry their recipe
+    metadata, and give finite depths inside the sampled ranges."""
+    from raymvs_cli.weights import DEFAULT_WEIGHTS
+
+    assert DEFAULT_WEIGHTS.is_file() and DEFAULT_WEIGHTS.stat().st_size < 20e6
+    model, meta = load_weights(None)
+    assert meta["recipe"].startswith("python weights_recipe/recipe.py")
+    assert {"coarse", "final"} <= set(meta["final_eval"])
+    images = torch.rand(1, 3, 3, 48, 64)
+    K = torch.tensor([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]]).expand(1, 3, 3, 3)
+    T = torch.eye(4).expand(1, 3, 4, 4).clone()
+    T[0, 1, 0, 3], T[0, 2, 0, 3] = -0.3, 0.3
+    with torch.inference_mode():
+        out = model(images, K, T, torch.tensor([3.0]), torch.tensor([8.0]))
+    assert torch.isfinite(out["depth"]).all()
+    assert (out["depth"] >= out["ray_start"] - 1e-4).all()
+    assert (out["depth"] <= out["ray_end"] + 1e-4).all()

@@ -186,7 +186,7 @@ def main() -> None:
         "final_eval": final,
         "val_history": result["history"],
         "machine": f"{platform.machine()} {platform.processor()} {torch.get_num_threads()} threads",
-        "torch": torch.__version__,
+        "torch": str(torch.__version__),
         "timings_s": {
             "data": t_data,
             "train": t_train,

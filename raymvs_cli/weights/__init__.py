@@ -7,6 +7,7 @@ here). Files load with ``weights_only=True`` and ``strict=True``; nothing from a
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -45,7 +46,8 @@ def read_weights_file(path: str | Path) -> dict[str, Any]:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means a corrupt file
-        raise RaymvsError(f"{path}: not a readable raymvs weights file ({exc})") from None
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise RaymvsError(f"{path}: not a readable raymvs weights file ({reason})") from None
     if not isinstance(data, dict) or "model" not in data or "model_config" not in data:
         raise RaymvsError(f"{path}: not a raymvs weights file (no model / model_config entries)")
     return data
@@ -79,6 +81,6 @@ def load_weights(
 def export_weights(path: str | Path, model: RayMVSNet, meta: dict[str, Any]) -> None:
     """Write a compact inference-only weights file (state dict + config + metadata), atomically."""
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    atomic_save_torch(
-        path, {"model": state, "model_config": model.config.to_dict(), "meta": dict(meta)}
-    )
+    # plain JSON types only, so that the file loads with weights_only=True
+    meta = json.loads(json.dumps(dict(meta), default=str))
+    atomic_save_torch(path, {"model": state, "model_config": model.config.to_dict(), "meta": meta})
