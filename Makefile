@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: setup
-	$(BIN)/raymvs reconstruct examples/tabletop/images examples/out/tabletop.ply
+	$(BIN)/raymvs reconstruct examples/tabletop/images examples/out/tabletop.ply --max-size 320
 	$(BIN)/raymvs view examples/out/tabletop.ply --png examples/out/tabletop.png
 
 test: setup
