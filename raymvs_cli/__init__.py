@@ -1,3 +1,3 @@
-"""raymvs: photos -> cameras (SfM) -> per-view depth (RayMVSNet) -> fusion -> coloured point cloud."""
+"""raymvs: photos -> cameras (SfM) -> per-view depth (RayMVSNet) -> fusion -> coloured points."""
 
 __version__ = "0.1.0"

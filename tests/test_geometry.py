@@ -13,21 +13,13 @@ from raymvs_cli.geometry import (
     sample_image,
     unproject_depth,
 )
+from raymvs_cli.synthetic.cameras import look_at as synth_look_at
 from raymvs_cli.types import View
 
 
-def look_at(center, target, up=(0.0, -1.0, 0.0)):
-    c = np.asarray(center, float)
-    z = np.asarray(target, float) - c
-    z /= np.linalg.norm(z)
-    x = np.cross(np.asarray(up, float), z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ c
-    return T
+def look_at(center, target):
+    """cam_from_world looking from ``center`` at ``target``, image y down along world -y."""
+    return synth_look_at(center, target, up=np.array([0.0, 1.0, 0.0]))
 
 
 def test_unproject_identity_hand_computed():

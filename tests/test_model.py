@@ -10,19 +10,12 @@ from raymvs_cli.models.cost_volume import regress_depth
 from raymvs_cli.models.losses import raymvsnet_loss, sdf_ground_truth
 from raymvs_cli.models.ray_field import sdf_zero_crossing
 from raymvs_cli.models.raymvsnet import RayMVSNet
+from raymvs_cli.synthetic.cameras import look_at as synth_look_at
 
 
 def look_at(center, target):
-    c = np.asarray(center, float)
-    z = np.asarray(target, float) - c
-    z /= np.linalg.norm(z)
-    x = np.cross([0.0, -1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z])
-    T[:3, 3] = -T[:3, :3] @ c
-    return T
+    """cam_from_world looking from ``center`` at ``target``, image y down along world -y."""
+    return synth_look_at(center, target, up=np.array([0.0, 1.0, 0.0]))
 
 
 def toy_batch(B=1, V=3, H=40, W=56, seed=0):
@@ -161,7 +154,9 @@ def test_epipolar_fetch_matches_across_views_at_true_depth():
     )
     for depth, expect_match in ((5.0, True), (5.6, False)):
         pts = torch.stack([xs, ys, torch.full_like(xs, depth)], -1).reshape(1, 64, 1, 3)
-        vals = [fetch_point_features(f, K, T, pts)[0][..., 0] for f, T in zip(feats, Ts, strict=True)]
+        vals = [
+            fetch_point_features(f, K, T, pts)[0][..., 0] for f, T in zip(feats, Ts, strict=True)
+        ]
         spread = (vals[1] - vals[0]).abs().mean() + (vals[2] - vals[0]).abs().mean()
         if expect_match:
             assert spread < 0.02

@@ -44,7 +44,7 @@ class ModelConfig:
     ray_model: str = "lstm"
     """Ray aggregation: 'lstm' (paper), 'transformer', 'avgpool', 'maxpool' (Table 3)."""
     use_epipolar_transformer: bool = True
-    """False: aggregate fetched features by plain mean/variance (Table 3 'w/o epipolar transformer')."""
+    """False: plain mean/variance of the fetched features (Table 3 'w/o epipolar transformer')."""
     use_image_feature: bool = True
     """False: drop the 2D image features from F_p ('w/o 2D image feature')."""
     use_volume_feature: bool = True

@@ -4,8 +4,8 @@ Steps, for every hypothesised point p on a reference ray:
 1. Project p into every view and fetch its 2D feature F^I_{i,p} bilinearly
    (geometry.fetch_point_features); views where p is behind the camera or outside the image
    are masked.
-2. Tokens = views: X = Concat(F^I_{1,p}, ..., F^I_{N,p}), embedded to the token width, with a learned
-   embedding marking the reference token.
+2. Tokens = views: X = Concat(F^I_{1,p}, ..., F^I_{N,p}), embedded to the token width, with a
+   learned embedding marking the reference token.
 3. Four layers of S = Softmax(Q K^T / sqrt(d)) V, Z = AddNorm(X, S) = LayerNorm(X + S), a
    feed-forward layer and a second AddNorm (eq. 1-2). Masked views are excluded as keys.
 4. Output F^A_p (one token per view), summarised as [mean(F^A), variance(F^A), F^A_ref] over valid

@@ -9,7 +9,8 @@ Steps per iteration:
    epochs (paper: 5e-4, x0.9 every 2 epochs).
 
 Run folder: ``last.pt`` (resumable, written every ``checkpoint_every`` steps, at each epoch end
-and on Ctrl-C), ``epoch_XXX.pt``, ``best.pt`` (best validation final-depth MAE in intervals), ``log.csv``
+and on Ctrl-C), ``epoch_XXX.pt``, ``best.pt`` (best validation final-depth MAE in intervals),
+``log.csv``
 (per logged step), ``val.jsonl`` (per epoch), ``loss_curve.png``, ``config.json``.
 """
 
