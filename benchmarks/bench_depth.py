@@ -46,6 +46,8 @@ from typing import Any
 
 import numpy as np
 
+from raymvs_cli.synthetic.cameras import look_at as synth_look_at
+
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 DEPTH_RANGE = (500.0, 900.0)  # mm, DTU-like
 PLANE_DEPTH = 700.0  # mm, depth of the plane centre seen by the reference camera
@@ -62,15 +64,7 @@ DEFAULTS = {
 # ---- the synthetic input: cameras and random-texture photos of a plane ----------------------
 def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
     """(4, 4) cam_from_world of a camera at ``center`` looking at ``target`` (y down)."""
-    z = np.asarray(target, float) - center
-    z /= np.linalg.norm(z)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z])
-    T[:3, 3] = -T[:3, :3] @ center
-    return T
+    return synth_look_at(center, target, up=np.array([0.0, -1.0, 0.0]))
 
 
 def random_texture(size: int, rng: np.random.Generator) -> np.ndarray:

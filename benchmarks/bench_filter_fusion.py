@@ -16,21 +16,15 @@ import torch
 from raymvs_cli.config import preset
 from raymvs_cli.filtering import filter_view
 from raymvs_cli.fusion import depth_to_points
+from raymvs_cli.synthetic.cameras import look_at as synth_look_at
 from raymvs_cli.types import View
 
 W, H = 640, 512
 
 
-def look_at(center, target):
-    z = np.asarray(target, float) - center
-    z /= np.linalg.norm(z)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z])
-    T[:3, 3] = -T[:3, :3] @ center
-    return T
+def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(4, 4) cam_from_world of a camera at ``center`` looking at ``target`` (y down)."""
+    return synth_look_at(center, target, up=np.array([0.0, -1.0, 0.0]))
 
 
 def plane_depth(K, T, n, c):
