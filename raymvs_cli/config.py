@@ -125,10 +125,18 @@ class DepthConfig(_Overridable):
     """Long side of the images fed to the network (the image size if smaller)."""
     save_png: bool = True
     """Also write colourised PNGs of depth and confidence (for inspection)."""
+    refine_min_confidence: float | None = None
+    """Pixels whose coarse confidence is below this keep the coarse depth and skip the ray stage
+    (most of the inference time). The final confidence never exceeds the coarse one, so at the
+    photometric filter threshold (None, the default) no pixel that could pass the filter is
+    skipped; 0 refines every pixel."""
 
     def __post_init__(self) -> None:
         if self.max_size < 16:
             raise ValueError(f"DepthConfig.max_size must be >= 16, got {self.max_size}")
+        gate = self.refine_min_confidence
+        if gate is not None and not 0 <= gate <= 1:
+            raise ValueError(f"DepthConfig.refine_min_confidence must be in [0, 1], got {gate}")
 
 
 @dataclass(frozen=True)

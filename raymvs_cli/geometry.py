@@ -195,15 +195,20 @@ def homography_warp(
 
 
 def fetch_point_features(
-    feat: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, points: torch.Tensor
+    feat: torch.Tensor,
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    points: torch.Tensor,
+    channels_last: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Bilinearly fetch a view's features at arbitrary 3D points.
 
     Args:
         feat: (B, C, H, W) feature map; K (B, 3, 3) in its pixels; cam_from_world (B, 4, 4).
         points: (B, R, S, 3) world points (R rays, S samples per ray).
+        channels_last: return (B, R, S, C) (default) or (B, C, R, S).
     Returns:
-        features: (B, R, S, C), zero where invalid.
+        features: (B, R, S, C) or (B, C, R, S), zero where invalid.
         valid: (B, R, S) bool, in front of the camera and inside the image.
     """
     if points.dim() != 4:
@@ -213,4 +218,4 @@ def fetch_point_features(
     valid = (z > EPS) & in_image(uv, H, W)
     sampled = sample_image(feat, uv)  # (B, C, R, S)
     sampled = sampled * valid.unsqueeze(1).to(sampled.dtype)
-    return sampled.permute(0, 2, 3, 1), valid
+    return (sampled.permute(0, 2, 3, 1) if channels_last else sampled), valid

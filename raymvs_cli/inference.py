@@ -29,8 +29,9 @@ def predict_depth(
     depth_min: float,
     depth_max: float,
     device: str | torch.device | None = None,
-    ray_chunk: int = 65536,
+    ray_chunk: int = 1024,
     bf16: bool = False,
+    min_confidence: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """Depth of the reference view (index 0).
 
@@ -41,7 +42,9 @@ def predict_depth(
         depth_min, depth_max: depth range of the reference view.
         device: where to run (default: the model's device).
         ray_chunk: rays per chunk of the ray stage (bounds memory).
-        bf16: bfloat16 autocast (faster on CPUs with AMX and on GPUs).
+        bf16: bfloat16 autocast (faster on GPUs; on the CPU it is slower for this network).
+        min_confidence: pixels whose coarse confidence is below this skip the ray stage and keep
+            the coarse depth (see RayMVSNet.forward); 0 refines every pixel.
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
     "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W).
     """
@@ -55,7 +58,7 @@ def predict_depth(
     dmin = torch.tensor([float(depth_min)], device=dev)
     dmax = torch.tensor([float(depth_max)], device=dev)
     with torch.inference_mode(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
-        out = model(imgs, Kt, Tt, dmin, dmax, ray_chunk=ray_chunk)
+        out = model(imgs, Kt, Tt, dmin, dmax, ray_chunk=ray_chunk, min_confidence=min_confidence)
     keys = {
         "depth": "depth",
         "confidence": "confidence",

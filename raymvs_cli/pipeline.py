@@ -117,14 +117,23 @@ def check_writable(path: str | os.PathLike, what: str, is_dir: bool = False) -> 
         ) from None
 
 
-def default_predictor(weights: str | os.PathLike | None, device: str) -> Predictor:
-    """``predict_depth`` bound to the model of ``weights`` (None = shipped default weights)."""
+def default_predictor(
+    weights: str | os.PathLike | None, device: str, min_confidence: float = 0.0
+) -> Predictor:
+    """``predict_depth`` bound to the model of ``weights`` (None = shipped default weights);
+    ``min_confidence``: coarse confidence below which pixels skip the ray stage."""
     from .inference import predict_depth
     from .weights import load_weights
 
     model, meta = load_weights(weights, device)
     log.info("weights: %s", meta.get("path", weights))
-    return functools.partial(predict_depth, model)
+    return functools.partial(predict_depth, model, min_confidence=min_confidence)
+
+
+def refine_gate(config: ReconstructConfig) -> float:
+    """Coarse confidence below which the depth stage skips the ray stage (DepthConfig)."""
+    gate = config.depth.refine_min_confidence
+    return config.filter.conf_threshold if gate is None else gate
 
 
 def resolve_device(device: str) -> str:
@@ -300,7 +309,7 @@ def reconstruct(
     dev = resolve_device(device)
     if predictor is None:
         with timer("load weights"):
-            predictor = default_predictor(weights, dev)
+            predictor = default_predictor(weights, dev, refine_gate(config))
     work_dir.mkdir(parents=True, exist_ok=True)
 
     with timer("cameras"):

@@ -7,8 +7,9 @@ import torch
 from raymvs_cli.geometry import fetch_point_features
 from raymvs_cli.models.config import ModelConfig
 from raymvs_cli.models.cost_volume import regress_depth
+from raymvs_cli.models.epipolar_transformer import EpipolarTransformer
 from raymvs_cli.models.losses import raymvsnet_loss, sdf_ground_truth
-from raymvs_cli.models.ray_field import sdf_zero_crossing
+from raymvs_cli.models.ray_field import RayField, sdf_zero_crossing
 from raymvs_cli.models.raymvsnet import RayMVSNet
 from raymvs_cli.synthetic.cameras import look_at as synth_look_at
 
@@ -162,6 +163,90 @@ def test_epipolar_fetch_matches_across_views_at_true_depth():
             assert spread < 0.02
         else:
             assert spread > 0.2
+
+
+def reference_epipolar_transformer(net, tokens, valid):
+    """Eq. 1-2 written token-major with stock layers: tokens (N, V, C), valid (N, V)."""
+    x = net.embed(tokens)
+    x = torch.cat([x[:, :1] + net.ref_embedding, x[:, 1:]], 1)
+    keys = valid.clone()
+    keys[:, 0] = True
+    for layer in net.layers:
+        q, k, v = layer.qkv(x).chunk(3, -1)
+        scores = q @ k.transpose(1, 2) / np.sqrt(x.shape[-1])
+        scores = scores.masked_fill(~keys[:, None, :], float("-inf"))
+        x = layer.norm1(x + layer.out(torch.softmax(scores, -1) @ v))
+        x = layer.norm2(x + layer.ffn(x))
+    return x
+
+
+def test_channels_first_transformer_matches_token_major_equations():
+    torch.manual_seed(0)
+    net = EpipolarTransformer(8, 8, 16, 4)
+    for p in net.parameters():  # non-trivial norms and embeddings
+        p.data.normal_(0, 0.5)
+    N, V = 300, 5
+    tokens = torch.randn(N, V, 8)
+    valid = torch.rand(N, V) > 0.3
+    ref = reference_epipolar_transformer(net, tokens, valid)
+    out = net(tokens.permute(2, 1, 0), valid.T)  # (C, V, N) layout
+    assert out.shape == (8, V, N)
+    torch.testing.assert_close(out.permute(2, 1, 0), ref, atol=1e-4, rtol=1e-4)
+    # a masked source changes nothing for the others' keys: perturbing it leaves the
+    # reference token unchanged
+    tokens2 = tokens.clone()
+    tokens2[~valid] += 10.0
+    tokens2[:, 0] = tokens[:, 0]
+    out2 = net(tokens2.permute(2, 1, 0), valid.T)
+    torch.testing.assert_close(out2[:, 0], out[:, 0], atol=1e-4, rtol=1e-4)
+
+
+def test_ray_lstm_matches_torch_lstm_and_mlp_s_split_matches_concat():
+    torch.manual_seed(0)
+    F_, K, M, H = 12, 16, 64, 50
+    field = RayField(F_, K, H, 32)
+    x = torch.randn(F_, K, M)
+    out = field(x)
+    lstm = torch.nn.LSTM(F_, H, batch_first=True)  # gate order i, f, g, o as eq. 4's u, f, z, o
+    with torch.no_grad():
+        lstm.weight_ih_l0.copy_(field.ray_model.input_proj.weight)
+        lstm.bias_ih_l0.copy_(field.ray_model.input_proj.bias)
+        lstm.weight_hh_l0.copy_(field.ray_model.recurrent.weight)
+        lstm.bias_hh_l0.zero_()
+    seq = x.permute(2, 1, 0)  # (M, K, F)
+    _, (_, c_K) = lstm(seq)
+    c_K = c_K[0]
+    torch.testing.assert_close(field.ray_model(x).T, c_K, atol=1e-5, rtol=1e-5)
+    pos = ((torch.arange(K) + 0.5) / K).view(1, K, 1).expand(M, K, 1)
+    inp = torch.cat([c_K.unsqueeze(1).expand(M, K, H), seq, pos], -1)
+    sdf = torch.tanh(field.mlp_s(inp).squeeze(-1))
+    l = torch.sigmoid(field.mlp_l(c_K).squeeze(-1))
+    torch.testing.assert_close(out["sdf"], sdf, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out["l"], l, atol=1e-5, rtol=1e-5)
+
+
+def test_confidence_gate_skips_only_pixels_the_filter_would_drop():
+    torch.manual_seed(0)
+    model = RayMVSNet().eval()
+    images, K, T, dmin, dmax = toy_batch(H=32, W=48)
+    with torch.inference_mode():
+        full = model(images, K, T, dmin, dmax)
+        conf_c = full["coarse_confidence_full"]
+        gate = float(conf_c.median())  # half of the pixels refined, half skipped
+        gated = model(images, K, T, dmin, dmax, min_confidence=gate)
+    kept = conf_c >= gate
+    assert 0 < kept.float().mean() < 1
+    assert set(gated) == set(full)
+    for key in ("depth", "depth_sdf", "confidence", "l", "ray_start", "sdf"):
+        a, b = full[key], gated[key]
+        m = kept if a.dim() == 3 else kept.unsqueeze(1).expand_as(a)
+        torch.testing.assert_close(b[m], a[m], atol=1e-5, rtol=1e-5)
+    skipped = ~kept
+    torch.testing.assert_close(gated["depth"][skipped], full["coarse_depth_full"][skipped])
+    assert torch.isnan(gated["l"][skipped]).all()
+    # the photometric filter at any threshold >= the gate keeps the same pixels
+    for thr in (gate, (gate + 1) / 2):
+        assert torch.equal(full["confidence"] >= thr, gated["confidence"] >= thr)
 
 
 def test_coarse_confidence_of_a_peaked_distribution():

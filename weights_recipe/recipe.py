@@ -93,6 +93,20 @@ def final_evaluation(weights: Path, val_root: Path, views: int, max_refs: int) -
     return res
 
 
+def accumulate_timings(work: Path, this_run: dict[str, float]) -> dict[str, float]:
+    """Wall seconds per stage summed over every invocation on this work directory (a resumed
+    run's own times alone would hide the time spent before the interruption)."""
+    path = work / "timings.json"
+    total = json.loads(path.read_text()) if path.exists() else {}
+    runs = total.pop("invocations", [])
+    runs.append({k: round(v, 1) for k, v in this_run.items()})
+    for k, v in this_run.items():
+        total[k] = total.get(k, 0.0) + v
+    total["total"] = sum(total.get(k, 0.0) for k in this_run)
+    path.write_text(json.dumps({**total, "invocations": runs}, indent=2))
+    return {k: v for k, v in total.items() if k != "invocations"}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--work", type=Path, default=HERE.parent / "runs" / "recipe")
@@ -187,12 +201,9 @@ def main() -> None:
         "val_history": result["history"],
         "machine": f"{platform.machine()} {platform.processor()} {torch.get_num_threads()} threads",
         "torch": str(torch.__version__),
-        "timings_s": {
-            "data": t_data,
-            "train": t_train,
-            "final_eval": t_eval,
-            "total": time.time() - t0,
-        },
+        "timings_s": accumulate_timings(
+            work, {"data": t_data, "train": t_train, "final_eval": t_eval}
+        ),
     }
     export_weights(args.export, model, meta_out)
     (HERE / "results.json").write_text(json.dumps(meta_out, indent=2, default=float))

@@ -9,14 +9,19 @@ Steps, for every reference ray with K hypothesised points in order of increasing
 3. MLP_l(c_K) -> zero-crossing position l in [0, 1] on the normalised ray (eq. 6); the depth is
    start + l (end - start).
 
-The LSTM is written out (one batched input projection, then K small recurrent matmuls): on the CPU
-this is several times faster than nn.LSTM for millions of short sequences.
+Layout: point features are channels first, (F, K, M) for M rays of K points (see
+epipolar_transformer.py for why). The LSTM is written out (one input projection for all points,
+then K recurrent matmuls over all rays): on the CPU this is several times faster than nn.LSTM for
+millions of short sequences. The first layer of MLP_s is split by input block, so its c_K part is
+computed once per ray instead of once per point (same function, K times less work).
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn as nn
+
+from .epipolar_transformer import linear_cf
 
 
 def mlp(cin: int, hidden: int, cout: int, layers: int = 4) -> nn.Sequential:
@@ -31,7 +36,7 @@ def mlp(cin: int, hidden: int, cout: int, layers: int = 4) -> nn.Sequential:
 
 
 class RayLSTM(nn.Module):
-    """LSTM of eq. 4. forward(x (N, K, F)) -> c_K (N, H)."""
+    """LSTM of eq. 4. forward(x (F, K, M)) -> c_K (H, M)."""
 
     def __init__(self, in_features: int, hidden: int = 50):
         super().__init__()
@@ -42,14 +47,15 @@ class RayLSTM(nn.Module):
             self.input_proj.bias[hidden : 2 * hidden].fill_(1.0)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        N, K, _ = x.shape
+        _, K, M = x.shape
         H = self.hidden
-        gates_x = self.input_proj(x)  # (N, K, 4H)
-        h = x.new_zeros(N, H)
-        c = x.new_zeros(N, H)
+        gates_x = linear_cf(self.input_proj, x).float()  # (4H, K, M)
+        h = gates_x.new_zeros(H, M)
+        c = gates_x.new_zeros(H, M)
+        w = self.recurrent.weight
         for k in range(K):
-            g = gates_x[:, k] + self.recurrent(h)
-            z_u, z_f, z, z_o = g.split(H, dim=1)
+            g = gates_x[:, k] + w @ h
+            z_u, z_f, z, z_o = g.float().split(H, dim=0)
             c = torch.sigmoid(z_f) * c + torch.sigmoid(z_u) * torch.tanh(z)
             h = torch.sigmoid(z_o) * torch.tanh(c)
         return c
@@ -84,8 +90,20 @@ class RayPool(nn.Module):
         return y.mean(1) if self.mode == "avg" else y.amax(1)
 
 
+def mlp_cf(
+    layers: nn.Sequential, x: torch.Tensor | None, first: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Run an :func:`mlp` on channels-first x; ``first`` optionally replaces the first layer's
+    output (pre-activation)."""
+    mods = list(layers)
+    h = linear_cf(mods[0], x) if first is None else first
+    for mod in mods[1:]:
+        h = torch.relu(h) if isinstance(mod, nn.ReLU) else linear_cf(mod, h)
+    return h
+
+
 class RayField(nn.Module):
-    """forward(point_features (N, K, F)) -> {"sdf": (N, K) | None, "l": (N,)}."""
+    """forward(point_features (F, K, M)) -> {"sdf": (M, K) | None, "l": (M,)}."""
 
     def __init__(
         self,
@@ -110,14 +128,23 @@ class RayField(nn.Module):
         self.samples = samples
 
     def forward(self, point_features: torch.Tensor) -> dict[str, torch.Tensor | None]:
-        N, K, _ = point_features.shape
-        c_K = self.ray_model(point_features)
-        l = torch.sigmoid(self.mlp_l(c_K).squeeze(-1).float())
+        F_, K, M = point_features.shape
+        if isinstance(self.ray_model, RayLSTM):
+            c_K = self.ray_model(point_features)  # (H, M)
+        else:  # ablations work on (M, K, F)
+            c_K = self.ray_model(point_features.permute(2, 1, 0)).transpose(0, 1)
+        l = torch.sigmoid(mlp_cf(self.mlp_l, c_K)[0].float())
         sdf = None
         if self.mlp_s is not None:
-            d = normalized_positions(K, point_features).expand(N, K).unsqueeze(-1)
-            inp = torch.cat([c_K.unsqueeze(1).expand(N, K, c_K.shape[-1]), point_features, d], -1)
-            sdf = torch.tanh(self.mlp_s(inp).squeeze(-1).float())
+            # first layer of MLP_s([c_K, F_k, x_k]) split by input block
+            first: nn.Linear = self.mlp_s[0]
+            H = c_K.shape[0]
+            w_c, w_f, w_x = first.weight.split([H, F_, 1], dim=1)
+            x = normalized_positions(K, c_K)[0]  # (K,)
+            per_ray = torch.addmm(first.bias.unsqueeze(1), w_c, c_K)  # (h, M)
+            per_point = (w_f @ point_features.reshape(F_, K * M)).reshape(-1, K, M)
+            pre = per_point + per_ray.unsqueeze(1) + w_x.view(-1, 1, 1) * x.view(1, K, 1)
+            sdf = torch.tanh(mlp_cf(self.mlp_s, None, first=pre)[0].float()).transpose(0, 1)
         return {"sdf": sdf, "l": l}
 
 

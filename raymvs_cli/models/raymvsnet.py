@@ -32,7 +32,7 @@ from .cost_volume import (
     hypothesis_interval,
     regress_depth,
 )
-from .epipolar_transformer import EpipolarTransformer, masked_view_statistics, plain_statistics
+from .epipolar_transformer import EpipolarTransformer, view_summary
 from .feature_unet import FeatureUNet
 from .ray_field import RayField, normalized_positions, sdf_zero_crossing
 
@@ -172,13 +172,14 @@ class RayMVSNet(nn.Module):
         start = torch.maximum(d_c - delta, 1e-3 * depth_min[:, None])
         end = start + 2 * delta
         x = normalized_positions(Ks, d_c)  # (1, K)
-        depths = start.unsqueeze(-1) + x.unsqueeze(0) * (end - start).unsqueeze(-1)  # (B, R, K)
+        # points are ordered (B, K, R): channels-first tensors below are (C, ..., N = B*K*R)
+        depths = start.unsqueeze(1) + x.view(1, Ks, 1) * (end - start).unsqueeze(1)  # (B, K, R)
 
         # world points on the reference rays
         T_ref = cam_from_world[:, 0]
         uv1 = torch.cat([uv, torch.ones_like(uv[..., :1])], -1)  # (B, R, 3)
         rays = uv1 @ torch.linalg.inv(K[:, 0]).transpose(1, 2)  # z = 1
-        cam_pts = rays.unsqueeze(2) * depths.unsqueeze(-1)  # (B, R, K, 3)
+        cam_pts = rays.unsqueeze(1) * depths.unsqueeze(-1)  # (B, K, R, 3)
         world_from_cam = torch.linalg.inv(T_ref)
         pts = (
             cam_pts @ world_from_cam[:, None, :3, :3].transpose(-1, -2)
@@ -189,17 +190,16 @@ class RayMVSNet(nn.Module):
         if cfg.use_image_feature:
             feats, valid = [], []
             for v in range(V):
-                f, m = fetch_point_features(full[:, v], K[:, v], cam_from_world[:, v], pts)
-                feats.append(f)
-                valid.append(m)
-            tokens = torch.stack(feats, 3).reshape(B * R * Ks, V, C)  # (N, V, C)
-            vmask = torch.stack(valid, 3).reshape(B * R * Ks, V)
+                f, m = fetch_point_features(
+                    full[:, v], K[:, v], cam_from_world[:, v], pts, channels_last=False
+                )
+                feats.append(f)  # (B, C, K, R)
+                valid.append(m)  # (B, K, R)
+            tokens = torch.stack(feats, 2).permute(1, 2, 0, 3, 4).reshape(C, V, -1)  # (C, V, N)
+            vmask = torch.stack(valid, 0).reshape(V, -1)
             if self.epipolar_transformer is not None:
-                fa = self.epipolar_transformer(tokens, vmask)
-                mean, var = masked_view_statistics(fa, vmask)
-                parts.append(torch.cat([mean, var, fa[:, 0]], -1))
-            else:
-                parts.append(plain_statistics(tokens, vmask))
+                tokens = self.epipolar_transformer(tokens, vmask)
+            parts.append(view_summary(tokens, vmask))
         if cfg.use_volume_feature:
             vol = coarse["volume"]
             D, h, w = vol.shape[2:]
@@ -208,17 +208,18 @@ class RayMVSNet(nn.Module):
             gy = 2 * (uv[..., 1] / QUARTER) / max(h - 1, 1) - 1
             gz = 2 * zi / max(D - 1, 1) - 1
             grid = torch.stack(
-                [gx.unsqueeze(-1).expand_as(gz), gy.unsqueeze(-1).expand_as(gz), gz], -1
-            )
+                [gx.unsqueeze(1).expand_as(gz), gy.unsqueeze(1).expand_as(gz), gz], -1
+            )  # (B, K, R, 3)
             fv = F.grid_sample(
                 vol,
                 grid.unsqueeze(1).to(vol.dtype),
                 mode="bilinear",
                 padding_mode="border",
                 align_corners=True,
-            )  # (B, C_v, 1, R, K)
-            parts.append(fv.squeeze(2).permute(0, 2, 3, 1).reshape(B * R * Ks, -1))
-        point_feat = torch.cat([p.to(parts[0].dtype) for p in parts], -1).reshape(B * R, Ks, -1)
+            )  # (B, C_v, 1, K, R)
+            parts.append(fv.squeeze(2).transpose(0, 1).reshape(fv.shape[1], -1))
+        point_feat = torch.cat([p.to(parts[0].dtype) for p in parts], 0)  # (F, N)
+        point_feat = point_feat.unflatten(1, (B, Ks, R)).transpose(1, 2).reshape(-1, Ks, B * R)
 
         field = self.ray_field(point_feat)
         l = field["l"].reshape(B, R)
@@ -257,7 +258,8 @@ class RayMVSNet(nn.Module):
         depth_max: torch.Tensor,
         rays: torch.Tensor | None = None,
         coarse_noise: float = 0.0,
-        ray_chunk: int = 65536,
+        ray_chunk: int = 1024,
+        min_confidence: float = 0.0,
     ) -> dict[str, torch.Tensor]:
         """Depth of the reference view (index 0).
 
@@ -266,7 +268,13 @@ class RayMVSNet(nn.Module):
             cam_from_world: (B, V, 4, 4); depth_min, depth_max: (B,).
             rays: optional (B, R) flat pixel indices (v * W + u) to evaluate instead of every pixel.
             coarse_noise: training noise on the coarse depth, in coarse intervals.
-            ray_chunk: rays per chunk of the ray stage (memory bound).
+            ray_chunk: rays per chunk of the ray stage (memory bound; ~1000 keeps the working set
+                in the CPU cache).
+            min_confidence: full-image mode only: pixels whose coarse confidence is below this skip
+                the ray stage and keep the coarse depth, with confidence = coarse confidence and
+                NaN "l", "sdf", "ray_start", "ray_end". The final confidence never exceeds the
+                coarse one, so a photometric filter at a threshold >= this value discards exactly
+                the same pixels as with the full ray stage.
         Returns:
             coarse maps at 1/4 resolution: "coarse_depth", "coarse_confidence", "coarse_std"
             (B, ceil(H/4), ceil(W/4)); and per ray (B, R) or per pixel (B, H, W): "depth",
@@ -300,8 +308,14 @@ class RayMVSNet(nn.Module):
             out.update(ray_out)
             return out
         uv_all = pixel_grid(H, W, images.device, K.dtype).reshape(1, H * W, 2).expand(B, -1, -1)
+        todo = None
+        if min_confidence > 0:
+            conf_full = sample_map(coarse["confidence"].float().unsqueeze(1), uv_all.float())
+            keep = (conf_full[:, 0] >= min_confidence).any(0)  # (H*W,), union over the batch
+            todo = keep.nonzero().squeeze(1)
+            uv_all = uv_all[:, todo]
         chunks: dict[str, list[torch.Tensor]] = {}
-        for s in range(0, H * W, ray_chunk):
+        for s in range(0, uv_all.shape[1], ray_chunk):
             part = self.ray_stage(
                 full,
                 K,
@@ -314,12 +328,49 @@ class RayMVSNet(nn.Module):
             )
             for k, v in part.items():
                 chunks.setdefault(k, []).append(v)
-        for k, v in chunks.items():
-            t = torch.cat(v, 1)
+        results = {k: torch.cat(v, 1) for k, v in chunks.items()} if chunks else {}
+        if todo is not None:
+            results = self._scatter_refined(results, todo, coarse, H, W)
+        for k, t in results.items():
             if k == "sdf":
                 out[k] = t.reshape(B, H, W, -1).permute(0, 3, 1, 2)
             else:
                 out[k if k not in ("coarse_depth", "coarse_confidence") else k + "_full"] = (
                     t.reshape(B, H, W)
                 )
+        return out
+
+    def _scatter_refined(
+        self,
+        refined: dict[str, torch.Tensor],
+        todo: torch.Tensor,
+        coarse: dict[str, torch.Tensor],
+        H: int,
+        W: int,
+    ) -> dict[str, torch.Tensor]:
+        """Full-image ray-stage outputs (B, H*W[, K]) from the refined pixels ``todo``: the
+        others keep the coarse depth and confidence (see ``min_confidence`` in forward)."""
+        B = coarse["depth"].shape[0]
+        uv = pixel_grid(H, W, todo.device, torch.float32).reshape(1, H * W, 2).expand(B, -1, -1)
+        maps = torch.stack([coarse["depth"], coarse["confidence"]], 1).float()
+        d_c, conf_c = sample_map(maps, uv).unbind(1)
+        cfg = self.config
+        dmin = coarse["hypotheses"][:, 0].float()
+        dmax = coarse["hypotheses"][:, -1].float()
+        base = {
+            "depth": d_c,
+            "depth_sdf": d_c,
+            "coarse_depth": d_c,
+            "coarse_confidence": conf_c,
+            "confidence": conf_c.clamp(0, 1),
+            "interval": hypothesis_interval(d_c, dmin, dmax, cfg.num_depth, cfg.depth_spacing),
+        }
+        nan = d_c.new_full((B, H * W), float("nan"))
+        base.update(l=nan, ray_start=nan, ray_end=nan)
+        if cfg.use_sdf_head:
+            base["sdf"] = d_c.new_full((B, H * W, cfg.num_samples), float("nan"))
+        out = {k: v.clone() for k, v in base.items()}
+        for k, v in refined.items():
+            out[k] = out[k].to(v.dtype)
+            out[k][:, todo] = v
         return out
