@@ -3,7 +3,7 @@
 Usage::
 
     python benchmarks/bench_depth.py [--sizes 640x512,1600x1200] [--views 5] [--repeat 3]
-                                     [--threads 2] [--bf16] [--ray-chunk 65536]
+                                     [--threads 2] [--bf16] [--ray-chunk 1024]
                                      [--weights PATH] [--out JSON] [--quick]
 
 For each image size a fresh subprocess of this script builds a RayMVSNet (the shipped weights,
@@ -255,7 +255,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--repeat", type=int, help="timed passes after one warm-up (3)")
     ap.add_argument("--threads", type=int, help="torch CPU threads (2)")
     ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast (+ diff to fp32)")
-    ap.add_argument("--ray-chunk", type=int, default=65536, help="rays per ray-stage chunk (65536)")
+    ap.add_argument("--ray-chunk", type=int, default=1024, help="rays per ray-stage chunk (1024)")
     ap.add_argument("--weights", help="weights file (default: the shipped weights)")
     ap.add_argument("--out", type=Path, help="JSON output (default: benchmarks/results/...)")
     ap.add_argument("--quick", action="store_true", help=quick_help(DEFAULTS))

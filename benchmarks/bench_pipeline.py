@@ -150,12 +150,15 @@ def run_reconstruct(scene_dir: Path, work: Path, config, predictor, gt_cameras: 
     return summary, time.perf_counter() - t0, out_ply
 
 
-def make_predictor(model):
+def make_predictor(model, config):
+    """The predictor ``reconstruct`` builds itself, for an already loaded model: ray stage
+    skipped below the config's coarse-confidence gate (``pipeline.refine_gate``)."""
     import functools
 
     from raymvs_cli.inference import predict_depth
+    from raymvs_cli.pipeline import refine_gate
 
-    return functools.partial(predict_depth, model)
+    return functools.partial(predict_depth, model, min_confidence=refine_gate(config))
 
 
 # ---- the measurement (in a subprocess) ------------------------------------------------------
@@ -175,7 +178,7 @@ def measure(args: argparse.Namespace, scene_dir: Path) -> dict[str, Any]:
     try:
         with RichProgress() as progress:
             summary, wall, _ = run_reconstruct(
-                scene_dir, work, config, make_predictor(model), args.mvsnet_scene, progress
+                scene_dir, work, config, make_predictor(model, config), args.mvsnet_scene, progress
             )
     except RaymvsError as exc:
         return {"scene": str(scene_dir), "mode": mode, "weights": weights_info, "error": str(exc)}

@@ -181,7 +181,7 @@ def evaluate_clouds(model, scene_dir: Path, config) -> dict[str, Any]:
 
     gt_xyz = read_ply(scene_dir / "gt" / "points.ply")["xyz"]
     bbox = np.asarray(json.loads((scene_dir / "gt" / "meta.json").read_text())["bbox"])
-    predictor = make_predictor(model)
+    predictor = make_predictor(model, config)
     out: dict[str, Any] = {"scene": scene_dir.name, "gt_points": len(gt_xyz)}
     for mode, gt_cameras in (("gt_cameras", True), ("sfm", False)):
         work = DATA_DIR / "runs" / "bench_quality" / f"{scene_dir.name}_{mode}"

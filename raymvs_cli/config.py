@@ -46,6 +46,10 @@ class SfMConfig(_Overridable):
     """SIFT features per image (COLMAP default)."""
     exhaustive_max_images: int = 100
     """Exhaustive matching up to this many images, sequential matching beyond."""
+    guided_matching: bool = True
+    """Re-match each verified pair guided by its epipolar geometry (COLMAP's guided matching):
+    more matches on wide baselines and dark, low-contrast photos (all 16 views of Middlebury's
+    templeSparseRing register with it, 13 without), at some extra matching time."""
     sequential_overlap: int = 20
     """Sequential matching: match each image with this many following images (plus quadratic)."""
     camera_mode: str = "auto"
@@ -231,7 +235,7 @@ class ReconstructConfig:
 
 PRESETS: dict[str, ReconstructConfig] = {
     "fast": ReconstructConfig(
-        sfm=SfMConfig(max_image_size=1000, max_num_features=4096),
+        sfm=SfMConfig(max_image_size=1000, max_num_features=4096, guided_matching=False),
         view_selection=ViewSelectionConfig(num_src=3),
         depth=DepthConfig(max_size=800),
         filter=FilterConfig(conf_threshold=0.3, min_consistent=2, sample_mode="nearest"),

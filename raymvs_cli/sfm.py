@@ -456,6 +456,7 @@ def _match(database: Path, num_images: int, config: SfMConfig, dev) -> None:
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = config.num_threads
     matching.use_gpu = dev == pycolmap.Device.cuda
+    matching.guided_matching = config.guided_matching
     if num_images <= config.exhaustive_max_images:
         pycolmap.match_exhaustive(str(database), matching_options=matching, device=dev)
     else:
