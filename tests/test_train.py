@@ -1,5 +1,6 @@
 """Training: DTU-layout miniature, loss decreases, exact resume, export round trip, CLI."""
 
+import csv
 import json
 
 import pytest
@@ -115,6 +116,12 @@ def test_resume_continues_the_exact_schedule(mini_dtu, tmp_path):
     part = _trainer(mini_dtu, tmp_path / "part", max_steps=2)
     part.fit()
     assert part.step == 2 and (tmp_path / "part" / "last.pt").exists()
+    # an interrupted run logged a step after its last checkpoint: resuming recomputes it, and
+    # the logs must not list it twice
+    with open(tmp_path / "part" / "log.csv") as fh:
+        last = list(csv.DictReader(fh))[-1]
+    with open(tmp_path / "part" / "log.csv", "a", newline="") as fh:
+        csv.DictWriter(fh, fieldnames=list(last)).writerow({**last, "step": 3})
     torch.manual_seed(123)  # resuming must not depend on the caller's RNG
     resumed = _trainer(mini_dtu, tmp_path / "part")
     resumed.load(tmp_path / "part" / "last.pt")
@@ -130,6 +137,9 @@ def test_resume_continues_the_exact_schedule(mini_dtu, tmp_path):
         assert torch.allclose(a.float(), b.float(), atol=1e-6), name
     rows = (tmp_path / "full" / "log.csv").read_text().splitlines()
     assert len(rows) == 5  # header + 4 steps
+    with open(tmp_path / "part" / "log.csv") as fh:
+        steps = [int(r["step"]) for r in csv.DictReader(fh)]
+    assert steps == [1, 2, 3, 4]
     val = [json.loads(x) for x in (tmp_path / "full" / "val.jsonl").read_text().splitlines()]
     assert len(val) == 2 and "final" in val[-1]["val"]
     assert (tmp_path / "full" / "best.pt").exists() and (

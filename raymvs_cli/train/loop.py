@@ -372,6 +372,7 @@ class Trainer:
             ),
         )
         log_path = self.run_dir / "log.csv"
+        _truncate_logs(self.run_dir, self.step)  # rows of an interrupted run past the checkpoint
         t_start = time.time()
         step_at_start = self.step
         try:
@@ -446,6 +447,27 @@ class Trainer:
                 val["final"]["mae_int"],
                 val["sdf"]["mae_int"],
             )
+
+
+def _truncate_logs(run_dir: Path, step: int) -> None:
+    """Drop ``log.csv`` / ``val.jsonl`` rows after ``step``: a run interrupted after its last
+    checkpoint logged steps that the resumed run recomputes (they would appear twice)."""
+    log_path = run_dir / "log.csv"
+    if log_path.exists():
+        with open(log_path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        kept = [r for r in rows if int(float(r["step"])) <= step]
+        if len(kept) < len(rows):
+            with open(log_path, "w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+                w.writeheader()
+                w.writerows(kept)
+    val_path = run_dir / "val.jsonl"
+    if val_path.exists():
+        lines = [ln for ln in val_path.read_text().splitlines() if ln.strip()]
+        kept_lines = [ln for ln in lines if json.loads(ln)["step"] <= step]
+        if len(kept_lines) < len(lines):
+            val_path.write_text("".join(ln + "\n" for ln in kept_lines))
 
 
 def _append_csv(path: Path, row: dict[str, Any]) -> None:
