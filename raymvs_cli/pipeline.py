@@ -309,7 +309,7 @@ def reconstruct(
     dev = resolve_device(device)
     if predictor is None:
         with timer("load weights"):
-            predictor = default_predictor(weights, dev, refine_gate(config))
+            predictor = default_predictor(weights, dev, min_confidence=refine_gate(config))
     work_dir.mkdir(parents=True, exist_ok=True)
 
     with timer("cameras"):

@@ -47,7 +47,7 @@ class NoPredictor:
     def __init__(self):
         self.loaded = 0
 
-    def __call__(self, weights, device):
+    def __call__(self, weights, device, min_confidence=0.0):
         self.loaded += 1
         return PlanePredictor([0, 0, 1], 5.0)
 
@@ -150,7 +150,7 @@ def test_ctrl_c_leaves_a_resumable_work_dir(tmp_path, capsys, monkeypatch):
     args = ["reconstruct", str(tmp_path / "o.ply"), "--mvsnet-scene", str(tmp_path / "scene")]
     args += ["--num-src", "3"]
     interrupting = PlanePredictor([0, 0, 1], 5.0, interrupt_at=2)
-    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d: interrupting)
+    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: interrupting)
     code, _, err = run_cli(args, capsys)
     # click turns KeyboardInterrupt into Abort: cli.main reports it with status 130
     assert code == 130 and ("interrupted" in err or "aborted" in err)
@@ -158,7 +158,7 @@ def test_ctrl_c_leaves_a_resumable_work_dir(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "o.ply").exists()
     assert not list(tmp_path.rglob(".*tmp-*"))
     resumed = PlanePredictor([0, 0, 1], 5.0)
-    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d: resumed)
+    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: resumed)
     code, out, err = run_cli(args, capsys)
     assert code == 0, err
     assert len(resumed.calls) == 4  # view 0 was kept from the interrupted run
@@ -175,7 +175,7 @@ def test_photos_end_to_end_with_a_corrupt_image(tmp_path, capsys, monkeypatch):
     (images / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 truncated")
     out = tmp_path / "scan" / "cloud.ply"
     predictor = RoomPredictor(gt_views, tmp_path / "scan" / "cloud_work")
-    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d: predictor)
+    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: predictor)
     argv = ["reconstruct", str(images), str(out), "--max-size", "160", "--num-src", "3"]
     code, out_text, err = run_cli(argv, capsys)
     assert code == 0, err
@@ -214,7 +214,7 @@ def test_photos_end_to_end_with_a_corrupt_image(tmp_path, capsys, monkeypatch):
     # --colmap-model: the distorted SfM model of that run, undistorted again in a new work dir
     out2 = tmp_path / "cm.ply"
     predictor2 = RoomPredictor(gt_views, tmp_path / "cm_work")
-    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d: predictor2)
+    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: predictor2)
     argv = ["reconstruct", str(photos), str(out2), "--colmap-model", str(work / "sfm" / "sparse")]
     argv += ["--max-size", "160", "--num-src", "3"]
     code, out_text, err = run_cli(argv, capsys)
@@ -227,7 +227,9 @@ def test_photos_end_to_end_with_a_corrupt_image(tmp_path, capsys, monkeypatch):
 
 def test_depth_command_on_mvsnet_scene_with_rays(tmp_path, capsys, monkeypatch):
     plane_scene(tmp_path / "scene")
-    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d: PlanePredictor([0, 0, 1], 5))
+    monkeypatch.setattr(
+        pipeline, "default_predictor", lambda w, d, **kw: PlanePredictor([0, 0, 1], 5)
+    )
     out = tmp_path / "d"
     argv = ["depth", str(tmp_path / "scene"), "--view", "00000001", "--out", str(out)]
     argv += ["--ray", "10,12", "--ray", "47,39"]
