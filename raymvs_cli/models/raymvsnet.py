@@ -308,10 +308,11 @@ class RayMVSNet(nn.Module):
             out.update(ray_out)
             return out
         uv_all = pixel_grid(H, W, images.device, K.dtype).reshape(1, H * W, 2).expand(B, -1, -1)
-        todo = None
+        todo = coarse_full = None
         if min_confidence > 0:
-            conf_full = sample_map(coarse["confidence"].float().unsqueeze(1), uv_all.float())
-            keep = (conf_full[:, 0] >= min_confidence).any(0)  # (H*W,), union over the batch
+            maps = torch.stack([coarse["depth"], coarse["confidence"]], 1).float()
+            coarse_full = sample_map(maps, uv_all.float())  # (B, 2, H*W)
+            keep = (coarse_full[:, 1] >= min_confidence).any(0)  # (H*W,), union over the batch
             todo = keep.nonzero().squeeze(1)
             uv_all = uv_all[:, todo]
         chunks: dict[str, list[torch.Tensor]] = {}
@@ -330,7 +331,7 @@ class RayMVSNet(nn.Module):
                 chunks.setdefault(k, []).append(v)
         results = {k: torch.cat(v, 1) for k, v in chunks.items()} if chunks else {}
         if todo is not None:
-            results = self._scatter_refined(results, todo, coarse, H, W)
+            results = self._scatter_refined(results, todo, coarse_full, depth_min, depth_max)
         for k, t in results.items():
             if k == "sdf":
                 out[k] = t.reshape(B, H, W, -1).permute(0, 3, 1, 2)
@@ -344,31 +345,30 @@ class RayMVSNet(nn.Module):
         self,
         refined: dict[str, torch.Tensor],
         todo: torch.Tensor,
-        coarse: dict[str, torch.Tensor],
-        H: int,
-        W: int,
+        coarse_full: torch.Tensor,
+        depth_min: torch.Tensor,
+        depth_max: torch.Tensor,
     ) -> dict[str, torch.Tensor]:
         """Full-image ray-stage outputs (B, H*W[, K]) from the refined pixels ``todo``: the
-        others keep the coarse depth and confidence (see ``min_confidence`` in forward)."""
-        B = coarse["depth"].shape[0]
-        uv = pixel_grid(H, W, todo.device, torch.float32).reshape(1, H * W, 2).expand(B, -1, -1)
-        maps = torch.stack([coarse["depth"], coarse["confidence"]], 1).float()
-        d_c, conf_c = sample_map(maps, uv).unbind(1)
+        others keep the coarse depth and confidence ``coarse_full`` (B, 2, H*W) (see
+        ``min_confidence`` in forward)."""
         cfg = self.config
-        dmin = coarse["hypotheses"][:, 0].float()
-        dmax = coarse["hypotheses"][:, -1].float()
+        B, _, HW = coarse_full.shape
+        d_c, conf_c = coarse_full.unbind(1)
         base = {
             "depth": d_c,
             "depth_sdf": d_c,
             "coarse_depth": d_c,
             "coarse_confidence": conf_c,
             "confidence": conf_c.clamp(0, 1),
-            "interval": hypothesis_interval(d_c, dmin, dmax, cfg.num_depth, cfg.depth_spacing),
+            "interval": hypothesis_interval(
+                d_c, depth_min.float(), depth_max.float(), cfg.num_depth, cfg.depth_spacing
+            ),
         }
-        nan = d_c.new_full((B, H * W), float("nan"))
+        nan = d_c.new_full((B, HW), float("nan"))
         base.update(l=nan, ray_start=nan, ray_end=nan)
         if cfg.use_sdf_head:
-            base["sdf"] = d_c.new_full((B, H * W, cfg.num_samples), float("nan"))
+            base["sdf"] = d_c.new_full((B, HW, cfg.num_samples), float("nan"))
         out = {k: v.clone() for k, v in base.items()}
         for k, v in refined.items():
             out[k] = out[k].to(v.dtype)
