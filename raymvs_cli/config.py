@@ -89,10 +89,20 @@ class ViewSelectionConfig(_Overridable):
     """Gaussian width (degrees) for angles <= theta0."""
     sigma_large: float = 10.0
     """Gaussian width (degrees) for angles > theta0."""
+    min_relative_score: float = 0.02
+    """Sources scoring below this fraction of the reference's best source are dropped (the best
+    one is always kept). On sparse rings such as Middlebury's, only the two ring neighbours
+    overlap a view; a third and fourth source that share almost nothing add noise to the cost
+    volume and make the "at least 3 sources agree" filter unreachable. 0 keeps all num_src."""
 
     def __post_init__(self) -> None:
         if self.num_src < 1:
             raise ValueError(f"ViewSelectionConfig.num_src must be >= 1, got {self.num_src}")
+        if not 0.0 <= self.min_relative_score < 1.0:
+            raise ValueError(
+                "ViewSelectionConfig.min_relative_score must be in [0, 1), got "
+                f"{self.min_relative_score}"
+            )
         if self.sigma_small <= 0 or self.sigma_large <= 0:
             raise ValueError("ViewSelectionConfig: sigmas must be positive")
 

@@ -42,7 +42,7 @@ from .io.images import read_image, write_image
 from .io.mvsnet import write_pair
 from .progress import ProgressFn, no_progress
 from .types import View
-from .view_selection import select_views
+from .view_selection import prune_sources, select_views
 
 log = logging.getLogger(__name__)
 
@@ -164,7 +164,11 @@ def prepare_views(
         from .io.scene import load_mvsnet_scene
 
         scene = load_mvsnet_scene(mvsnet_scene)
-        pairs = {i: scene.pairs.get(i, [])[:num_src] for i in range(len(scene.views))}
+        vs = config.view_selection
+        pairs = {
+            i: prune_sources(scene.pairs.get(i, []), num_src, vs.min_relative_score)
+            for i in range(len(scene.views))
+        }
         names = [v.name for v in scene.views]
         prepared = PreparedViews(
             scene.views, pairs, names, gt_depth_paths=scene.gt_depth_paths, source="mvsnet-scene"

@@ -7,7 +7,8 @@ For a reference view i and a candidate source j, every sparse point p seen by bo
                                                            sigma = sigma_large otherwise
 
 and ``score(i, j) = sum_p G(theta_ij(p))``. The sources of i are the ``num_src`` views with the
-highest positive score. Pure numpy.
+highest positive score, less those scoring under ``min_relative_score`` times the best one (a
+source that shares almost no surface with the reference only adds noise). Pure numpy.
 """
 
 from __future__ import annotations
@@ -85,6 +86,21 @@ def view_scores(
     return scores
 
 
+def prune_sources(
+    sources: Sequence[tuple[int, float]], num_src: int, min_relative_score: float
+) -> list[tuple[int, float]]:
+    """The first ``num_src`` of ``sources`` (best first) whose score reaches ``min_relative_score``
+    times the best score; the best source is always kept. Scores <= 0 (no shared points, or a
+    pair file without scores) are pruned only when some source has a positive score."""
+    sources = list(sources)[:num_src]
+    if not sources or min_relative_score <= 0:
+        return sources
+    best = max(s for _, s in sources)
+    if best <= 0:
+        return sources
+    return [sources[0], *[(j, s) for j, s in sources[1:] if s >= min_relative_score * best]]
+
+
 def select_views(
     views: Sequence[View], points: SparsePoints, config: ViewSelectionConfig
 ) -> dict[int, list[tuple[int, float]]]:
@@ -108,6 +124,12 @@ def select_views(
     for i in range(N):
         order = np.argsort(-scores[i], kind="stable")
         chosen = [int(j) for j in order if j != i and scores[i, j] > 0][: config.num_src]
+        chosen = [
+            j
+            for j, _ in prune_sources(
+                [(j, scores[i, j]) for j in chosen], config.num_src, config.min_relative_score
+            )
+        ]
         if not chosen and N > 1:
             dist = np.linalg.norm(centers - centers[i], axis=1)
             dist[i] = np.inf

@@ -348,3 +348,29 @@ def test_cli_bad_size_and_small_run(tmp_path):
     assert (tmp_path / "y" / "scene_00000" / ".done").is_file()
     res = CliRunner().invoke(command, [str(tmp_path / "z"), "--layout", "dtu", "--views", "2"])
     assert res.exit_code != 0
+
+
+@pytest.mark.parametrize("layout", ["dtu", "orbit", "forward"])
+def test_rolled_rig_turns_every_camera_about_its_axis(layout):
+    """roll_prob=1 rolls the whole rig by one angle: same centres and optical axes, image x axes
+    turned by info["roll_deg"]; roll_prob=0 draws nothing (older scenes stay the same)."""
+    from raymvs_cli.synthetic.cameras import make_rig
+
+    args = (layout, 6, 160, 128, np.zeros(3), 50.0)
+    K0, T0, i0 = make_rig(np.random.default_rng(8), *args)
+    K1, T1, i1 = make_rig(np.random.default_rng(8), *args, roll_prob=1.0)
+    K2, T2, _ = make_rig(np.random.default_rng(8), *args, roll_prob=0.0)
+    assert "roll_deg" not in i0 and "roll_deg" in i1
+    a = np.radians(i1["roll_deg"])
+    for Ta, Tb, Tc in zip(T0, T1, T2, strict=True):
+        np.testing.assert_array_equal(Ta, Tc)
+        ca = -Ta[:3, :3].T @ Ta[:3, 3]
+        cb = -Tb[:3, :3].T @ Tb[:3, 3]
+        np.testing.assert_allclose(ca, cb, atol=1e-9)
+        np.testing.assert_allclose(Ta[2, :3], Tb[2, :3], atol=1e-12)  # optical axis
+        cos = float(Ta[0, :3] @ Tb[0, :3])
+        sin = float(np.cross(Ta[0, :3], Tb[0, :3]) @ Ta[2, :3])
+        assert np.isclose(np.arctan2(sin, cos), -a, atol=1e-9) or np.isclose(
+            np.arctan2(sin, cos), a, atol=1e-9
+        )
+    np.testing.assert_allclose(np.stack(K0), np.stack(K1))

@@ -5,7 +5,7 @@ from _planes import look_at
 from raymvs_cli.config import ViewSelectionConfig
 from raymvs_cli.sparse import SparsePoints
 from raymvs_cli.types import View
-from raymvs_cli.view_selection import _pairs_within_tracks, select_views, view_scores
+from raymvs_cli.view_selection import _pairs_within_tracks, prune_sources, select_views, view_scores
 
 
 def G(theta, theta0=5.0):
@@ -65,3 +65,27 @@ def test_duplicate_observations_count_once():
         np.stack([v.center for v in views]), points.xyz, points.obs_point, points.obs_view
     )
     np.testing.assert_allclose(S, [[0, 1], [1, 0]])
+
+
+def test_prune_sources_drops_weak_ones_and_keeps_the_best():
+    src = [(4, 900.0), (7, 600.0), (2, 5.0), (9, 0.0)]
+    assert prune_sources(src, 4, 0.02) == [(4, 900.0), (7, 600.0)]
+    assert prune_sources(src, 4, 0.0) == src  # 0 disables pruning
+    assert prune_sources(src, 1, 0.02) == [(4, 900.0)]
+    assert prune_sources(src, 3, 0.005) == src[:3]  # 5 >= 0.005 * 900
+    # pair files without scores (all zero) keep their order
+    assert prune_sources([(1, 0.0), (2, 0.0)], 4, 0.02) == [(1, 0.0), (2, 0.0)]
+    assert prune_sources([], 4, 0.02) == []
+
+
+def test_select_views_prunes_a_source_that_shares_almost_nothing():
+    views = _circle_views([0, 5, 40])
+    # 50 points seen by views 0 and 1 (5 degrees apart), one also seen by view 2 (40 degrees)
+    tracks = [[0, 1]] * 49 + [[0, 1, 2]]
+    points = SparsePoints.from_tracks(np.zeros((50, 3)), tracks)
+    pairs = select_views(views, points, ViewSelectionConfig(num_src=2))
+    assert [j for j, _ in pairs[0]] == [1]
+    kept_all = select_views(views, points, ViewSelectionConfig(num_src=2, min_relative_score=0))
+    assert [j for j, _ in kept_all[0]] == [1, 2]
+    # view 2's only partners are weak, but its best source is always kept
+    assert len(pairs[2]) >= 1

@@ -131,6 +131,8 @@ def main() -> None:
         layout="random",
         texture_split="train",
         gt_points=False,
+        hfov_range=tuple(d.get("hfov_range", (35.0, 65.0))),
+        roll_prob=float(d.get("roll_prob", 0.0)),
     )
     render(
         val_root,

@@ -105,6 +105,7 @@ def make_rig(
     radius: float,
     front: np.ndarray | None = None,
     hfov_range: tuple[float, float] = (35.0, 65.0),
+    roll_prob: float = 0.0,
 ) -> tuple[list[np.ndarray], list[np.ndarray], dict]:
     """Cameras around a scene.
 
@@ -117,6 +118,9 @@ def make_rig(
         radius: radius of the region to frame.
         front: (3,) horizontal unit direction from the scene towards the cameras (dtu/forward).
         hfov_range: horizontal field of view range in degrees.
+        roll_prob: probability that the whole rig is rolled about the optical axes by one
+            uniform angle (photos taken in portrait or upside down, like Middlebury's temple).
+            0 draws nothing from ``rng``, so older scenes are unchanged.
 
     Returns:
         ``(Ks, cam_from_worlds, info)``: lists of (3, 3) and (4, 4) float64 arrays, and a dict
@@ -173,4 +177,11 @@ def make_rig(
         K[0, 0] *= s
         K[1, 1] *= s
         Ks.append(K)
-    return Ks, Ts, {"layout": layout, "hfov_deg": hfov, "distance": dist}
+    roll = 0.0
+    if roll_prob > 0 and rng.random() < roll_prob:
+        roll = float(rng.uniform(-np.pi, np.pi))
+        Ts = [_roll(T, roll) for T in Ts]
+    info = {"layout": layout, "hfov_deg": hfov, "distance": dist}
+    if roll_prob > 0:
+        info["roll_deg"] = float(np.degrees(roll))
+    return Ks, Ts, info

@@ -73,6 +73,8 @@ class SynthConfig:
     """Global scale (world units per millimetre), drawn log-uniformly per scene."""
     hfov_range: tuple[float, float] = (35.0, 65.0)
     """Horizontal field of view range in degrees (one draw per scene)."""
+    roll_prob: float = 0.0
+    """Probability that a scene's cameras are all rolled by one random angle about their axes."""
     light_jitter: float = 0.12
     """Per-view lighting variation (intensity ~12 %, position ~6 % of the light distance)."""
     lightings: int = 1
@@ -347,7 +349,7 @@ def generate_scene(seed: int, cfg: SynthConfig, rig: Rig | None = None) -> Synth
     if rig is None:
         Ks, Ts, cam_info = make_rig(
             crng, layout, cfg.views, cfg.width, cfg.height, world.center, world.radius,
-            hfov_range=cfg.hfov_range,
+            hfov_range=cfg.hfov_range, roll_prob=cfg.roll_prob,
         )  # fmt: skip
     else:
         Ks, Ts, cam_info = list(rig.Ks), list(rig.cam_from_worlds), dict(rig.info)

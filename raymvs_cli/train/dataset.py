@@ -109,6 +109,7 @@ class MVSDataset(Dataset):
         scenes: list[str] | None = None,
         full_res_depth: bool = True,
         lights: tuple[int, ...] = tuple(range(7)),
+        downscale_prob: float = 0.5,
     ):
         self.root = Path(root)
         if not self.root.is_dir():
@@ -116,6 +117,7 @@ class MVSDataset(Dataset):
         self.layout = detect_layout(self.root) if layout == "auto" else layout
         self.views = views
         self.crop = crop
+        self.downscale_prob = downscale_prob
         self.augment = augment
         self.src_pool = max(src_pool, views - 1)
         self.scenes: list[_SceneViews] = []
@@ -213,7 +215,7 @@ class MVSDataset(Dataset):
         for f in (1, 2, 4):
             if h0 // f >= H and w0 // f >= W:
                 factor = f
-        use_downscale = factor > 1 and (rng is None or rng.random() < 0.5)
+        use_downscale = factor > 1 and (rng is None or rng.random() < self.downscale_prob)
         if use_downscale:
             images = [
                 cv2.resize(im, (w0 // factor, h0 // factor), interpolation=cv2.INTER_AREA)

@@ -64,6 +64,14 @@ class TrainConfig:
     """Views per sample: reference + sources (paper: 3 for training)."""
     crop: tuple[int, int] = (256, 320)
     """(H, W) training crop."""
+    downscale_prob: float = 0.5
+    """Probability that a training sample is the whole image downscaled (by 2 or 4) to the crop
+    instead of a native-resolution crop. Inference runs at native resolution, so a high value
+    trains the network on disparities smaller than it will see."""
+    val_crop: tuple[int, int] | None = None
+    """(H, W) of the validation samples (None: ``crop``). The image size (e.g. 512 x 640)
+    validates on whole native-resolution images, which is what inference sees; a smaller crop
+    validates on the whole image downscaled to it (or a centre crop)."""
     src_pool: int = 5
     """Sources are drawn at random among the best this-many views of pair.txt."""
     rays_per_sample: int = 1024
@@ -106,6 +114,7 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["crop"] = list(self.crop)
+        d["val_crop"] = None if self.val_crop is None else list(self.val_crop)
         d["val_abs_thresholds"] = list(self.val_abs_thresholds)
         return d
 
@@ -120,6 +129,8 @@ class TrainConfig:
         data = dict(data)
         if "crop" in data:
             data["crop"] = tuple(data["crop"])
+        if data.get("val_crop") is not None:
+            data["val_crop"] = tuple(data["val_crop"])
         if "val_abs_thresholds" in data:
             data["val_abs_thresholds"] = tuple(data["val_abs_thresholds"])
         if isinstance(data.get("loss"), dict):
@@ -531,27 +542,29 @@ def build_datasets(
 ) -> tuple[MVSDataset, MVSDataset | None]:
     """Training and validation sets: DTU scan lists, or held-out synthetic scenes (``val_root``, or
     the last ``val_fraction`` of the scene folders in ``data_root``)."""
-    common = dict(views=cfg.views, crop=cfg.crop, src_pool=cfg.src_pool)
-    probe = MVSDataset(data_root, layout, "train", augment=False, **common)
+    common = dict(views=cfg.views, src_pool=cfg.src_pool)
+    tr = dict(common, crop=cfg.crop, downscale_prob=cfg.downscale_prob)
+    va = dict(common, crop=cfg.val_crop or cfg.crop)
+    probe = MVSDataset(data_root, layout, "train", augment=False, **tr)
     if probe.layout == "dtu":
-        train = MVSDataset(data_root, "dtu", "train", augment=True, **common)
+        train = MVSDataset(data_root, "dtu", "train", augment=True, **tr)
         try:
-            val = MVSDataset(data_root, "dtu", "val", augment=False, lights=(3,), **common)
+            val = MVSDataset(data_root, "dtu", "val", augment=False, lights=(3,), **va)
         except RaymvsError:
             logger.warning("%s: no DTU validation scans present; validation skipped", data_root)
             val = None
         return train, val
     if val_root is not None:
-        train = MVSDataset(data_root, "mvsnet", augment=True, **common)
-        return train, MVSDataset(val_root, "mvsnet", augment=False, **common)
+        train = MVSDataset(data_root, "mvsnet", augment=True, **tr)
+        return train, MVSDataset(val_root, "mvsnet", augment=False, **va)
     names = sorted(
         p.name for p in Path(data_root).iterdir() if p.is_dir() and (p / "cams").is_dir()
     )
     if len(names) < 2:
-        return MVSDataset(data_root, "mvsnet", augment=True, **common), None
+        return MVSDataset(data_root, "mvsnet", augment=True, **tr), None
     n_val = max(1, int(round(len(names) * val_fraction)))
-    train = MVSDataset(data_root, "mvsnet", augment=True, scenes=names[:-n_val], **common)
-    val = MVSDataset(data_root, "mvsnet", augment=False, scenes=names[-n_val:], **common)
+    train = MVSDataset(data_root, "mvsnet", augment=True, scenes=names[:-n_val], **tr)
+    val = MVSDataset(data_root, "mvsnet", augment=False, scenes=names[-n_val:], **va)
     return train, val
 
 
