@@ -151,14 +151,14 @@ def run_reconstruct(scene_dir: Path, work: Path, config, predictor, gt_cameras: 
 
 
 def make_predictor(model, config):
-    """The predictor ``reconstruct`` builds itself, for an already loaded model: ray stage
-    skipped below the config's coarse-confidence gate (``pipeline.refine_gate``)."""
+    """The predictor ``reconstruct`` builds itself, for an already loaded model: the config's
+    coarse-confidence gate and ray stride (``pipeline.predictor_options``)."""
     import functools
 
     from raymvs_cli.inference import predict_depth
-    from raymvs_cli.pipeline import refine_gate
+    from raymvs_cli.pipeline import predictor_options
 
-    return functools.partial(predict_depth, model, min_confidence=refine_gate(config))
+    return functools.partial(predict_depth, model, **predictor_options(config))
 
 
 # ---- the measurement (in a subprocess) ------------------------------------------------------

@@ -103,8 +103,11 @@ def coarse_interval(model, gt: np.ndarray, depth_min: float, depth_max: float) -
     return iv[0].numpy()
 
 
-def evaluate_depth(model, scene_dir: Path, ref_views: int, views: int, max_size: int | None):
-    """Per reference view: depth_metrics of the coarse / final / SDF depth, and the time."""
+def evaluate_depth(
+    model, scene_dir: Path, ref_views: int, views: int, max_size: int | None, ray_stride: int = 1
+):
+    """Per reference view: depth_metrics of the coarse / final / SDF depth, and the time
+    (every pixel refined; ``ray_stride`` > 1 as the ``fast`` preset)."""
     from raymvs_cli.depth import load_image, network_size
     from raymvs_cli.inference import predict_depth
     from raymvs_cli.io.pfm import read_pfm
@@ -123,7 +126,7 @@ def evaluate_depth(model, scene_dir: Path, ref_views: int, views: int, max_size:
         K = np.stack([scene.views[i].resized(w, h).K for i in ids])
         T = np.stack([scene.views[i].cam_from_world for i in ids])
         t0 = time.perf_counter()
-        out = predict_depth(model, imgs, K, T, v.depth_min, v.depth_max)
+        out = predict_depth(model, imgs, K, T, v.depth_min, v.depth_max, ray_stride=ray_stride)
         seconds = time.perf_counter() - t0
         gt = read_pfm(scene.gt_depth_paths[ref]).astype(np.float64)
         if gt.shape != (h, w):
@@ -321,7 +324,12 @@ def main() -> None:
         with console.status(f"seed {seed}: scene, depth maps, two reconstructions"):
             scene_dir = cached_scene(seed, cfg)
             depth_views += evaluate_depth(
-                model, scene_dir, args.ref_views, args.depth_views, args.max_size
+                model,
+                scene_dir,
+                args.ref_views,
+                args.depth_views,
+                args.max_size,
+                config.depth.ray_stride,
             )
             clouds.append({"seed": seed, **evaluate_clouds(model, scene_dir, config)})
     depth = {

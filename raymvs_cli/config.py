@@ -7,7 +7,9 @@ typo (``ValueError`` listing the valid fields)::
     config = preset("default").with_overrides(max_size=1200, num_src=3)
 
 Presets (:func:`preset`):
-    fast     smaller images, fewer sources, a looser filter (2 agreeing views), voxel downsampling.
+    fast     smaller images, fewer SIFT features and sources, the ray stage on every 2nd pixel and
+             row (its correction interpolated in between), a looser filter (2 agreeing views),
+             voxel downsampling.
     default  1600 px long side, 4 sources, 1 px / 0.01 relative depth, 3 agreeing views.
     strict   0.3 px / 0.001 relative depth, 3 agreeing views, higher confidence threshold,
              statistical outlier removal.
@@ -144,10 +146,16 @@ class DepthConfig(_Overridable):
     (most of the inference time). The final confidence never exceeds the coarse one, so at the
     photometric filter threshold (None, the default) no pixel that could pass the filter is
     skipped; 0 refines every pixel."""
+    ray_stride: int = 1
+    """Run the ray stage on every n-th pixel of every n-th row only (1/n^2 of its cost) and
+    interpolate its correction of the coarse depth in between: 1 refines every pixel; the
+    ``fast`` preset uses 2 (edges are refined at half resolution)."""
 
     def __post_init__(self) -> None:
         if self.max_size < 16:
             raise ValueError(f"DepthConfig.max_size must be >= 16, got {self.max_size}")
+        if self.ray_stride < 1:
+            raise ValueError(f"DepthConfig.ray_stride must be >= 1, got {self.ray_stride}")
         gate = self.refine_min_confidence
         if gate is not None and not 0 <= gate <= 1:
             raise ValueError(f"DepthConfig.refine_min_confidence must be in [0, 1], got {gate}")
@@ -247,7 +255,7 @@ PRESETS: dict[str, ReconstructConfig] = {
     "fast": ReconstructConfig(
         sfm=SfMConfig(max_image_size=1000, max_num_features=4096, guided_matching=False),
         view_selection=ViewSelectionConfig(num_src=3),
-        depth=DepthConfig(max_size=800),
+        depth=DepthConfig(max_size=800, ray_stride=2),
         filter=FilterConfig(conf_threshold=0.3, min_consistent=2, sample_mode="nearest"),
         fusion=FusionConfig(voxel_size=1.0),
     ),

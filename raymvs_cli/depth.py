@@ -16,18 +16,21 @@ The depth map's size defines its camera: ``view.resized(W, H)`` (see :func:`dept
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
 from .config import DepthConfig
 from .errors import RaymvsError
+from .io.atomic import atomic_write_text
 from .io.images import read_image, write_image
 from .io.pfm import read_pfm, write_pfm
 from .progress import ProgressFn, no_progress
@@ -161,15 +164,37 @@ def load_depth(depth_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
     return depth, conf
 
 
-def _cached(depth_dir: Path, view: View, max_size: int) -> bool:
+def cache_record(
+    view: View, srcs: Sequence[View], max_size: int, fingerprint: dict[str, Any] | None
+) -> dict[str, Any]:
+    """What a cached depth map was computed from: its sources, depth range, input size and the
+    caller's ``fingerprint`` (weights, predictor options). A cached map is reused only when
+    this record is unchanged, so a run with other weights, sources or options recomputes."""
+    w, h = network_size(view.width, view.height, max_size)
+    return {
+        "sources": [v.name for v in srcs],
+        "depth_range": [round(float(view.depth_min), 9), round(float(view.depth_max), 9)],
+        "size": [w, h],
+        "predictor": fingerprint or {},
+    }
+
+
+def _record_path(depth_dir: Path, name: str) -> Path:
+    return depth_dir / f"{name}.json"
+
+
+def _cached(depth_dir: Path, view: View, record: dict[str, Any]) -> bool:
     depth_pfm, conf_pfm = depth_paths(depth_dir, view.name)
-    if not (depth_pfm.is_file() and conf_pfm.is_file()):
+    rec = _record_path(depth_dir, view.name)
+    if not (depth_pfm.is_file() and conf_pfm.is_file() and rec.is_file()):
         return False
     try:
+        if json.loads(rec.read_text()) != json.loads(json.dumps(record)):
+            return False
         shape = read_pfm(depth_pfm).shape
-    except RaymvsError:
+    except (RaymvsError, ValueError, OSError):
         return False
-    w, h = network_size(view.width, view.height, max_size)
+    w, h = record["size"]
     return shape == (h, w)
 
 
@@ -199,8 +224,10 @@ def run_depth(
     device: str = "cpu",
     overwrite: bool = False,
     progress: ProgressFn = no_progress,
+    fingerprint: dict[str, Any] | None = None,
 ) -> DepthStats:
-    """Infer and cache the depth of every view (views already on disk are skipped).
+    """Infer and cache the depth of every view (views already on disk from the same inputs
+    are skipped; see :func:`cache_record`).
 
     Args:
         views: all views (depth ranges set); ``sources[i]`` indexes into them.
@@ -211,6 +238,8 @@ def run_depth(
         device: passed to the predictor.
         overwrite: recompute views found on disk.
         progress: progress callback.
+        fingerprint: JSON-able identity of the predictor (weights hash, options): cached maps
+            made by another predictor are recomputed.
     """
     depth_dir = Path(depth_dir)
     depth_dir.mkdir(parents=True, exist_ok=True)
@@ -222,12 +251,17 @@ def run_depth(
         if not srcs:
             log.warning("view %s has no source views; no depth map", view.name)
             stats.skipped.append(view.name)
-        elif not overwrite and _cached(depth_dir, view, config.max_size):
+            progress(task, i + 1, len(views))
+            continue
+        record = cache_record(view, [views[j] for j in srcs], config.max_size, fingerprint)
+        if not overwrite and _cached(depth_dir, view, record):
             stats.cached.append(view.name)
         else:
             t0 = time.perf_counter()
+            _record_path(depth_dir, view.name).unlink(missing_ok=True)
             maps = infer_view(view, [views[j] for j in srcs], predictor, device, config.max_size)
             write_maps(depth_dir, view.name, depth_view(view, maps["depth"]), maps, config.save_png)
+            atomic_write_text(_record_path(depth_dir, view.name), json.dumps(record, indent=1))
             stats.seconds[view.name] = time.perf_counter() - t0
             stats.computed.append(view.name)
             log.debug("depth %s: %.2f s", view.name, stats.seconds[view.name])

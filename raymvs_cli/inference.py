@@ -32,6 +32,7 @@ def predict_depth(
     ray_chunk: int = 1024,
     bf16: bool = False,
     min_confidence: float = 0.0,
+    ray_stride: int = 1,
 ) -> dict[str, np.ndarray]:
     """Depth of the reference view (index 0).
 
@@ -45,6 +46,8 @@ def predict_depth(
         bf16: bfloat16 autocast (faster on GPUs; on the CPU it is slower for this network).
         min_confidence: pixels whose coarse confidence is below this skip the ray stage and keep
             the coarse depth (see RayMVSNet.forward); 0 refines every pixel.
+        ray_stride: ray stage on every ray_stride-th pixel and row only, the correction
+            interpolated in between (see RayMVSNet.forward); 1 refines every pixel.
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
     "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W).
     """
@@ -58,7 +61,16 @@ def predict_depth(
     dmin = torch.tensor([float(depth_min)], device=dev)
     dmax = torch.tensor([float(depth_max)], device=dev)
     with torch.inference_mode(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
-        out = model(imgs, Kt, Tt, dmin, dmax, ray_chunk=ray_chunk, min_confidence=min_confidence)
+        out = model(
+            imgs,
+            Kt,
+            Tt,
+            dmin,
+            dmax,
+            ray_chunk=ray_chunk,
+            min_confidence=min_confidence,
+            ray_stride=ray_stride,
+        )
     keys = {
         "depth": "depth",
         "confidence": "confidence",

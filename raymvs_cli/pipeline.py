@@ -18,6 +18,7 @@ an MVSNet scene (``mvsnet_scene``: cams + pair.txt, SfM skipped).
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import logging
 import os
@@ -27,6 +28,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -117,23 +119,36 @@ def check_writable(path: str | os.PathLike, what: str, is_dir: bool = False) -> 
         ) from None
 
 
-def default_predictor(
-    weights: str | os.PathLike | None, device: str, min_confidence: float = 0.0
-) -> Predictor:
-    """``predict_depth`` bound to the model of ``weights`` (None = shipped default weights);
-    ``min_confidence``: coarse confidence below which pixels skip the ray stage."""
+def default_predictor(weights: str | os.PathLike | None, device: str, **options: Any) -> Predictor:
+    """``predict_depth`` bound to the model of ``weights`` (None = shipped default weights) and
+    to ``options`` (``predict_depth`` keywords, see ``predictor_options``)."""
     from .inference import predict_depth
     from .weights import load_weights
 
     model, meta = load_weights(weights, device)
     log.info("weights: %s", meta.get("path", weights))
-    return functools.partial(predict_depth, model, min_confidence=min_confidence)
+    return functools.partial(predict_depth, model, **options)
+
+
+def weights_digest(weights: str | os.PathLike | None) -> str:
+    """SHA-256 (16 hex digits) of a weights file (None = the shipped weights): the identity
+    under which depth maps are cached."""
+    from .weights import DEFAULT_WEIGHTS
+
+    path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
 def refine_gate(config: ReconstructConfig) -> float:
     """Coarse confidence below which the depth stage skips the ray stage (DepthConfig)."""
     gate = config.depth.refine_min_confidence
     return config.filter.conf_threshold if gate is None else gate
+
+
+def predictor_options(config: ReconstructConfig) -> dict[str, Any]:
+    """The ``predict_depth`` keywords a reconstruction uses: the coarse-confidence gate and the
+    ray-stage stride of the preset."""
+    return {"min_confidence": refine_gate(config), "ray_stride": config.depth.ray_stride}
 
 
 def resolve_device(device: str) -> str:
@@ -311,9 +326,11 @@ def reconstruct(
     check_writable(work_dir, "work folder", is_dir=True)
     timer = _Timer()
     dev = resolve_device(device)
+    fingerprint: dict[str, Any] = {"predictor": "supplied by the caller"}
     if predictor is None:
         with timer("load weights"):
-            predictor = default_predictor(weights, dev, min_confidence=refine_gate(config))
+            predictor = default_predictor(weights, dev, **predictor_options(config))
+        fingerprint = {"weights_sha256": weights_digest(weights), **predictor_options(config)}
     work_dir.mkdir(parents=True, exist_ok=True)
 
     with timer("cameras"):
@@ -325,7 +342,15 @@ def reconstruct(
     depth_dir = work_dir / "depth"
     with timer("depth"):
         stats = run_depth(
-            views, sources, predictor, depth_dir, config.depth, dev, overwrite, progress
+            views,
+            sources,
+            predictor,
+            depth_dir,
+            config.depth,
+            dev,
+            overwrite,
+            progress,
+            fingerprint,
         )
     with_depth = {v.name for v in views} - set(stats.skipped)
     points_per_view, clouds = _filter_and_lift(

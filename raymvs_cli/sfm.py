@@ -24,7 +24,7 @@ import os
 import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -342,6 +342,11 @@ def run_sfm(
     dense_dir = sfm_dir / "dense"
     if overwrite and sfm_dir.exists():
         shutil.rmtree(sfm_dir)
+    options_path = sfm_dir / "options.json"
+    options = sfm_options_record(config)
+    if sfm_dir.is_dir() and _read_json(options_path) not in (None, options):
+        log.info("SfM options differ from the cached run in %s; running SfM again", sfm_dir)
+        shutil.rmtree(sfm_dir)
     if done_path.is_file() and (dense_dir / "sparse").is_dir():
         try:
             return _load_cached(images_dir, sfm_dir)
@@ -353,6 +358,7 @@ def run_sfm(
     if bad:
         log.warning("%d unreadable image(s) skipped: %s", len(bad), ", ".join(bad[:5]))
     sfm_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(options_path, json.dumps(options, indent=2) + "\n")
     database = sfm_dir / "database.db"
     features_done = sfm_dir / "features.done"
     matches_done = sfm_dir / "matches.done"
@@ -407,6 +413,20 @@ def run_sfm(
     }
     atomic_write_text(done_path, json.dumps(record, indent=2) + "\n")
     return _load_cached(images_dir, sfm_dir)
+
+
+def sfm_options_record(config: SfMConfig) -> dict:
+    """The SfM options a cached result depends on (all but the thread count)."""
+    record = asdict(config)
+    record.pop("num_threads", None)
+    return json.loads(json.dumps(record))
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def _load_cached(images_dir: Path, sfm_dir: Path) -> SfMResult:

@@ -85,3 +85,26 @@ def test_run_depth_caches_and_resumes(tmp_path):
         12,
         16,
     )
+
+
+def test_run_depth_recomputes_maps_made_from_other_inputs(tmp_path):
+    views = [_view(tmp_path, f"v{i}", 32, 24, 40.0, seed=i)[0] for i in range(3)]
+    cfg = DepthConfig(max_size=32)
+    d = tmp_path / "depth"
+    run_depth(views, {0: [1, 2], 1: [0]}, Recorder(), d, cfg, fingerprint={"weights": "a"})
+    same = Recorder()
+    stats = run_depth(views, {0: [1, 2], 1: [0]}, same, d, cfg, fingerprint={"weights": "a"})
+    assert same.calls == [] and stats.cached == ["v0", "v1"]
+    # other weights: everything is recomputed
+    stats = run_depth(views, {0: [1, 2], 1: [0]}, Recorder(), d, cfg, fingerprint={"weights": "b"})
+    assert stats.computed == ["v0", "v1"]
+    # other sources for v0, another depth range for v1: only those two views
+    views2 = [views[0], views[1].with_depth_range(1.0, 5.0), views[2]]
+    stats = run_depth(views2, {0: [2], 1: [0]}, Recorder(), d, cfg, fingerprint={"weights": "b"})
+    assert stats.computed == ["v0", "v1"]
+    stats = run_depth(views2, {0: [2], 1: [0]}, Recorder(), d, cfg, fingerprint={"weights": "b"})
+    assert stats.cached == ["v0", "v1"]
+    # a map without its record (an older run, or one interrupted between the files) is redone
+    (d / "v0.json").unlink()
+    stats = run_depth(views2, {0: [2], 1: [0]}, Recorder(), d, cfg, fingerprint={"weights": "b"})
+    assert stats.computed == ["v0"] and stats.cached == ["v1"]

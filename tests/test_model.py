@@ -249,6 +249,40 @@ def test_confidence_gate_skips_only_pixels_the_filter_would_drop():
         assert torch.equal(full["confidence"] >= thr, gated["confidence"] >= thr)
 
 
+def test_ray_stride_refines_a_grid_and_interpolates_the_correction_between():
+    torch.manual_seed(0)
+    model = RayMVSNet().eval()
+    images, K, T, dmin, dmax = toy_batch(H=32, W=48)
+    with torch.inference_mode():
+        full = model(images, K, T, dmin, dmax)
+        strided = model(images, K, T, dmin, dmax, ray_stride=2)
+    grid = torch.zeros(32, 48, dtype=torch.bool)
+    grid[::2, ::2] = True
+    for key in ("depth", "depth_sdf", "confidence", "l"):
+        torch.testing.assert_close(strided[key][0][grid], full[key][0][grid], atol=1e-5, rtol=1e-5)
+    assert torch.isnan(strided["l"][0][~grid]).all()
+    coarse = full["coarse_depth_full"][0]
+    r = full["depth"][0] - coarse  # the correction at the refined pixels
+    d = strided["depth"][0]
+    # between two refined pixels of a row: their mean correction; inside a cell: the 4 corners'
+    torch.testing.assert_close(d[4, 7], coarse[4, 7] + (r[4, 6] + r[4, 8]) / 2)
+    torch.testing.assert_close(d[5, 6], coarse[5, 6] + (r[4, 6] + r[6, 6]) / 2)
+    corners = (r[4, 6] + r[4, 8] + r[6, 6] + r[6, 8]) / 4
+    torch.testing.assert_close(d[5, 7], coarse[5, 7] + corners)
+    # last column / row (47, 31) lie beyond the last refined column / row: its correction
+    torch.testing.assert_close(d[4, 47], coarse[4, 47] + r[4, 46])
+    conf_c = full["coarse_confidence_full"][0]
+    assert (strided["confidence"][0] <= conf_c + 1e-6).all()
+    assert torch.isfinite(d).all()
+    # with a gate, pixels below it keep the coarse depth
+    with torch.inference_mode():
+        gate = float(conf_c.median())
+        both = model(images, K, T, dmin, dmax, ray_stride=2, min_confidence=gate)
+    low = conf_c < gate
+    torch.testing.assert_close(both["depth"][0][low], coarse[low])
+    torch.testing.assert_close(both["depth"][0][grid & ~low], full["depth"][0][grid & ~low])
+
+
 def test_coarse_confidence_of_a_peaked_distribution():
     logits = torch.full((1, 8, 1, 1), -30.0)
     logits[0, 3] = 0.0

@@ -47,7 +47,7 @@ class NoPredictor:
     def __init__(self):
         self.loaded = 0
 
-    def __call__(self, weights, device, min_confidence=0.0):
+    def __call__(self, weights, device, **options):
         self.loaded += 1
         return PlanePredictor([0, 0, 1], 5.0)
 

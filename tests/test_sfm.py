@@ -187,3 +187,23 @@ def test_corrupt_cache_marker_reruns(photos, sfm_run, tmp_path):
     again = sfm.run_sfm(images, tmp_path, CFG)  # features and matches are reused
     assert len(again.views) == 8
     assert "registered" in (tmp_path / "sfm" / "sfm.json").read_text()
+
+
+def test_other_sfm_options_rerun_sfm(photos, sfm_run, tmp_path, monkeypatch):
+    images, _ = photos
+    work, _ = sfm_run
+    shutil.copytree(work / "sfm", tmp_path / "sfm")
+    calls = []
+    real = pycolmap.extract_features
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pycolmap, "extract_features", counting)
+    # the thread count does not change the result: the cache is reused
+    sfm.run_sfm(images, tmp_path, SfMConfig(num_threads=2))
+    assert calls == []
+    again = sfm.run_sfm(images, tmp_path, SfMConfig(num_threads=1, max_num_features=2048))
+    assert calls == [1] and len(again.views) == 8
+    assert '"max_num_features": 2048' in (tmp_path / "sfm" / "options.json").read_text()

@@ -260,6 +260,7 @@ class RayMVSNet(nn.Module):
         coarse_noise: float = 0.0,
         ray_chunk: int = 1024,
         min_confidence: float = 0.0,
+        ray_stride: int = 1,
     ) -> dict[str, torch.Tensor]:
         """Depth of the reference view (index 0).
 
@@ -275,6 +276,11 @@ class RayMVSNet(nn.Module):
                 NaN "l", "sdf", "ray_start", "ray_end". The final confidence never exceeds the
                 coarse one, so a photometric filter at a threshold >= this value discards exactly
                 the same pixels as with the full ray stage.
+            ray_stride: full-image mode only: run the ray stage on every ``ray_stride``-th pixel
+                of every ``ray_stride``-th row (1/stride^2 of the rays) and give the other pixels
+                the coarse depth plus the bilinearly interpolated ray-stage correction of their
+                refined neighbours (and the coarse confidence times their interpolated agreement
+                factor; NaN "l", "sdf", ...). A speed / detail trade-off for fast previews.
         Returns:
             coarse maps at 1/4 resolution: "coarse_depth", "coarse_confidence", "coarse_std"
             (B, ceil(H/4), ceil(W/4)); and per ray (B, R) or per pixel (B, H, W): "depth",
@@ -308,11 +314,17 @@ class RayMVSNet(nn.Module):
             out.update(ray_out)
             return out
         uv_all = pixel_grid(H, W, images.device, K.dtype).reshape(1, H * W, 2).expand(B, -1, -1)
+        if ray_stride < 1:
+            raise ValueError(f"ray_stride must be >= 1, got {ray_stride}")
         todo = coarse_full = None
-        if min_confidence > 0:
+        if min_confidence > 0 or ray_stride > 1:
             maps = torch.stack([coarse["depth"], coarse["confidence"]], 1).float()
             coarse_full = sample_map(maps, uv_all.float())  # (B, 2, H*W)
             keep = (coarse_full[:, 1] >= min_confidence).any(0)  # (H*W,), union over the batch
+            if ray_stride > 1:
+                grid = torch.zeros(H, W, dtype=torch.bool, device=keep.device)
+                grid[::ray_stride, ::ray_stride] = True
+                keep = keep & grid.reshape(-1)
             todo = keep.nonzero().squeeze(1)
             uv_all = uv_all[:, todo]
         chunks: dict[str, list[torch.Tensor]] = {}
@@ -332,6 +344,9 @@ class RayMVSNet(nn.Module):
         results = {k: torch.cat(v, 1) for k, v in chunks.items()} if chunks else {}
         if todo is not None:
             results = self._scatter_refined(results, todo, coarse_full, depth_min, depth_max)
+            if ray_stride > 1:
+                gate = (coarse_full[:, 1] >= min_confidence).any(0)
+                results = self._interpolate_refined(results, todo, gate, ray_stride, H, W)
         for k, t in results.items():
             if k == "sdf":
                 out[k] = t.reshape(B, H, W, -1).permute(0, 3, 1, 2)
@@ -339,6 +354,50 @@ class RayMVSNet(nn.Module):
                 out[k if k not in ("coarse_depth", "coarse_confidence") else k + "_full"] = (
                     t.reshape(B, H, W)
                 )
+        return out
+
+    @staticmethod
+    def _interpolate_refined(
+        res: dict[str, torch.Tensor],
+        todo: torch.Tensor,
+        gate: torch.Tensor,
+        stride: int,
+        H: int,
+        W: int,
+    ) -> dict[str, torch.Tensor]:
+        """Spread the ray stage's correction from the refined grid pixels ``todo`` to the other
+        pixels that pass the confidence ``gate`` (H*W,): depth = coarse + bilinear interpolation
+        of the refined neighbours' (depth - coarse), likewise ``depth_sdf``; confidence = coarse
+        confidence x the interpolated ratio final / coarse confidence (<= 1, so the gate's
+        guarantee still holds). Pixels with no refined neighbour keep the coarse values."""
+        B = res["depth"].shape[0]
+        Hg, Wg = -(-H // stride), -(-W // stride)
+        refined = torch.zeros(H * W, dtype=torch.bool, device=todo.device)
+        refined[todo] = True
+        coarse = res["coarse_depth"].float()
+        conf_c = res["coarse_confidence"].float()
+        ratio = torch.where(
+            conf_c > 0, res["confidence"].float() / conf_c.clamp(min=1e-12), torch.ones_like(conf_c)
+        ).clamp(0, 1)
+        fields = [res["depth"].float() - coarse, res["depth_sdf"].float() - coarse, ratio]
+        w = refined.to(coarse.dtype).expand(B, -1)
+        stack = torch.stack([w, *[torch.nan_to_num(f) * w for f in fields]], 1)  # (B, 4, H*W)
+        stack = stack.reshape(B, 4, H, W)[:, :, ::stride, ::stride]  # (B, 4, Hg, Wg)
+        size = ((Hg - 1) * stride + 1, (Wg - 1) * stride + 1)
+        up = F.interpolate(stack, size=size, mode="bilinear", align_corners=True)
+        up = F.pad(up, (0, max(0, W - size[1]), 0, max(0, H - size[0])), mode="replicate")
+        up = up[:, :, :H, :W].reshape(B, 4, H * W)
+        den = up[:, 0]
+        fill = (gate & ~refined)[None] & (den > 1e-6)  # (B, H*W)
+        den = den.clamp(min=1e-6)
+        out = dict(res)
+        for key, num, base in (
+            ("depth", up[:, 1], coarse),
+            ("depth_sdf", up[:, 2], coarse),
+            ("confidence", up[:, 3], conf_c),
+        ):
+            value = base + num / den if key != "confidence" else base * (num / den).clamp(0, 1)
+            out[key] = torch.where(fill, value.to(res[key].dtype), res[key])
         return out
 
     def _scatter_refined(
