@@ -5,10 +5,10 @@ Usage::
     python benchmarks/bench_weights.py [--weights A.pt B.pt ...] [--seeds 102 103] [--views 10]
                                        [--ref-views 3] [--depth-views 5]
                                        [--real ../shared/data/templeSR ...] [--real-refs 4]
-                                       [--threads 2] [--out JSON]
+                                       [--ray-strides 1 2] [--threads 2] [--out JSON]
 
-For each weights file (default: the shipped weights), at the full image size with every pixel
-refined (``predict_depth``):
+For each weights file (default: the shipped weights) and each ray stride (default 1: every pixel
+refined; 2: the ``fast`` preset's stride-2 ray stage), at the full image size (``predict_depth``):
 
 (a) held-out synthetic scenes (``bench_quality``'s scenes: test textures, millimetres): coarse,
     final and SDF depth against the exact GT depth, pixel-weighted over ``--ref-views`` reference
@@ -56,7 +56,9 @@ def sparse_points_in_view(scene_dir: Path, index: int, view) -> tuple[np.ndarray
     return uv[:, :2] / uv[:, 2:], Xc[:, 2]
 
 
-def evaluate_real(model, scene_dir: Path, refs: int, views: int) -> list[dict[str, Any]]:
+def evaluate_real(
+    model, scene_dir: Path, refs: int, views: int, ray_stride: int = 1
+) -> list[dict[str, Any]]:
     """Per reference view: relative depth error at the view's sparse points."""
     from raymvs_cli.config import ViewSelectionConfig
     from raymvs_cli.depth import load_image
@@ -76,7 +78,7 @@ def evaluate_real(model, scene_dir: Path, refs: int, views: int) -> list[dict[st
         K = np.stack([scene.views[i].K for i in ids])
         T = np.stack([scene.views[i].cam_from_world for i in ids])
         t0 = time.perf_counter()
-        maps = predict_depth(model, imgs, K, T, v.depth_min, v.depth_max)
+        maps = predict_depth(model, imgs, K, T, v.depth_min, v.depth_max, ray_stride=ray_stride)
         seconds = time.perf_counter() - t0
         uv, z = sparse_points_in_view(scene_dir, ref, v)
         u, w = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
@@ -113,6 +115,7 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--depth-views", type=int, default=5, help="reference + sources (5)")
     ap.add_argument("--real", type=Path, nargs="*", default=[], help="real MVSNet scenes")
     ap.add_argument("--real-refs", type=int, default=4, help="reference views per real scene")
+    ap.add_argument("--ray-strides", type=int, nargs="+", default=[1], help="ray strides (1)")
     ap.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads (2)")
     ap.add_argument("--out", type=Path, help="JSON output (benchmarks/results/bench_weights.json)")
     return ap.parse_args()
@@ -128,21 +131,25 @@ def main() -> None:
     if missing:
         raise SystemExit(f"not a scene with sparse/visibility.npy: {', '.join(map(str, missing))}")
     results = []
-    for weights in args.weights:
+    from raymvs_cli.metrics import merge_depth_metrics
+
+    for weights, stride in [(w, s) for w in args.weights for s in args.ray_strides]:
         model, info = load_model(weights)
         held_out_check(args.seeds, info)
         synth = []
         for seed in args.seeds:
             scene_dir = cached_scene(seed, synth_config(args.views, 640, 512))
-            synth += evaluate_depth(model, scene_dir, args.ref_views, args.depth_views, None)
+            synth += evaluate_depth(
+                model, scene_dir, args.ref_views, args.depth_views, None, stride
+            )
         real = {
-            str(p): evaluate_real(model, p, args.real_refs, args.depth_views) for p in args.real
+            str(p): evaluate_real(model, p, args.real_refs, args.depth_views, stride)
+            for p in args.real
         }
-        from raymvs_cli.metrics import merge_depth_metrics
-
         results.append(
             {
                 "weights": info,
+                "ray_stride": stride,
                 "synthetic": {
                     k: merge_depth_metrics([v["metrics"][k] for v in synth]) for k in DEPTH_KEYS
                 }
@@ -158,17 +165,26 @@ def main() -> None:
                 },
             }
         )
-        console.print(f"done: {info['description']}")
+        console.print(f"done: {info['description']}, ray stride {stride}")
 
     if args.seeds:
         t = Table(title=f"held-out synthetic scenes {args.seeds}, {args.views} views, 640x512")
-        for c in ("weights", "depth", "median (mm)", "<1 mm", "<2 mm", "<4 mm", "<1 int", "<2 int"):
+        for c in (
+            "weights / stride",
+            "depth",
+            "median (mm)",
+            "<1 mm",
+            "<2 mm",
+            "<4 mm",
+            "<1 int",
+            "<2 int",
+        ):
             t.add_column(c)
         for r in results:
             for k in DEPTH_KEYS:
                 m = r["synthetic"][k]
                 t.add_row(
-                    Path(r["weights"]["description"]).name,
+                    f"{Path(r['weights']['description']).name} /{r['ray_stride']}",
                     k,
                     f"{m['median_ae']:.2f}",
                     *(f"{m[x]:.1f} %" for x in ("pct_lt_1", "pct_lt_2", "pct_lt_4")),
@@ -177,13 +193,13 @@ def main() -> None:
         console.print(t)
     for p in args.real:
         t = Table(title=f"{p}: depth at the sparse SIFT points ({args.real_refs} reference views)")
-        for c in ("weights", "depth", "points", "median rel. error", "< 0.5 %", "< 1 %"):
+        for c in ("weights / stride", "depth", "points", "median rel. error", "< 0.5 %", "< 1 %"):
             t.add_column(c)
         for r in results:
             for k in DEPTH_KEYS:
                 m = r["real"][str(p)][k]
                 t.add_row(
-                    Path(r["weights"]["description"]).name,
+                    f"{Path(r['weights']['description']).name} /{r['ray_stride']}",
                     k,
                     str(m["points"]),
                     f"{m['median_rel_pct']:.2f} %",
