@@ -7,12 +7,12 @@ typo (``ValueError`` listing the valid fields)::
     config = preset("default").with_overrides(max_size=1200, num_src=3)
 
 Presets (:func:`preset`):
-    fast     smaller images, fewer SIFT features and sources, the ray stage on every 2nd pixel and
-             row (its correction interpolated in between), a looser filter (2 agreeing views),
+    fast     smaller images, fewer SIFT features and sources, a looser filter (2 agreeing views),
              voxel downsampling.
-    default  1600 px long side, 4 sources, 1 px / 0.01 relative depth, 3 agreeing views.
-    strict   0.3 px / 0.001 relative depth, 3 agreeing views, higher confidence threshold,
-             statistical outlier removal.
+    default  1600 px long side, 4 sources, the ray stage on every 2nd pixel and row (its
+             correction interpolated in between), 1 px / 0.01 relative depth, 3 agreeing views.
+    strict   the ray stage on every pixel, 0.3 px / 0.001 relative depth, 3 agreeing views,
+             higher confidence threshold, statistical outlier removal.
 """
 
 from __future__ import annotations
@@ -146,10 +146,12 @@ class DepthConfig(_Overridable):
     (most of the inference time). The final confidence never exceeds the coarse one, so at the
     photometric filter threshold (None, the default) no pixel that could pass the filter is
     skipped; 0 refines every pixel."""
-    ray_stride: int = 1
+    ray_stride: int = 2
     """Run the ray stage on every n-th pixel of every n-th row only (1/n^2 of its cost) and
-    interpolate its correction of the coarse depth in between: 1 refines every pixel; the
-    ``fast`` preset uses 2 (edges are refined at half resolution)."""
+    interpolate its correction of the coarse depth in between; 1 refines every pixel (the
+    ``strict`` preset). At 2 the measured depth errors on held-out synthetic scenes and on real
+    photos' sparse points equal those at 1 to within 0.3 percentage points (benchmarks/RESULTS.md,
+    bench_weights), for about a third of the time; depth edges are refined at half resolution."""
 
     def __post_init__(self) -> None:
         if self.max_size < 16:
@@ -255,12 +257,13 @@ PRESETS: dict[str, ReconstructConfig] = {
     "fast": ReconstructConfig(
         sfm=SfMConfig(max_image_size=1000, max_num_features=4096, guided_matching=False),
         view_selection=ViewSelectionConfig(num_src=3),
-        depth=DepthConfig(max_size=800, ray_stride=2),
+        depth=DepthConfig(max_size=800),
         filter=FilterConfig(conf_threshold=0.3, min_consistent=2, sample_mode="nearest"),
         fusion=FusionConfig(voxel_size=1.0),
     ),
     "default": ReconstructConfig(),
     "strict": ReconstructConfig(
+        depth=DepthConfig(ray_stride=1),
         filter=FilterConfig(conf_threshold=0.7, max_reproj_error=0.3, max_rel_depth_diff=0.001),
         fusion=FusionConfig(outlier_neighbors=16, outlier_std_ratio=2.0),
     ),

@@ -18,6 +18,7 @@ import json
 import logging
 import platform
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -176,10 +177,20 @@ def main() -> None:
                 r["it_s"],
             )
 
-    result = trainer.fit(on_step)
+    def stop(signum, frame):  # `kill` behaves like Ctrl-C: last.pt is saved, time is counted
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        result = trainer.fit(on_step)
+    except KeyboardInterrupt:
+        accumulate_timings(work, {"data": t_data, "train": time.time() - t1, "final_eval": 0.0})
+        log.info("interrupted at step %d; rerun the same command to resume", trainer.step)
+        raise SystemExit(130) from None
     t_train = time.time() - t1
 
     best = run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
+    best_step = int(torch.load(best, map_location="cpu", weights_only=False)["step"])
     fe = conf["final_eval"]
     t2 = time.time()
     final = final_evaluation(best, val_root, fe["views"], fe["max_ref_views"])
@@ -199,6 +210,7 @@ def main() -> None:
         "train_seed": d["train_seed"],
         "val_seed": d["val_seed"],
         "steps": result["steps"],
+        "exported_step": best_step,
         "final_eval": final,
         "val_history": result["history"],
         "machine": f"{platform.machine()} {platform.processor()} {torch.get_num_threads()} threads",
