@@ -180,14 +180,21 @@ def voxel_downsample(cloud: PointCloud, voxel: float) -> PointCloud:
         return cloud
     origin = cloud.xyz.min(axis=0)
     keys = np.floor((cloud.xyz - origin) / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    dims = keys.max(axis=0) + 1
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
+        # one int64 per voxel: a 1-D unique is much faster than unique(axis=0)
+        flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+        _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    else:
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     M = len(counts)
 
     def mean(values: np.ndarray) -> np.ndarray:
-        out = np.zeros((M, values.shape[1]), dtype=np.float64)
-        np.add.at(out, inverse, values)
-        return out / counts[:, None]
+        cols = [
+            np.bincount(inverse, weights=values[:, c], minlength=M) for c in range(values.shape[1])
+        ]
+        return np.stack(cols, 1) / counts[:, None]
 
     normals = None
     if cloud.normals is not None:
