@@ -135,6 +135,29 @@ def test_view_command_writes_png(tmp_path):
     assert 0.2 < np.any(img != 255, axis=2).mean() < 0.9
 
 
+def test_view_cameras_from_a_work_folder_match_the_mvsnet_cams(tmp_path):
+    from raymvs_cli.commands.view import _cameras
+    from raymvs_cli.io.mvsnet import MVSNetCam, write_cam
+
+    up = np.array([0.0, -1.0, 0.0])
+    Ts = [look_at(np.array([x, -1.0, -3.0]), np.zeros(3), up) for x in (-1.0, 0.0, 1.0)]
+    (tmp_path / "cams").mkdir()
+    for i, T in enumerate(Ts):
+        write_cam(tmp_path / "cams" / f"{i:08d}_cam.txt", MVSNetCam(T, np.eye(3), 1.0, 0.1, 4, 1.3))
+    work = tmp_path / "out_work"
+    work.mkdir()
+    views = [{"name": str(i), "cam_from_world": T.tolist()} for i, T in enumerate(Ts)]
+    (work / "views.json").write_text(json.dumps({"views": views}))
+    c1, u1 = _cameras(tmp_path / "cams")
+    c2, u2 = _cameras(work)
+    np.testing.assert_allclose(c1, c2, atol=1e-6)
+    np.testing.assert_allclose(u1, u2, atol=1e-6)
+    np.testing.assert_allclose(c2[1], [0.0, -1.0, -3.0], atol=1e-9)
+    (work / "views.json").write_text("{")
+    with pytest.raises(Exception, match="unreadable"):
+        _cameras(work)
+
+
 def test_evaluate_cloud_command_json_and_error_cloud(tmp_path):
     from raymvs_cli.io.ply import read_ply, write_ply
 

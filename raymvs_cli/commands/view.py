@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -26,15 +27,27 @@ def _parse_rgb(ctx, param, value: str) -> tuple[int, int, int]:
 
 
 def _cameras(folder: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 3) centres and (M, 3) world 'up' (-y) axes of the MVSNet cams in ``folder``."""
+    """(M, 3) centres and (M, 3) world 'up' (-y) axes of the cameras in ``folder``: MVSNet cams
+    (``*_cam.txt``) or a ``raymvs reconstruct`` work folder (``views.json``)."""
     from ..io.mvsnet import read_cam
 
-    files = sorted(folder.glob("*_cam.txt"))
-    if not files:
-        raise RaymvsError(f"{folder}: no MVSNet camera files (*_cam.txt)")
+    if (folder / "views.json").is_file():
+        try:
+            views = json.loads((folder / "views.json").read_text())["views"]
+            matrices = [np.asarray(v["cam_from_world"], dtype=np.float64) for v in views]
+        except (ValueError, KeyError, TypeError) as exc:
+            raise RaymvsError(f"{folder / 'views.json'}: unreadable ({exc})") from None
+    else:
+        files = sorted(folder.glob("*_cam.txt"))
+        if not files:
+            raise RaymvsError(
+                f"{folder}: no MVSNet camera files (*_cam.txt) and no views.json of a work folder"
+            )
+        matrices = [read_cam(path).cam_from_world for path in files]
+    if not matrices:
+        raise RaymvsError(f"{folder}: no cameras")
     centres, ups = [], []
-    for path in files:
-        T = read_cam(path).cam_from_world
+    for T in matrices:
         R, t = T[:3, :3], T[:3, 3]
         centres.append(-R.T @ t)
         ups.append(-R[1])
@@ -75,7 +88,8 @@ def _interactive(cloud: dict, path: Path) -> None:
 @click.option(
     "--cams",
     type=click.Path(exists=True, file_okay=False, path_type=Path),
-    help="MVSNet cams folder: look from the cameras' mean direction, their up is image up.",
+    help="MVSNet cams folder or reconstruct work folder (default: PLY's OUT_work/ when present): "
+    "look from the cameras' mean direction, their up is image up.",
 )
 @click.option(
     "--point-size", type=float, default=1.0, show_default=True, help="Splat size multiplier."
@@ -109,8 +123,9 @@ def command(
 ) -> None:
     """Show the point cloud PLY: render a PNG (--png), or open an interactive window.
 
-    The automatic viewpoint looks at the cloud's median from the mean camera direction (--cams)
-    or along its smallest principal axis; --azimuth / --elevation orbit from there.
+    The automatic viewpoint looks at the cloud's median from the mean camera direction (--cams,
+    or the cameras of reconstruct's work folder next to the PLY) or along its smallest principal
+    axis; --azimuth / --elevation orbit from there.
     """
     from ..io.ply import read_ply
     from ..render import auto_camera, render_points
@@ -129,6 +144,9 @@ def command(
         cloud = {k: v[keep] for k, v in cloud.items()}
         console.print(f"rendering {max_points:,} of {n:,} points", highlight=False)
     centres = ups = None
+    default_work = ply.with_name(ply.stem + "_work")
+    if cams is None and (default_work / "views.json").is_file():
+        cams = default_work  # reconstruct's default work folder: look like the photos do
     if cams is not None:
         centres, ups = _cameras(cams)
     camera = auto_camera(
