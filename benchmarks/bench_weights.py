@@ -43,12 +43,16 @@ from bench_pipeline import cached_scene, held_out_check, synth_config
 from bench_quality import DEPTH_KEYS, evaluate_depth
 
 
-def sparse_points_in_view(scene_dir: Path, index: int, view) -> tuple[np.ndarray, np.ndarray]:
-    """(uv (P, 2) pixels, z (P,) depths) of the sparse points that view ``index`` observes."""
+def read_sparse(scene_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 3) sparse points and (views, P) visibility of an MVSNet scene's ``sparse/``."""
     import open3d as o3d
 
     xyz = np.asarray(o3d.io.read_point_cloud(str(scene_dir / "sparse" / "points3D.ply")).points)
-    seen = np.load(scene_dir / "sparse" / "visibility.npy")[index]
+    return xyz, np.load(scene_dir / "sparse" / "visibility.npy")
+
+
+def sparse_points_in_view(xyz: np.ndarray, seen: np.ndarray, view) -> tuple[np.ndarray, np.ndarray]:
+    """(uv (P, 2) pixels, z (P,) depths) of the sparse points ``xyz[seen]`` in ``view``."""
     X = xyz[seen]
     T = view.cam_from_world
     Xc = X @ T[:3, :3].T + T[:3, 3]
@@ -69,6 +73,7 @@ def evaluate_real(
     scene = load_mvsnet_scene(scene_dir)
     n = len(scene.views)
     cut = ViewSelectionConfig().min_relative_score
+    xyz, visibility = read_sparse(scene_dir)
     out = []
     for ref in sorted({int(round(x)) for x in np.linspace(0, n - 1, min(refs, n))}):
         src = [j for j, _ in prune_sources(scene.pairs.get(ref, []), views - 1, cut)]
@@ -80,7 +85,7 @@ def evaluate_real(
         t0 = time.perf_counter()
         maps = predict_depth(model, imgs, K, T, v.depth_min, v.depth_max, ray_stride=ray_stride)
         seconds = time.perf_counter() - t0
-        uv, z = sparse_points_in_view(scene_dir, ref, v)
+        uv, z = sparse_points_in_view(xyz, visibility[ref], v)
         u, w = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
         inside = (u >= 0) & (u < v.width) & (w >= 0) & (w < v.height) & (z > 0)
         rel = {}

@@ -253,13 +253,14 @@ def run_depth(
             stats.skipped.append(view.name)
             progress(task, i + 1, len(views))
             continue
-        record = cache_record(view, [views[j] for j in srcs], config.max_size, fingerprint)
+        src_views = [views[j] for j in srcs]
+        record = cache_record(view, src_views, config.max_size, fingerprint)
         if not overwrite and _cached(depth_dir, view, record):
             stats.cached.append(view.name)
         else:
             t0 = time.perf_counter()
             _record_path(depth_dir, view.name).unlink(missing_ok=True)
-            maps = infer_view(view, [views[j] for j in srcs], predictor, device, config.max_size)
+            maps = infer_view(view, src_views, predictor, device, config.max_size)
             write_maps(depth_dir, view.name, depth_view(view, maps["depth"]), maps, config.save_png)
             atomic_write_text(_record_path(depth_dir, view.name), json.dumps(record, indent=1))
             stats.seconds[view.name] = time.perf_counter() - t0

@@ -329,8 +329,9 @@ def reconstruct(
     fingerprint: dict[str, Any] = {"predictor": "supplied by the caller"}
     if predictor is None:
         with timer("load weights"):
-            predictor = default_predictor(weights, dev, **predictor_options(config))
-        fingerprint = {"weights_sha256": weights_digest(weights), **predictor_options(config)}
+            options = predictor_options(config)
+            predictor = default_predictor(weights, dev, **options)
+        fingerprint = {"weights_sha256": weights_digest(weights), **options}
     work_dir.mkdir(parents=True, exist_ok=True)
 
     with timer("cameras"):

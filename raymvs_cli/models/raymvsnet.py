@@ -280,7 +280,7 @@ class RayMVSNet(nn.Module):
                 of every ``ray_stride``-th row (1/stride^2 of the rays) and give the other pixels
                 the coarse depth plus the bilinearly interpolated ray-stage correction of their
                 refined neighbours (and the coarse confidence times their interpolated agreement
-                factor; NaN "l", "sdf", ...). A speed / detail trade-off for fast previews.
+                factor; NaN "l", "sdf", ...). A speed / detail trade-off (reconstruct uses 2).
         Returns:
             coarse maps at 1/4 resolution: "coarse_depth", "coarse_confidence", "coarse_std"
             (B, ceil(H/4), ceil(W/4)); and per ray (B, R) or per pixel (B, H, W): "depth",
@@ -320,11 +320,12 @@ class RayMVSNet(nn.Module):
         if min_confidence > 0 or ray_stride > 1:
             maps = torch.stack([coarse["depth"], coarse["confidence"]], 1).float()
             coarse_full = sample_map(maps, uv_all.float())  # (B, 2, H*W)
-            keep = (coarse_full[:, 1] >= min_confidence).any(0)  # (H*W,), union over the batch
+            gate = (coarse_full[:, 1] >= min_confidence).any(0)  # (H*W,), union over the batch
+            keep = gate
             if ray_stride > 1:
-                grid = torch.zeros(H, W, dtype=torch.bool, device=keep.device)
+                grid = torch.zeros(H, W, dtype=torch.bool, device=gate.device)
                 grid[::ray_stride, ::ray_stride] = True
-                keep = keep & grid.reshape(-1)
+                keep = gate & grid.reshape(-1)
             todo = keep.nonzero().squeeze(1)
             uv_all = uv_all[:, todo]
         chunks: dict[str, list[torch.Tensor]] = {}
@@ -345,8 +346,7 @@ class RayMVSNet(nn.Module):
         if todo is not None:
             results = self._scatter_refined(results, todo, coarse_full, depth_min, depth_max)
             if ray_stride > 1:
-                gate = (coarse_full[:, 1] >= min_confidence).any(0)
-                results = self._interpolate_refined(results, todo, gate, ray_stride, H, W)
+                results = self._interpolate_refined(results, keep, gate, ray_stride, H, W)
         for k, t in results.items():
             if k == "sdf":
                 out[k] = t.reshape(B, H, W, -1).permute(0, 3, 1, 2)
@@ -359,21 +359,19 @@ class RayMVSNet(nn.Module):
     @staticmethod
     def _interpolate_refined(
         res: dict[str, torch.Tensor],
-        todo: torch.Tensor,
+        refined: torch.Tensor,
         gate: torch.Tensor,
         stride: int,
         H: int,
         W: int,
     ) -> dict[str, torch.Tensor]:
-        """Spread the ray stage's correction from the refined grid pixels ``todo`` to the other
-        pixels that pass the confidence ``gate`` (H*W,): depth = coarse + bilinear interpolation
-        of the refined neighbours' (depth - coarse), likewise ``depth_sdf``; confidence = coarse
-        confidence x the interpolated ratio final / coarse confidence (<= 1, so the gate's
-        guarantee still holds). Pixels with no refined neighbour keep the coarse values."""
+        """Spread the ray stage's correction from the refined grid pixels (``refined``, (H*W,)
+        bool) to the other pixels that pass the confidence ``gate`` (H*W,): depth = coarse +
+        bilinear interpolation of the refined neighbours' (depth - coarse), likewise
+        ``depth_sdf``; confidence = coarse confidence x the interpolated ratio final / coarse
+        confidence (<= 1, so the gate's guarantee still holds). Pixels with no refined neighbour keep the coarse values."""
         B = res["depth"].shape[0]
         Hg, Wg = -(-H // stride), -(-W // stride)
-        refined = torch.zeros(H * W, dtype=torch.bool, device=todo.device)
-        refined[todo] = True
         coarse = res["coarse_depth"].float()
         conf_c = res["coarse_confidence"].float()
         ratio = torch.where(
