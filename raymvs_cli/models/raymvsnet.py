@@ -369,7 +369,8 @@ class RayMVSNet(nn.Module):
         bool) to the other pixels that pass the confidence ``gate`` (H*W,): depth = coarse +
         bilinear interpolation of the refined neighbours' (depth - coarse), likewise
         ``depth_sdf``; confidence = coarse confidence x the interpolated ratio final / coarse
-        confidence (<= 1, so the gate's guarantee still holds). Pixels with no refined neighbour keep the coarse values."""
+        confidence (<= 1, so the gate's guarantee still holds). Pixels with no refined
+        neighbour keep the coarse values."""
         B = res["depth"].shape[0]
         Hg, Wg = -(-H // stride), -(-W // stride)
         coarse = res["coarse_depth"].float()
