@@ -122,7 +122,14 @@ class DepthRangeConfig(_Overridable):
     min_relative_padding: float = 0.02
     """...and by at least this fraction of the median depth (flat, fronto-parallel scenes)."""
     clamp_mads: float = 6.0
-    """Robust clamp: the range stays within median * exp(+-clamp_mads * MAD of log depth)."""
+    """Robust clamp: the range stays within median * exp(+-clamp_mads * MAD of log depth)..."""
+    min_clamp_ratio: float = 2.0
+    """...but never tighter than [median / this, median * this]."""
+    min_ratio: float = 2.0
+    """A range with depth_max / depth_min below this is widened to it (about its centre)."""
+    near_from_projected: bool = True
+    """The near end also takes the low percentile of all sparse points projecting into the
+    image (foreground objects with few features of their own stay inside the range)."""
     min_points: int = 20
     """Below this many observed points a view uses the fallback (all points in front of it)."""
 
@@ -131,6 +138,8 @@ class DepthRangeConfig(_Overridable):
             raise ValueError("DepthRangeConfig: need 0 <= low_percentile < high_percentile <= 100")
         if self.padding < 0 or self.min_relative_padding < 0 or self.clamp_mads <= 0:
             raise ValueError("DepthRangeConfig: padding must be >= 0 and clamp_mads > 0")
+        if self.min_clamp_ratio < 1 or self.min_ratio < 1:
+            raise ValueError("DepthRangeConfig: min_clamp_ratio and min_ratio must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -175,6 +184,12 @@ class FilterConfig(_Overridable):
     """Geometric filter: max |d_reprojected - d_ref| / d_ref."""
     min_consistent: int = 3
     """Keep a pixel when at least this many sources agree (min(this, number of sources))."""
+    check_sources: int = 8
+    """Neighbour views whose depth maps check a pixel: the best ``check_sources`` by the view
+    selection score (never fewer than the depth sources; an MVSNet pair.txt lists 10). More
+    views to agree with keep more correct pixels at the same thresholds: on a held-out 49-view
+    synthetic scene 4 -> 10 checking views moved the fused cloud's completeness from 2.73 to
+    1.82 mm and the overall score from 2.18 to 1.97 mm (benchmarks/RESULTS.md, session 4)."""
     sample_mode: str = "bilinear"
     """How the source depth is read at the projected pixel: ``bilinear`` or ``nearest``."""
 
@@ -186,6 +201,8 @@ class FilterConfig(_Overridable):
             )
         if self.min_consistent < 1:
             raise ValueError("FilterConfig.min_consistent must be >= 1")
+        if self.check_sources < 1:
+            raise ValueError("FilterConfig.check_sources must be >= 1")
         if self.max_reproj_error <= 0 or self.max_rel_depth_diff <= 0:
             raise ValueError("FilterConfig: thresholds must be positive")
 

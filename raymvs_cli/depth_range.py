@@ -3,12 +3,24 @@
 Rule (scale-free: only ratios and percentiles of the view's own depths are used):
 
 1. ``z`` = depths (camera z) of the sparse points the view observes, z > 0.
-2. ``lo, hi`` = the 1st and 99th percentiles of ``z``.
+2. ``lo, hi`` = the 1st and 99th percentiles of ``z``. The near end also looks at every sparse
+   point that projects into the image (1st percentile): sparse points cluster on textured
+   surfaces, and a foreground object with few features of its own would otherwise fall in
+   front of the range and be lost (``near_from_projected``).
 3. Robust clamp: with ``m = median(z)`` and ``s = median(|ln z - ln m|)`` (MAD of log depth),
-   ``lo >= m exp(-k s)`` and ``hi <= m exp(k s)`` (k = 6). Background points (sky, far walls)
-   that survive the percentiles cannot stretch the range beyond the bulk of the scene.
-4. Padding: each end moves out by ``max(0.1 (hi - lo), 0.02 m)``; ``lo`` never drops below
+   ``lo >= m exp(-w)`` and ``hi <= m exp(w)``, ``w = max(k s, ln r)`` (k = 6, r = 2).
+   Background points (sky, far walls) that survive the percentiles cannot stretch the range
+   beyond the bulk of the scene; the floor ``r`` keeps a tight cluster of points on one
+   surface from cutting the rest of the scene off.
+4. Minimum width: a range narrower than ``depth_max / depth_min = 2`` is widened to it,
+   geometrically about its centre (sparse points sample the scene's depths sparsely; the
+   network's hypotheses are trained on ranges of whole depth maps).
+5. Padding: each end moves out by ``max(0.1 (hi - lo), 0.02 m)``; ``lo`` never drops below
    ``lo / 2`` (depths stay positive).
+
+Measured on a held-out 49-view synthetic scene from SfM (benchmarks/RESULTS.md, session 4): the
+previous rule (no steps 2's near end, no floor, no minimum width) left 29 % of the in-bbox
+geometry outside the views' ranges (33 of 49 views lost > 5 %); this rule leaves 0 %.
 
 Fallback when a view observes fewer than ``min_points`` points: the same rule on all sparse
 points that project into the image in front of the camera, then on all points in front of the
@@ -30,23 +42,39 @@ from .types import View
 log = logging.getLogger(__name__)
 
 
-def robust_depth_range(z: np.ndarray, config: DepthRangeConfig) -> tuple[float, float]:
-    """Depth range of a set of point depths (rule steps 2-4 above).
+def _positive(z) -> np.ndarray:
+    z = np.asarray(z, dtype=np.float64)
+    return z[np.isfinite(z) & (z > 0)]
+
+
+def robust_depth_range(
+    z: np.ndarray, config: DepthRangeConfig, near: np.ndarray | None = None
+) -> tuple[float, float]:
+    """Depth range of a set of point depths (rule steps 2-5 above).
 
     Args:
         z: (n,) positive depths, n >= 1.
+        near: optional depths of more points (all those projecting into the image) whose low
+            percentile may lower the near end (step 2); ignored below ``config.min_points``.
     Returns:
         (depth_min, depth_max) with 0 < depth_min < depth_max.
     """
-    z = np.asarray(z, dtype=np.float64)
-    z = z[np.isfinite(z) & (z > 0)]
+    z = _positive(z)
     if z.size == 0:
         raise ValueError("robust_depth_range: no positive depth")
-    lo, hi = np.percentile(z, [config.low_percentile, config.high_percentile])
+    lo, hi = (float(x) for x in np.percentile(z, [config.low_percentile, config.high_percentile]))
+    if near is not None:
+        near = _positive(near)
+        if near.size >= config.min_points:
+            lo = min(lo, float(np.percentile(near, config.low_percentile)))
     m = float(np.median(z))
     s = float(np.median(np.abs(np.log(z) - np.log(m))))
-    lo = max(float(lo), m * np.exp(-config.clamp_mads * s))
-    hi = min(float(hi), m * np.exp(config.clamp_mads * s))
+    w = max(config.clamp_mads * s, np.log(config.min_clamp_ratio))
+    lo = max(lo, m * np.exp(-w))
+    hi = min(hi, m * np.exp(w))
+    if hi < config.min_ratio * lo:
+        grow = np.sqrt(config.min_ratio * lo / hi)
+        lo, hi = lo / grow, hi * grow
     pad = max(config.padding * (hi - lo), config.min_relative_padding * m)
     return max(lo - pad, 0.5 * lo), hi + pad
 
@@ -82,10 +110,11 @@ def estimate_depth_ranges(
             ("points projecting into the image", z_all[inside]),
             ("points in front of the camera", z_all[z_all > 0]),
         )
+        near = z_all[inside] if config.near_from_projected else None
         chosen = None
         for what, z in candidates:
             if z.size >= config.min_points:
-                chosen = robust_depth_range(z, config)
+                chosen = robust_depth_range(z, config, near)
                 if what != "observed points":
                     log.warning(
                         "view %s observes only %d sparse points; depth range from %d %s",

@@ -5,7 +5,9 @@ interrupted run resumes where it stopped. The work folder is meant to be inspect
 
     work/sfm/            COLMAP database, sparse model, undistorted photos + model, COLMAP log
     work/colmap_model/   with ``colmap_model``: its photos undistorted (if not pinhole)
-    work/pairs.txt       source views per reference view (MVSNet format, ids = view indices)
+    work/pairs.txt       ranked neighbour views per reference view (MVSNet format, ids = view
+                         indices): the first ``num_src`` are its depth sources, the first
+                         ``check_sources`` check its depth map in the filter
     work/views.json      the views (name, photo, K, cam_from_world, depth range) and pairs
     work/depth/          {name}.pfm, {name}_conf.pfm + colourised PNGs per view
     work/masks/          {name}_mask.png: pixels kept by the consistency filter
@@ -174,7 +176,8 @@ def prepare_views(
     Writes ``work/pairs.txt`` and ``work/views.json``.
     """
     work_dir = Path(work_dir)
-    num_src = config.view_selection.num_src
+    # ranked neighbours: the depth sources first, then the further views the filter checks with
+    num_src = max(config.view_selection.num_src, config.filter.check_sources)
     if mvsnet_scene is not None:
         from .io.scene import load_mvsnet_scene
 
@@ -201,7 +204,9 @@ def prepare_views(
             result = sfm.run_sfm(images_dir, work_dir, config.sfm, overwrite, device, progress)
             source = "sfm"
         views = with_depth_ranges(result.views, result.points, config.depth_range)
-        pairs = select_views(views, result.points, config.view_selection)
+        pairs = select_views(
+            views, result.points, config.view_selection.with_overrides(num_src=num_src)
+        )
         prepared = PreparedViews(
             views, pairs, result.registered, result.unregistered, result.skipped, source=source
         )
@@ -339,7 +344,12 @@ def reconstruct(
             images_dir, work_dir, config, colmap_model, mvsnet_scene, overwrite, dev, progress
         )
     views = prepared.views
-    sources = {i: [j for j, _ in p] for i, p in prepared.pairs.items()}
+    sources = {
+        i: [j for j, _ in p[: config.view_selection.num_src]] for i, p in prepared.pairs.items()
+    }
+    checks = {
+        i: [j for j, _ in p[: config.filter.check_sources]] for i, p in prepared.pairs.items()
+    }
     depth_dir = work_dir / "depth"
     with timer("depth"):
         stats = run_depth(
@@ -355,7 +365,7 @@ def reconstruct(
         )
     with_depth = {v.name for v in views} - set(stats.skipped)
     points_per_view, clouds = _filter_and_lift(
-        views, sources, with_depth, depth_dir, work_dir / "masks", config, timer, progress
+        views, checks, with_depth, depth_dir, work_dir / "masks", config, timer, progress
     )
     with timer("fusion"):
         cloud = fuse_views(clouds, out_ply, config.fusion)
@@ -393,7 +403,7 @@ def _filter_and_lift(views, sources, with_depth, depth_dir, mask_dir, config, ti
     depth_views = [
         v.resized(*network_size(v.width, v.height, config.depth.max_size)) for v in views
     ]
-    loader = functools.lru_cache(maxsize=2 * config.view_selection.num_src + 4)(
+    loader = functools.lru_cache(maxsize=2 * config.filter.check_sources + 4)(
         lambda i: load_depth(depth_dir, views[i].name)
     )
     points_per_view: dict[str, int] = {}

@@ -9,6 +9,7 @@ from raymvs_cli.types import View
 
 K = np.array([[100.0, 0, 49.5], [0, 100.0, 49.5], [0, 0, 1]])
 CFG = DepthRangeConfig()
+NARROW = DepthRangeConfig(min_ratio=1.0)  # no minimum width: the percentiles and padding alone
 
 
 def _points_at_depths(z, rng):
@@ -18,7 +19,7 @@ def _points_at_depths(z, rng):
 
 def test_plain_range_and_padding():
     z = np.linspace(4.0, 6.0, 1001)
-    lo, hi = robust_depth_range(z, CFG)
+    lo, hi = robust_depth_range(z, NARROW)
     p1, p99 = 4.02, 5.98  # percentiles of the uniform grid
     pad = 0.1 * (p99 - p1)
     assert lo == pytest.approx(p1 - pad, rel=1e-6)
@@ -47,8 +48,54 @@ def test_scale_free():
 
 
 def test_flat_scene_gets_a_positive_width():
-    lo, hi = robust_depth_range(np.full(100, 10.0), CFG)
+    lo, hi = robust_depth_range(np.full(100, 10.0), NARROW)
     assert lo == pytest.approx(9.8) and hi == pytest.approx(10.2)
+
+
+def test_minimum_width_about_the_centre():
+    z = np.linspace(4.0, 6.0, 1001)  # percentiles 4.02 .. 5.98: ratio 1.49
+    lo, hi = robust_depth_range(z, CFG)
+    g_lo, g_hi = 4.02 / np.sqrt(2 * 4.02 / 5.98), 5.98 * np.sqrt(2 * 4.02 / 5.98)
+    assert g_hi / g_lo == pytest.approx(2.0)
+    pad = 0.1 * (g_hi - g_lo)
+    assert lo == pytest.approx(g_lo - pad, rel=1e-6) and hi == pytest.approx(g_hi + pad, rel=1e-6)
+    lo2, hi2 = robust_depth_range(np.full(100, 10.0), CFG)
+    assert np.sqrt(lo2 * hi2) < 10.0 < hi2 and hi2 / lo2 > 2.0
+
+
+def test_tight_cluster_does_not_cut_the_rest_of_the_scene():
+    # most points on one textured surface at 5.0, the rest of the scene between 3 and 8: the
+    # MAD of log depth is tiny, and 6 MADs alone would keep only ~4.9 .. 5.1
+    rng = np.random.default_rng(3)
+    z = np.concatenate([rng.normal(5.0, 0.01, 900), rng.uniform(3.0, 8.0, 100)])
+    lo, hi = robust_depth_range(z, CFG)
+    assert lo < 3.3 and hi > 7.8  # the 1st / 99th percentiles are ~3.5 / ~7.5
+    old = DepthRangeConfig(min_clamp_ratio=1.0, min_ratio=1.0)  # the MAD clamp alone
+    lo_old, hi_old = robust_depth_range(z, old)
+    assert lo_old > 4.5 and hi_old < 5.5
+    assert hi < 11.0  # the floor is a clamp too: at most 2x the median (+ padding)
+
+
+def test_near_end_from_points_projecting_into_the_image():
+    rng = np.random.default_rng(4)
+    observed = rng.uniform(4.0, 9.0, 300)
+    near = np.concatenate([observed, rng.uniform(2.6, 3.0, 100)])  # a featureless foreground
+    lo, hi = robust_depth_range(observed, CFG, near)
+    assert lo < 2.6 and hi >= robust_depth_range(observed, CFG)[1]  # padding grows with it
+    assert robust_depth_range(observed, CFG)[0] > 3.0  # without it the foreground is lost
+    assert robust_depth_range(observed, CFG, near[:5])[0] > 3.0  # too few to count
+
+
+def test_views_use_projected_points_for_the_near_end():
+    rng = np.random.default_rng(5)
+    xyz = _points_at_depths(np.concatenate([rng.uniform(4.0, 6.0, 300), np.full(50, 2.4)]), rng)
+    views = [View("a", None, K, np.eye(4), 100, 100), View("b", None, K, np.eye(4), 100, 100)]
+    tracks = [[0, 1] if p < 300 else [1] for p in range(350)]  # a does not see the near points
+    points = SparsePoints.from_tracks(xyz, tracks)
+    ranges = estimate_depth_ranges(views, points, CFG)
+    assert ranges[0][0] < 2.4
+    off = estimate_depth_ranges(views, points, DepthRangeConfig(near_from_projected=False))
+    assert off[0][0] > 2.4
 
 
 def test_views_and_fallback(caplog):
@@ -62,7 +109,7 @@ def test_views_and_fallback(caplog):
     # view a observes everything, view b only 5 points, view c none and sees none in front
     tracks = [[0] + ([1] if p < 5 else []) for p in range(300)]
     points = SparsePoints.from_tracks(xyz, tracks)
-    ranges = estimate_depth_ranges(views, points, CFG)
+    ranges = estimate_depth_ranges(views, points, NARROW)
     assert 3.5 < ranges[0][0] < 4.0 and 6.0 < ranges[0][1] < 6.5
     assert ranges[1] == pytest.approx(ranges[0])  # fallback: all points inside its image
     assert ranges[2] == pytest.approx(ranges[0])  # nothing in front: the scene's range

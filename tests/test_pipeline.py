@@ -32,6 +32,39 @@ def _run(scene, tmp_path, predictor, **kw):
     )
 
 
+class _LastViewWrong(PlanePredictor):
+    """Exact plane depth, except 20 % too deep for the last view (the 5th call)."""
+
+    def __call__(self, *args, **kw):
+        out = super().__call__(*args, **kw)
+        if len(self.calls) == 5:
+            out["depth"] = out["depth"] * 1.2
+        return out
+
+
+@pytest.mark.parametrize("check_sources, view0_kept", [(3, True), (4, False)])
+def test_filter_checks_with_more_views_than_the_depth_sources(
+    scene, tmp_path, check_sources, view0_kept
+):
+    # view 0: depth sources 1, 2, 3; with check_sources = 4 view 4 checks it too, and with
+    # min_consistent = 4 its wrong depth then rejects every pixel of view 0
+    config = preset("default").with_overrides(
+        num_src=3, max_size=48, min_consistent=4, check_sources=check_sources
+    )
+    pred = _LastViewWrong(scene["normal"], scene["offset"])
+    summary = reconstruct(
+        None,
+        tmp_path / "out.ply",
+        tmp_path / "work",
+        config,
+        mvsnet_scene=scene["root"],
+        predictor=pred,
+        device="cpu",
+    )
+    assert all(c[0] == 4 for c in pred.calls)  # the network still gets ref + 3 sources
+    assert (summary.points_per_view["00000000"] > 0) == view0_kept
+
+
 def test_mvsnet_scene_end_to_end(scene, tmp_path):
     pred = PlanePredictor(scene["normal"], scene["offset"])
     summary = _run(scene, tmp_path, pred)
@@ -46,7 +79,8 @@ def test_mvsnet_scene_end_to_end(scene, tmp_path):
     assert cloud["rgb"].dtype == np.uint8
 
     work = tmp_path / "work"
-    assert read_pair(work / "pairs.txt")[0] == [(1, 1.0), (2, 1.0), (3, 1.0)]
+    # ranked neighbours: 3 depth sources (the calls above), all 4 check the filter
+    assert read_pair(work / "pairs.txt")[0] == [(1, 1.0), (2, 1.0), (3, 1.0), (4, 1.0)]
     for name in ("00000000", "00000004"):
         assert read_pfm(work / "depth" / f"{name}.pfm").shape == (40, 48)
         assert (work / "depth" / f"{name}_conf.pfm").is_file()
