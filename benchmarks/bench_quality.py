@@ -104,10 +104,16 @@ def coarse_interval(model, gt: np.ndarray, depth_min: float, depth_max: float) -
 
 
 def evaluate_depth(
-    model, scene_dir: Path, ref_views: int, views: int, max_size: int | None, ray_stride: int = 1
+    model,
+    scene_dir: Path,
+    ref_views: int,
+    views: int,
+    max_size: int | None,
+    ray_stride: int = 1,
+    num_depth: int | None = None,
 ):
     """Per reference view: depth_metrics of the coarse / final / SDF depth, and the time
-    (every pixel refined; ``ray_stride`` > 1 as the ``fast`` preset)."""
+    (every pixel refined; ``ray_stride`` > 1 as the presets; ``num_depth`` coarse planes)."""
     from raymvs_cli.depth import load_image, network_size
     from raymvs_cli.inference import predict_depth
     from raymvs_cli.io.pfm import read_pfm
@@ -126,12 +132,21 @@ def evaluate_depth(
         K = np.stack([scene.views[i].resized(w, h).K for i in ids])
         T = np.stack([scene.views[i].cam_from_world for i in ids])
         t0 = time.perf_counter()
-        out = predict_depth(model, imgs, K, T, v.depth_min, v.depth_max, ray_stride=ray_stride)
+        out = predict_depth(
+            model,
+            imgs,
+            K,
+            T,
+            v.depth_min,
+            v.depth_max,
+            ray_stride=ray_stride,
+            num_depth=num_depth,
+        )
         seconds = time.perf_counter() - t0
         gt = read_pfm(scene.gt_depth_paths[ref]).astype(np.float64)
         if gt.shape != (h, w):
             gt = resize_nearest(gt, w, h)
-        iv = coarse_interval(model, gt, v.depth_min, v.depth_max)
+        iv = coarse_interval(model, gt, v.depth_min, v.depth_max)  # as trained: comparable
         metrics = {
             name: depth_metrics(out[key], gt, interval=iv, abs_thresholds=ABS_THRESHOLDS)
             for name, key in DEPTH_KEYS.items()

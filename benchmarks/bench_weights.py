@@ -5,10 +5,12 @@ Usage::
     python benchmarks/bench_weights.py [--weights A.pt B.pt ...] [--seeds 102 103] [--views 10]
                                        [--ref-views 3] [--depth-views 5]
                                        [--real ../shared/data/templeSR ...] [--real-refs 4]
-                                       [--ray-strides 1 2] [--threads 2] [--out JSON]
+                                       [--ray-strides 1 2] [--num-depth 48 96] [--threads 2]
+                                       [--out JSON]
 
-For each weights file (default: the shipped weights) and each ray stride (default 1: every pixel
-refined; 2: the ``fast`` preset's stride-2 ray stage), at the full image size (``predict_depth``):
+For each weights file (default: the shipped weights), each ray stride (default 1: every pixel
+refined; 2: the presets' stride-2 ray stage) and each number of coarse depth planes (default: as
+trained), at the full image size (``predict_depth``):
 
 (a) held-out synthetic scenes (``bench_quality``'s scenes: test textures, millimetres): coarse,
     final and SDF depth against the exact GT depth, pixel-weighted over ``--ref-views`` reference
@@ -61,7 +63,12 @@ def sparse_points_in_view(xyz: np.ndarray, seen: np.ndarray, view) -> tuple[np.n
 
 
 def evaluate_real(
-    model, scene_dir: Path, refs: int, views: int, ray_stride: int = 1
+    model,
+    scene_dir: Path,
+    refs: int,
+    views: int,
+    ray_stride: int = 1,
+    num_depth: int | None = None,
 ) -> list[dict[str, Any]]:
     """Per reference view: relative depth error at the view's sparse points."""
     from raymvs_cli.config import ViewSelectionConfig
@@ -83,7 +90,16 @@ def evaluate_real(
         K = np.stack([scene.views[i].K for i in ids])
         T = np.stack([scene.views[i].cam_from_world for i in ids])
         t0 = time.perf_counter()
-        maps = predict_depth(model, imgs, K, T, v.depth_min, v.depth_max, ray_stride=ray_stride)
+        maps = predict_depth(
+            model,
+            imgs,
+            K,
+            T,
+            v.depth_min,
+            v.depth_max,
+            ray_stride=ray_stride,
+            num_depth=num_depth,
+        )
         seconds = time.perf_counter() - t0
         uv, z = sparse_points_in_view(xyz, visibility[ref], v)
         u, w = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
@@ -111,6 +127,10 @@ def merge_real(per_view: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     return res
 
 
+def run_label(r: dict[str, Any]) -> str:
+    return f"{Path(r['weights']['description']).name} /{r['ray_stride']} /{r['num_depth']}"
+
+
 def parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--weights", nargs="+", default=[None], help="weights files (shipped)")
@@ -121,6 +141,13 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--real", type=Path, nargs="*", default=[], help="real MVSNet scenes")
     ap.add_argument("--real-refs", type=int, default=4, help="reference views per real scene")
     ap.add_argument("--ray-strides", type=int, nargs="+", default=[1], help="ray strides (1)")
+    ap.add_argument(
+        "--num-depth",
+        type=int,
+        nargs="+",
+        default=[0],
+        help="coarse depth planes at inference (0: as trained)",
+    )
     ap.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads (2)")
     ap.add_argument("--out", type=Path, help="JSON output (benchmarks/results/bench_weights.json)")
     return ap.parse_args()
@@ -138,23 +165,26 @@ def main() -> None:
     results = []
     from raymvs_cli.metrics import merge_depth_metrics
 
-    for weights, stride in [(w, s) for w in args.weights for s in args.ray_strides]:
+    runs = [(w, s, d) for w in args.weights for s in args.ray_strides for d in args.num_depth]
+    for weights, stride, planes in runs:
+        num_depth = planes or None
         model, info = load_model(weights)
         held_out_check(args.seeds, info)
         synth = []
         for seed in args.seeds:
             scene_dir = cached_scene(seed, synth_config(args.views, 640, 512))
             synth += evaluate_depth(
-                model, scene_dir, args.ref_views, args.depth_views, None, stride
+                model, scene_dir, args.ref_views, args.depth_views, None, stride, num_depth
             )
         real = {
-            str(p): evaluate_real(model, p, args.real_refs, args.depth_views, stride)
+            str(p): evaluate_real(model, p, args.real_refs, args.depth_views, stride, num_depth)
             for p in args.real
         }
         results.append(
             {
                 "weights": info,
                 "ray_stride": stride,
+                "num_depth": num_depth or model.config.num_depth,
                 "synthetic": {
                     k: merge_depth_metrics([v["metrics"][k] for v in synth]) for k in DEPTH_KEYS
                 }
@@ -170,12 +200,15 @@ def main() -> None:
                 },
             }
         )
-        console.print(f"done: {info['description']}, ray stride {stride}")
+        console.print(
+            f"done: {info['description']}, ray stride {stride}, "
+            f"{num_depth or model.config.num_depth} planes"
+        )
 
     if args.seeds:
         t = Table(title=f"held-out synthetic scenes {args.seeds}, {args.views} views, 640x512")
         for c in (
-            "weights / stride",
+            "weights / stride / planes",
             "depth",
             "median (mm)",
             "<1 mm",
@@ -189,7 +222,7 @@ def main() -> None:
             for k in DEPTH_KEYS:
                 m = r["synthetic"][k]
                 t.add_row(
-                    f"{Path(r['weights']['description']).name} /{r['ray_stride']}",
+                    run_label(r),
                     k,
                     f"{m['median_ae']:.2f}",
                     *(f"{m[x]:.1f} %" for x in ("pct_lt_1", "pct_lt_2", "pct_lt_4")),
@@ -198,13 +231,20 @@ def main() -> None:
         console.print(t)
     for p in args.real:
         t = Table(title=f"{p}: depth at the sparse SIFT points ({args.real_refs} reference views)")
-        for c in ("weights / stride", "depth", "points", "median rel. error", "< 0.5 %", "< 1 %"):
+        for c in (
+            "weights / stride / planes",
+            "depth",
+            "points",
+            "median rel. error",
+            "< 0.5 %",
+            "< 1 %",
+        ):
             t.add_column(c)
         for r in results:
             for k in DEPTH_KEYS:
                 m = r["real"][str(p)][k]
                 t.add_row(
-                    f"{Path(r['weights']['description']).name} /{r['ray_stride']}",
+                    run_label(r),
                     k,
                     str(m["points"]),
                     f"{m['median_rel_pct']:.2f} %",

@@ -27,7 +27,38 @@ COMMANDS: dict[str, str] = {
     "view": "Render a point cloud to a PNG (or open an interactive window).",
 }
 
-_state = {"debug": False}
+_state = {"debug": False, "quiet": False}
+_DEBUG_HELP = "Show full tracebacks and debug logging."
+_QUIET_HELP = "Only warnings and errors, no progress bars."
+
+
+def _set_flag(ctx: click.Context, param: click.Parameter, value: bool) -> None:
+    """Callback of the per-command ``--debug`` / ``--quiet`` (same as the group's options)."""
+    if value:
+        _state[param.name] = True
+        setup_logging(verbose=_state["debug"], quiet=_state["quiet"])
+
+
+def _with_common_options(command: click.Command) -> click.Command:
+    """Let ``--debug`` and ``--quiet`` also follow the command (``raymvs reconstruct ... -q``)."""
+    have = {opt for p in command.params for opt in getattr(p, "opts", [])}
+    for name, decls, text in (
+        ("debug", ["--debug"], _DEBUG_HELP),
+        ("quiet", ["-q", "--quiet"], _QUIET_HELP),
+    ):
+        if not have & set(decls):
+            command.params.append(
+                click.Option(
+                    decls,
+                    name,
+                    is_flag=True,
+                    expose_value=False,
+                    is_eager=True,
+                    callback=_set_flag,
+                    help=text,
+                )
+            )
+    return command
 
 
 class LazyGroup(click.Group):
@@ -40,7 +71,7 @@ class LazyGroup(click.Group):
         if name not in COMMANDS:
             return None
         module = importlib.import_module(f"raymvs_cli.commands.{name.replace('-', '_')}")
-        return module.command
+        return _with_common_options(module.command)
 
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
         with formatter.section("Commands"):
@@ -49,11 +80,11 @@ class LazyGroup(click.Group):
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="raymvs")
-@click.option("--debug", is_flag=True, help="Show full tracebacks and debug logging.")
-@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors, no progress bars.")
+@click.option("--debug", is_flag=True, help=_DEBUG_HELP)
+@click.option("-q", "--quiet", is_flag=True, help=_QUIET_HELP)
 def cli(debug: bool, quiet: bool) -> None:
     """raymvs: photos -> cameras -> RayMVSNet depth maps -> fused coloured point cloud."""
-    _state["debug"] = debug
+    _state["debug"], _state["quiet"] = debug, quiet
     setup_logging(verbose=debug, quiet=quiet)
 
 

@@ -7,10 +7,11 @@ typo (``ValueError`` listing the valid fields)::
     config = preset("default").with_overrides(max_size=1200, num_src=3)
 
 Presets (:func:`preset`):
-    fast     smaller images, fewer SIFT features and sources, a looser filter (2 agreeing views),
-             voxel downsampling.
+    fast     smaller images, fewer SIFT features and sources, a looser filter (2 of 4 checking
+             views agreeing), voxel downsampling.
     default  1600 px long side, 4 sources, the ray stage on every 2nd pixel and row (its
-             correction interpolated in between), 1 px / 0.01 relative depth, 3 agreeing views.
+             correction interpolated in between), 1 px / 0.01 relative depth, 3 of 8 checking
+             views agreeing.
     strict   the ray stage on every pixel, 0.3 px / 0.001 relative depth, 3 agreeing views,
              higher confidence threshold, statistical outlier removal.
 """
@@ -162,7 +163,16 @@ class DepthConfig(_Overridable):
     photos' sparse points equal those at 1 to within 0.3 percentage points (benchmarks/RESULTS.md,
     bench_weights), for about a third of the time; depth edges are refined at half resolution."""
 
+    num_depth: int | None = None
+    """Depth planes of the coarse cost volume (None: as the weights were trained, 48). More
+    planes make the coarse intervals, and with them the ray stage's sampling range, finer, at
+    the cost of a proportionally slower (but small) coarse stage."""
+
     def __post_init__(self) -> None:
+        if self.num_depth is not None and (self.num_depth < 4 or self.num_depth % 4):
+            raise ValueError(
+                f"DepthConfig.num_depth must be a positive multiple of 4, got {self.num_depth}"
+            )
         if self.max_size < 16:
             raise ValueError(f"DepthConfig.max_size must be >= 16, got {self.max_size}")
         if self.ray_stride < 1:
@@ -275,7 +285,9 @@ PRESETS: dict[str, ReconstructConfig] = {
         sfm=SfMConfig(max_image_size=1000, max_num_features=4096, guided_matching=False),
         view_selection=ViewSelectionConfig(num_src=3),
         depth=DepthConfig(max_size=800),
-        filter=FilterConfig(conf_threshold=0.3, min_consistent=2, sample_mode="nearest"),
+        filter=FilterConfig(
+            conf_threshold=0.3, min_consistent=2, check_sources=4, sample_mode="nearest"
+        ),
         fusion=FusionConfig(voxel_size=1.0),
     ),
     "default": ReconstructConfig(),

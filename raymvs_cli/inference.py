@@ -33,6 +33,7 @@ def predict_depth(
     bf16: bool = False,
     min_confidence: float = 0.0,
     ray_stride: int = 1,
+    num_depth: int | None = None,
 ) -> dict[str, np.ndarray]:
     """Depth of the reference view (index 0).
 
@@ -48,6 +49,7 @@ def predict_depth(
             the coarse depth (see RayMVSNet.forward); 0 refines every pixel.
         ray_stride: ray stage on every ray_stride-th pixel and row only, the correction
             interpolated in between (see RayMVSNet.forward); 1 refines every pixel.
+        num_depth: depth planes of the coarse volume (None: as trained; see RayMVSNet.forward).
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
     "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W).
     """
@@ -70,6 +72,7 @@ def predict_depth(
             ray_chunk=ray_chunk,
             min_confidence=min_confidence,
             ray_stride=ray_stride,
+            num_depth=num_depth,
         )
     keys = {
         "depth": "depth",

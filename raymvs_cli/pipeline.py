@@ -148,9 +148,15 @@ def refine_gate(config: ReconstructConfig) -> float:
 
 
 def predictor_options(config: ReconstructConfig) -> dict[str, Any]:
-    """The ``predict_depth`` keywords a reconstruction uses: the coarse-confidence gate and the
-    ray-stage stride of the preset."""
-    return {"min_confidence": refine_gate(config), "ray_stride": config.depth.ray_stride}
+    """The ``predict_depth`` keywords a reconstruction uses: the coarse-confidence gate, the
+    ray-stage stride and (when set) the number of depth planes of the preset."""
+    options: dict[str, Any] = {
+        "min_confidence": refine_gate(config),
+        "ray_stride": config.depth.ray_stride,
+    }
+    if config.depth.num_depth is not None:
+        options["num_depth"] = config.depth.num_depth
+    return options
 
 
 def resolve_device(device: str) -> str:

@@ -249,6 +249,28 @@ def test_confidence_gate_skips_only_pixels_the_filter_would_drop():
         assert torch.equal(full["confidence"] >= thr, gated["confidence"] >= thr)
 
 
+def test_num_depth_at_inference_equals_a_model_built_with_it():
+    # the weights do not depend on the number of planes: 48-plane weights run with 96 planes
+    # equal a 96-plane model holding the same weights (the ray stage's interval follows)
+    torch.manual_seed(0)
+    model = RayMVSNet().eval()
+    wide = RayMVSNet(ModelConfig().with_overrides(num_depth=96)).eval()
+    wide.load_state_dict(model.state_dict(), strict=True)
+    images, K, T, dmin, dmax = toy_batch(H=32, W=48)
+    with torch.inference_mode():
+        a = model(images, K, T, dmin, dmax, num_depth=96, ray_stride=2)
+        b = wide(images, K, T, dmin, dmax, ray_stride=2)
+        c = model(images, K, T, dmin, dmax, ray_stride=2)
+    assert set(a) == set(b)
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], equal_nan=True)
+    span_a = (a["ray_end"] - a["ray_start"]).nanmedian()
+    span_c = (c["ray_end"] - c["ray_start"]).nanmedian()
+    assert 0.4 < float(span_a / span_c) < 0.6  # half the interval: half the sampling range
+    with pytest.raises(ValueError, match="multiple of 4"):
+        model(images, K, T, dmin, dmax, num_depth=50)
+
+
 def test_ray_stride_refines_a_grid_and_interpolates_the_correction_between():
     torch.manual_seed(0)
     model = RayMVSNet().eval()

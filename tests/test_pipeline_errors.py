@@ -249,3 +249,22 @@ def test_depth_command_on_mvsnet_scene_with_rays(tmp_path, capsys, monkeypatch):
         assert expected in names
     code, _, err = run_cli(argv[:-4] + ["--ray", "480,2"], capsys)
     assert_one_line_error(code, err, "outside")
+
+
+def test_debug_and_quiet_may_follow_the_command(tmp_path, capsys, fake_weights):
+    from raymvs_cli.errors import RaymvsError
+
+    # --debug after the command: the exception itself (a traceback), not the one-line error
+    with pytest.raises(RaymvsError, match="image folder not found"):
+        main(["reconstruct", str(tmp_path / "nope"), str(tmp_path / "o.ply"), "--debug"])
+    plane_scene(tmp_path / "scene")
+    outputs = {}
+    for flag in ([], ["--quiet"], ["-q"]):
+        ply = tmp_path / f"out{len(outputs)}.ply"
+        argv = ["reconstruct", "--mvsnet-scene", str(tmp_path / "scene"), str(ply)]
+        code, out, err = run_cli([*argv, "--max-size", "48", *flag], capsys)
+        assert code == 0, err
+        assert ply.is_file()
+        outputs[" ".join(flag)] = out + err
+    assert "wrote" in outputs[""]  # the info log of a normal run
+    assert "wrote" not in outputs["--quiet"] and "wrote" not in outputs["-q"]

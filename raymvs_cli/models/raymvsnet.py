@@ -111,11 +111,17 @@ class RayMVSNet(nn.Module):
         cam_from_world: torch.Tensor,
         depth_min: torch.Tensor,
         depth_max: torch.Tensor,
+        num_depth: int | None = None,
     ) -> dict[str, torch.Tensor]:
         """quarter (B, V, C, h, w); K (B, V, 3, 3) full-res; -> coarse maps (B, h, w), "prob"
-        (B, D, h, w), "volume" = F^V (B, C_v, D, h, w), "hypotheses" (B, D)."""
+        (B, D, h, w), "volume" = F^V (B, C_v, D, h, w), "hypotheses" (B, D). ``num_depth``
+        overrides the config's number of depth planes D (inference only: the 3D U-Net is
+        convolutional in depth, and the ray stage reads D from "hypotheses")."""
         cfg = self.config
-        hyp = depth_hypotheses(depth_min, depth_max, cfg.num_depth, cfg.depth_spacing)
+        D = cfg.num_depth if num_depth is None else int(num_depth)
+        if D < 4 or D % 4:
+            raise ValueError(f"num_depth must be a positive multiple of 4, got {D}")
+        hyp = depth_hypotheses(depth_min, depth_max, D, cfg.depth_spacing)
         cost = self.cost_volume(
             quarter, quarter_intrinsics(K), cam_from_world, hyp.to(quarter.dtype)
         )
@@ -161,7 +167,8 @@ class RayMVSNet(nn.Module):
         d_c, conf_c, std_c = sample_map(maps.float(), uv.float()).unbind(1)  # (B, R)
         d_c = d_c.detach()
         d_coarse = d_c
-        interval = hypothesis_interval(d_c, depth_min, depth_max, cfg.num_depth, cfg.depth_spacing)
+        D = coarse["hypotheses"].shape[1]
+        interval = hypothesis_interval(d_c, depth_min, depth_max, D, cfg.depth_spacing)
         if coarse_noise > 0:
             d_c = d_c + torch.randn_like(d_c) * coarse_noise * interval
         if center is not None:
@@ -203,7 +210,7 @@ class RayMVSNet(nn.Module):
         if cfg.use_volume_feature:
             vol = coarse["volume"]
             D, h, w = vol.shape[2:]
-            zi = depth_to_index(depths, depth_min, depth_max, cfg.num_depth, cfg.depth_spacing)
+            zi = depth_to_index(depths, depth_min, depth_max, D, cfg.depth_spacing)
             gx = 2 * (uv[..., 0] / QUARTER) / max(w - 1, 1) - 1
             gy = 2 * (uv[..., 1] / QUARTER) / max(h - 1, 1) - 1
             gz = 2 * zi / max(D - 1, 1) - 1
@@ -261,6 +268,7 @@ class RayMVSNet(nn.Module):
         ray_chunk: int = 1024,
         min_confidence: float = 0.0,
         ray_stride: int = 1,
+        num_depth: int | None = None,
     ) -> dict[str, torch.Tensor]:
         """Depth of the reference view (index 0).
 
@@ -281,6 +289,9 @@ class RayMVSNet(nn.Module):
                 the coarse depth plus the bilinearly interpolated ray-stage correction of their
                 refined neighbours (and the coarse confidence times their interpolated agreement
                 factor; NaN "l", "sdf", ...). A speed / detail trade-off (reconstruct uses 2).
+            num_depth: depth planes of the coarse volume (None: the config's, as trained); more
+                planes make the coarse intervals, and the ray stage's sampling range with them,
+                finer.
         Returns:
             coarse maps at 1/4 resolution: "coarse_depth", "coarse_confidence", "coarse_std"
             (B, ceil(H/4), ceil(W/4)); and per ray (B, R) or per pixel (B, H, W): "depth",
@@ -296,7 +307,9 @@ class RayMVSNet(nn.Module):
             images = F.pad(images.flatten(0, 1), (0, Wp - W, 0, Hp - H), mode="replicate")
             images = images.unflatten(0, (B, V))
         feats = self.extract_features(images)
-        coarse = self.coarse_stage(feats["quarter"], K, cam_from_world, depth_min, depth_max)
+        coarse = self.coarse_stage(
+            feats["quarter"], K, cam_from_world, depth_min, depth_max, num_depth
+        )
         hq, wq = -(-H // QUARTER), -(-W // QUARTER)
         out = {
             "coarse_depth": coarse["depth"][:, :hq, :wq],
@@ -344,7 +357,8 @@ class RayMVSNet(nn.Module):
                 chunks.setdefault(k, []).append(v)
         results = {k: torch.cat(v, 1) for k, v in chunks.items()} if chunks else {}
         if todo is not None:
-            results = self._scatter_refined(results, todo, coarse_full, depth_min, depth_max)
+            D = coarse["hypotheses"].shape[1]
+            results = self._scatter_refined(results, todo, coarse_full, depth_min, depth_max, D)
             if ray_stride > 1:
                 results = self._interpolate_refined(results, keep, gate, ray_stride, H, W)
         for k, t in results.items():
@@ -406,10 +420,11 @@ class RayMVSNet(nn.Module):
         coarse_full: torch.Tensor,
         depth_min: torch.Tensor,
         depth_max: torch.Tensor,
+        num_depth: int,
     ) -> dict[str, torch.Tensor]:
         """Full-image ray-stage outputs (B, H*W[, K]) from the refined pixels ``todo``: the
         others keep the coarse depth and confidence ``coarse_full`` (B, 2, H*W) (see
-        ``min_confidence`` in forward)."""
+        ``min_confidence`` in forward); ``num_depth`` planes set their interval."""
         cfg = self.config
         B, _, HW = coarse_full.shape
         d_c, conf_c = coarse_full.unbind(1)
@@ -420,7 +435,7 @@ class RayMVSNet(nn.Module):
             "coarse_confidence": conf_c,
             "confidence": conf_c.clamp(0, 1),
             "interval": hypothesis_interval(
-                d_c, depth_min.float(), depth_max.float(), cfg.num_depth, cfg.depth_spacing
+                d_c, depth_min.float(), depth_max.float(), num_depth, cfg.depth_spacing
             ),
         }
         nan = d_c.new_full((B, HW), float("nan"))
