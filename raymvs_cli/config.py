@@ -126,8 +126,11 @@ class DepthRangeConfig(_Overridable):
     """Robust clamp: the range stays within median * exp(+-clamp_mads * MAD of log depth)..."""
     min_clamp_ratio: float = 2.0
     """...but never tighter than [median / this, median * this]."""
-    min_ratio: float = 2.0
-    """A range with depth_max / depth_min below this is widened to it (about its centre)."""
+    min_ratio: float = 1.0
+    """A range with depth_max / depth_min below this is widened to it (about its centre); 1 =
+    off. Helps when SfM found very few points (a held-out 8-view synthetic scene with 48 sparse
+    points), but a compact object's tight range is what makes its depth precise: at 2, Middlebury's
+    templeSR ranges grew from a ratio of 1.22 to 2.33 and its cloud from 102,583 to 12,543 points."""
     near_from_projected: bool = True
     """The near end also takes the low percentile of all sparse points projecting into the
     image (foreground objects with few features of their own stay inside the range)."""

@@ -12,15 +12,15 @@ Rule (scale-free: only ratios and percentiles of the view's own depths are used)
    Background points (sky, far walls) that survive the percentiles cannot stretch the range
    beyond the bulk of the scene; the floor ``r`` keeps a tight cluster of points on one
    surface from cutting the rest of the scene off.
-4. Minimum width: a range narrower than ``depth_max / depth_min = 2`` is widened to it,
-   geometrically about its centre (sparse points sample the scene's depths sparsely; the
-   network's hypotheses are trained on ranges of whole depth maps).
+4. Optional minimum width (``min_ratio``, default off): a range narrower than
+   ``depth_max / depth_min = min_ratio`` is widened to it, geometrically about its centre.
 5. Padding: each end moves out by ``max(0.1 (hi - lo), 0.02 m)``; ``lo`` never drops below
    ``lo / 2`` (depths stay positive).
 
-Measured on a held-out 49-view synthetic scene from SfM (benchmarks/RESULTS.md, session 4): the
-previous rule (no steps 2's near end, no floor, no minimum width) left 29 % of the in-bbox
-geometry outside the views' ranges (33 of 49 views lost > 5 %); this rule leaves 0 %.
+Measured on held-out 49-view synthetic scenes from SfM (benchmarks/RESULTS.md, session 4): the
+previous rule (no near end from projected points, no floor) left 26.5 % of the GT geometry in
+the evaluation box outside the views' ranges on seed 102 (32 of 49 views lost > 5 %) and 3.3 %
+on seed 103 (10 views); this rule leaves 0.2 % and 0.4 % (one view loses 5.3 %).
 
 Fallback when a view observes fewer than ``min_points`` points: the same rule on all sparse
 points that project into the image in front of the camera, then on all points in front of the

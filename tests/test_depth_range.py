@@ -9,7 +9,8 @@ from raymvs_cli.types import View
 
 K = np.array([[100.0, 0, 49.5], [0, 100.0, 49.5], [0, 0, 1]])
 CFG = DepthRangeConfig()
-NARROW = DepthRangeConfig(min_ratio=1.0)  # no minimum width: the percentiles and padding alone
+NARROW = DepthRangeConfig(min_ratio=1.0)  # no minimum width (the default)
+WIDE = DepthRangeConfig(min_ratio=2.0)
 
 
 def _points_at_depths(z, rng):
@@ -54,12 +55,13 @@ def test_flat_scene_gets_a_positive_width():
 
 def test_minimum_width_about_the_centre():
     z = np.linspace(4.0, 6.0, 1001)  # percentiles 4.02 .. 5.98: ratio 1.49
-    lo, hi = robust_depth_range(z, CFG)
+    assert robust_depth_range(z, CFG) == robust_depth_range(z, NARROW)  # off by default
+    lo, hi = robust_depth_range(z, WIDE)
     g_lo, g_hi = 4.02 / np.sqrt(2 * 4.02 / 5.98), 5.98 * np.sqrt(2 * 4.02 / 5.98)
     assert g_hi / g_lo == pytest.approx(2.0)
     pad = 0.1 * (g_hi - g_lo)
     assert lo == pytest.approx(g_lo - pad, rel=1e-6) and hi == pytest.approx(g_hi + pad, rel=1e-6)
-    lo2, hi2 = robust_depth_range(np.full(100, 10.0), CFG)
+    lo2, hi2 = robust_depth_range(np.full(100, 10.0), WIDE)
     assert np.sqrt(lo2 * hi2) < 10.0 < hi2 and hi2 / lo2 > 2.0
 
 
