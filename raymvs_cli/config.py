@@ -7,11 +7,11 @@ typo (``ValueError`` listing the valid fields)::
     config = preset("default").with_overrides(max_size=1200, num_src=3)
 
 Presets (:func:`preset`):
-    fast     smaller images, fewer SIFT features and sources, a looser filter (2 of 4 checking
-             views agreeing), voxel downsampling.
-    default  1600 px long side, 4 sources, the ray stage on every 2nd pixel and row (its
-             correction interpolated in between), 1 px / 0.01 relative depth, 3 of 8 checking
-             views agreeing.
+    fast     smaller images, fewer SIFT features and sources, 48 depth planes, a looser
+             filter (2 of 4 checking views agreeing), voxel downsampling.
+    default  1600 px long side, 4 sources, 48-96 depth planes (coarse intervals <= 1 % of the
+             depth), the ray stage on every 2nd pixel and row (its correction interpolated in
+             between), 1 px / 0.01 relative depth, 3 of 8 checking views agreeing.
     strict   the ray stage on every pixel, 0.3 px / 0.001 relative depth, 3 agreeing views,
              higher confidence threshold, statistical outlier removal.
 """
@@ -128,9 +128,10 @@ class DepthRangeConfig(_Overridable):
     """...but never tighter than [median / this, median * this]."""
     min_ratio: float = 1.0
     """A range with depth_max / depth_min below this is widened to it (about its centre); 1 =
-    off. Helps when SfM found very few points (a held-out 8-view synthetic scene with 48 sparse
-    points), but a compact object's tight range is what makes its depth precise: at 2, Middlebury's
-    templeSR ranges grew from a ratio of 1.22 to 2.33 and its cloud from 102,583 to 12,543 points."""
+    off. Helps when SfM found very few points (a held-out 8-view synthetic scene with 48
+    sparse points), but a compact object's tight range is what makes its depth precise: at 2,
+    Middlebury's templeSR ranges grew from a ratio of 1.22 to 2.33 and its cloud from 102,583
+    to 12,543 points."""
     near_from_projected: bool = True
     """The near end also takes the low percentile of all sparse points projecting into the
     image (foreground objects with few features of their own stay inside the range)."""
@@ -167,14 +168,30 @@ class DepthConfig(_Overridable):
     bench_weights), for about a third of the time; depth edges are refined at half resolution."""
 
     num_depth: int | None = None
-    """Depth planes of the coarse cost volume (None: as the weights were trained, 48). More
-    planes make the coarse intervals, and with them the ray stage's sampling range, finer, at
-    the cost of a proportionally slower (but small) coarse stage."""
+    """Depth planes of the coarse cost volume, the same for every view (None: chosen per view by
+    ``max_rel_interval``). More planes make the coarse intervals, and with them the ray stage's
+    sampling range, finer, at the cost of a proportionally slower (but small) coarse stage."""
+    max_rel_interval: float | None = 0.01
+    """Without ``num_depth``: per view, enough planes that one coarse interval is at most this
+    fraction of the view's (geometric-mean) depth, between the trained 48 and ``max_num_depth``;
+    None keeps 48. Measured (bench_weights, session 4): 96 instead of 48 planes improved wide
+    ranges (held-out synthetic scenes: median error 47.6 -> 35.5 mm; fountain11, range ratio
+    2.1: < 1 % relative error 77.5 -> 83.0 %) and hurt tight ones (templeSR, ratio 1.2, where 48
+    planes are already 0.4 % apart: < 1 % 88.5 -> 80.8 %)."""
+    max_num_depth: int = 96
+    """Upper bound of the planes chosen by ``max_rel_interval``."""
 
     def __post_init__(self) -> None:
         if self.num_depth is not None and (self.num_depth < 4 or self.num_depth % 4):
             raise ValueError(
                 f"DepthConfig.num_depth must be a positive multiple of 4, got {self.num_depth}"
+            )
+        if self.max_rel_interval is not None and self.max_rel_interval <= 0:
+            raise ValueError("DepthConfig.max_rel_interval must be positive (or None)")
+        if self.max_num_depth < 4 or self.max_num_depth % 4:
+            raise ValueError(
+                f"DepthConfig.max_num_depth must be a positive multiple of 4, got "
+                f"{self.max_num_depth}"
             )
         if self.max_size < 16:
             raise ValueError(f"DepthConfig.max_size must be >= 16, got {self.max_size}")
@@ -287,7 +304,7 @@ PRESETS: dict[str, ReconstructConfig] = {
     "fast": ReconstructConfig(
         sfm=SfMConfig(max_image_size=1000, max_num_features=4096, guided_matching=False),
         view_selection=ViewSelectionConfig(num_src=3),
-        depth=DepthConfig(max_size=800),
+        depth=DepthConfig(max_size=800, max_rel_interval=None),
         filter=FilterConfig(
             conf_threshold=0.3, min_consistent=2, check_sources=4, sample_mode="nearest"
         ),

@@ -10,7 +10,10 @@ Steps for one reference view with depth ``d_ref`` (H, W):
    d. s agrees with p when |p' - p| < ``max_reproj_error`` px and
       |d'(p) - d_ref(p)| / d_ref(p) < ``max_rel_depth_diff``.
 3. Keep p when it passes 1 and at least ``min(min_consistent, S)`` sources agree (at least
-   one: without sources nothing is kept).
+   one: without sources nothing is kept). The pipeline checks with more views than the depth
+   sources and asks ``min(min_consistent, number of depth sources)``: on a sparse ring, where a
+   view has two real neighbours, a third checking view that barely overlaps does not make
+   three agreeing views necessary.
 4. Averaged depth: the mean of d_ref(p) and the d'(p) of the agreeing sources.
 
 The math works in the reference camera frame (relative transforms composed in float64, points
@@ -126,6 +129,7 @@ def filter_depth(
     src_Ks: Sequence[torch.Tensor],
     src_cam_from_worlds: Sequence[torch.Tensor],
     config: FilterConfig,
+    required: int | None = None,
 ) -> dict[str, torch.Tensor]:
     """Photometric + geometric filter of one reference depth map (module steps 1-4).
 
@@ -136,6 +140,9 @@ def filter_depth(
         src_depths: S tensors (Hs, Ws), one per source (sizes may differ).
         src_Ks: S tensors (3, 3); src_cam_from_worlds: S tensors (4, 4).
         config: thresholds.
+        required: agreeing sources a pixel needs (default ``min(config.min_consistent, S)``;
+            the pipeline passes the count of the view's depth sources instead of S, so that
+            extra checking views can confirm a pixel but never raise the bar).
     Returns:
         dict with
         ``mask``: (H, W) bool, pixels kept;
@@ -172,7 +179,8 @@ def filter_depth(
         ok = (err < config.max_reproj_error).logical_and_((reproj_depth - d_ref).abs_() < tol)
         count += ok
         depth_sum += reproj_depth.masked_fill_(~ok, 0.0)
-    need = max(1, min(config.min_consistent, S))  # no source: nothing is verified
+    need = min(config.min_consistent, S) if required is None else required
+    need = max(1, need)  # no source: nothing is verified
     geometric = count >= need
     mask = photometric & geometric
     depth = torch.where(mask, depth_sum / (1 + count), torch.zeros_like(d_ref))
@@ -208,6 +216,7 @@ def filter_view(
     sources: Sequence[int],
     load_depth: Callable[[int], tuple[np.ndarray, np.ndarray | None]],
     config: FilterConfig,
+    required: int | None = None,
 ) -> FilteredView:
     """Filter reference view ``index`` against its sources (stage helper over the depth cache).
 
@@ -217,6 +226,7 @@ def filter_view(
         sources: indices of the source views.
         load_depth: ``i -> (depth (H, W), confidence (H, W) or None)`` float32 arrays.
         config: thresholds.
+        required: agreeing sources a pixel needs (see :func:`filter_depth`).
     """
     ref = depth_views[index]
     depth, conf = load_depth(index)
@@ -230,6 +240,7 @@ def filter_view(
         [_as64(depth_views[j].K) for j in srcs],
         [_as64(depth_views[j].cam_from_world) for j in srcs],
         config,
+        required,
     )
     mask = out["mask"].numpy()
     kept = int(mask.sum())

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,24 @@ def _as_tensor(x: Any, dtype=torch.float32) -> torch.Tensor:
     return (
         x.to(dtype) if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x), dtype=dtype)
     )
+
+
+def planes_for_range(
+    depth_min: float,
+    depth_max: float,
+    trained: int,
+    max_rel_interval: float | None,
+    max_planes: int,
+) -> int:
+    """Coarse depth planes for a depth range: enough that one interval is at most
+    ``max_rel_interval`` times the range's geometric-mean depth (scale-free), never fewer than
+    the ``trained`` number nor more than ``max_planes``, in multiples of 8. None: ``trained``."""
+    if max_rel_interval is None:
+        return int(trained)
+    lo, hi = float(depth_min), float(depth_max)
+    need = (hi - lo) / (max_rel_interval * math.sqrt(lo * hi)) + 1.0
+    planes = 8 * math.ceil(need / 8)
+    return int(min(max(planes, trained), max(max_planes, trained)))
 
 
 def predict_depth(
@@ -34,6 +53,8 @@ def predict_depth(
     min_confidence: float = 0.0,
     ray_stride: int = 1,
     num_depth: int | None = None,
+    max_rel_interval: float | None = None,
+    max_num_depth: int = 96,
 ) -> dict[str, np.ndarray]:
     """Depth of the reference view (index 0).
 
@@ -50,6 +71,8 @@ def predict_depth(
         ray_stride: ray stage on every ray_stride-th pixel and row only, the correction
             interpolated in between (see RayMVSNet.forward); 1 refines every pixel.
         num_depth: depth planes of the coarse volume (None: as trained; see RayMVSNet.forward).
+        max_rel_interval, max_num_depth: without ``num_depth``, choose the planes from the depth
+            range (:func:`planes_for_range`); None keeps the trained number.
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
     "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W).
     """
@@ -60,6 +83,9 @@ def predict_depth(
     imgs = _as_tensor(images).to(dev)[None]
     Kt = _as_tensor(K).to(dev)[None]
     Tt = _as_tensor(cam_from_world).to(dev)[None]
+    if num_depth is None and max_rel_interval is not None:
+        trained = model.config.num_depth
+        num_depth = planes_for_range(depth_min, depth_max, trained, max_rel_interval, max_num_depth)
     dmin = torch.tensor([float(depth_min)], device=dev)
     dmax = torch.tensor([float(depth_max)], device=dev)
     with torch.inference_mode(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):

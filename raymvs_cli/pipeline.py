@@ -149,13 +149,16 @@ def refine_gate(config: ReconstructConfig) -> float:
 
 def predictor_options(config: ReconstructConfig) -> dict[str, Any]:
     """The ``predict_depth`` keywords a reconstruction uses: the coarse-confidence gate, the
-    ray-stage stride and (when set) the number of depth planes of the preset."""
+    ray-stage stride and the depth planes (fixed, or the per-view rule) of the preset."""
     options: dict[str, Any] = {
         "min_confidence": refine_gate(config),
         "ray_stride": config.depth.ray_stride,
     }
-    if config.depth.num_depth is not None:
-        options["num_depth"] = config.depth.num_depth
+    depth = config.depth
+    if depth.num_depth is not None:
+        options["num_depth"] = depth.num_depth
+    elif depth.max_rel_interval is not None:
+        options.update(max_rel_interval=depth.max_rel_interval, max_num_depth=depth.max_num_depth)
     return options
 
 
@@ -371,7 +374,7 @@ def reconstruct(
         )
     with_depth = {v.name for v in views} - set(stats.skipped)
     points_per_view, clouds = _filter_and_lift(
-        views, checks, with_depth, depth_dir, work_dir / "masks", config, timer, progress
+        views, sources, checks, with_depth, depth_dir, work_dir / "masks", config, timer, progress
     )
     with timer("fusion"):
         cloud = fuse_views(clouds, out_ply, config.fusion)
@@ -404,8 +407,11 @@ def reconstruct(
     return summary
 
 
-def _filter_and_lift(views, sources, with_depth, depth_dir, mask_dir, config, timer, progress):
-    """Filter every depth map against its sources and lift the kept pixels to points."""
+def _filter_and_lift(
+    views, sources, checks, with_depth, depth_dir, mask_dir, config, timer, progress
+):
+    """Filter every depth map against its checking views and lift the kept pixels to points;
+    a pixel needs min(min_consistent, number of depth sources) agreeing views."""
     depth_views = [
         v.resized(*network_size(v.width, v.height, config.depth.max_size)) for v in views
     ]
@@ -419,9 +425,11 @@ def _filter_and_lift(views, sources, with_depth, depth_dir, mask_dir, config, ti
     progress(task, 0, len(todo))
     for k, i in enumerate(todo):
         ref = depth_views[i]
-        srcs = [j for j in sources.get(i, []) if views[j].name in with_depth]
+        srcs = [j for j in checks.get(i, []) if views[j].name in with_depth]
+        n_sources = sum(views[j].name in with_depth for j in sources.get(i, []))
+        required = min(config.filter.min_consistent, max(n_sources, 1))
         with timer("filter"):
-            filtered = filter_view(i, depth_views, srcs, loader, config.filter)
+            filtered = filter_view(i, depth_views, srcs, loader, config.filter, required)
         write_image(mask_dir / f"{ref.name}_mask.png", mask_to_rgb(filtered.mask))
         with timer("fusion"):
             image = read_image(views[i].image_path)

@@ -271,6 +271,34 @@ def test_num_depth_at_inference_equals_a_model_built_with_it():
         model(images, K, T, dmin, dmax, num_depth=50)
 
 
+def test_planes_for_range_is_scale_free_and_clamped():
+    from raymvs_cli.inference import planes_for_range
+
+    # a tight range keeps the trained planes; wider ones get more, up to the cap
+    assert planes_for_range(3.3, 4.0, 48, 0.01, 96) == 48  # 47 intervals of 0.4 %
+    d = planes_for_range(4.6, 9.5, 48, 0.01, 96)  # fountain-like: 1.6 % at 48 planes
+    assert d == 8 * -(-((9.5 - 4.6) / (0.01 * (4.6 * 9.5) ** 0.5) + 1) // 8) == 80
+    assert planes_for_range(4600.0, 9500.0, 48, 0.01, 96) == d  # units do not matter
+    assert planes_for_range(100.0, 1500.0, 48, 0.01, 96) == 96
+    assert planes_for_range(100.0, 1500.0, 48, None, 96) == 48
+
+
+def test_predict_depth_picks_the_planes_from_the_range():
+    from raymvs_cli.inference import predict_depth
+
+    torch.manual_seed(0)
+    model = RayMVSNet().eval()
+    images, K, T, _, _ = toy_batch(H=32, W=48)
+    args = (model, images[0], K[0], T[0], 3.0, 7.0)
+    auto = predict_depth(*args, ray_stride=2, max_rel_interval=0.01, max_num_depth=96)
+    fixed = predict_depth(*args, ray_stride=2, num_depth=96)  # (7-3)/(0.01*4.58)+1 = 88 -> 96
+    plain = predict_depth(*args, ray_stride=2)  # the trained 48
+    for key in ("depth", "coarse_depth", "ray_start", "ray_end"):
+        np.testing.assert_array_equal(auto[key], fixed[key])
+    span = np.nanmedian(auto["ray_end"] - auto["ray_start"])
+    assert 0.4 < span / np.nanmedian(plain["ray_end"] - plain["ray_start"]) < 0.6
+
+
 def test_ray_stride_refines_a_grid_and_interpolates_the_correction_between():
     torch.manual_seed(0)
     model = RayMVSNet().eval()

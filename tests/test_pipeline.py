@@ -32,26 +32,35 @@ def _run(scene, tmp_path, predictor, **kw):
     )
 
 
-class _LastViewWrong(PlanePredictor):
-    """Exact plane depth, except 20 % too deep for the last view (the 5th call)."""
+class _OneViewWrong(PlanePredictor):
+    """Exact plane depth, except 20 % too deep for the view of call number ``wrong``."""
+
+    def __init__(self, *args, wrong: int, **kw):
+        super().__init__(*args, **kw)
+        self.wrong = wrong
 
     def __call__(self, *args, **kw):
         out = super().__call__(*args, **kw)
-        if len(self.calls) == 5:
+        if len(self.calls) == self.wrong:
             out["depth"] = out["depth"] * 1.2
         return out
 
 
-@pytest.mark.parametrize("check_sources, view0_kept", [(3, True), (4, False)])
+@pytest.mark.parametrize(
+    "wrong_view, min_consistent, check_sources, view0_kept",
+    [
+        (1, 3, 3, False),  # depth sources 1, 2, 3 with 1 wrong: only 2 agree
+        (1, 3, 4, True),  # view 4 checks too and confirms: 2, 3, 4 agree
+        (4, 4, 4, True),  # an extra checking view never raises the bar: 3 sources are enough
+    ],
+)
 def test_filter_checks_with_more_views_than_the_depth_sources(
-    scene, tmp_path, check_sources, view0_kept
+    scene, tmp_path, wrong_view, min_consistent, check_sources, view0_kept
 ):
-    # view 0: depth sources 1, 2, 3; with check_sources = 4 view 4 checks it too, and with
-    # min_consistent = 4 its wrong depth then rejects every pixel of view 0
     config = preset("default").with_overrides(
-        num_src=3, max_size=48, min_consistent=4, check_sources=check_sources
+        num_src=3, max_size=48, min_consistent=min_consistent, check_sources=check_sources
     )
-    pred = _LastViewWrong(scene["normal"], scene["offset"])
+    pred = _OneViewWrong(scene["normal"], scene["offset"], wrong=wrong_view + 1)
     summary = reconstruct(
         None,
         tmp_path / "out.ply",
