@@ -49,8 +49,7 @@ def _with_common_options(command: click.Command) -> click.Command:
         if not have & set(decls):
             command.params.append(
                 click.Option(
-                    decls,
-                    name,
+                    [*decls, name],
                     is_flag=True,
                     expose_value=False,
                     is_eager=True,
