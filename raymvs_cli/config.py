@@ -7,11 +7,11 @@ typo (``ValueError`` listing the valid fields)::
     config = preset("default").with_overrides(max_size=1200, num_src=3)
 
 Presets (:func:`preset`):
-    fast     smaller images, fewer SIFT features and sources, 48 depth planes, a looser
-             filter (2 of 4 checking views agreeing), voxel downsampling.
-    default  1600 px long side, 4 sources, 48-96 depth planes (coarse intervals <= 1 % of the
-             depth), the ray stage on every 2nd pixel and row (its correction interpolated in
-             between), 1 px / 0.01 relative depth, 3 of 8 checking views agreeing.
+    fast     smaller images, fewer SIFT features and sources, a looser filter (2 of 4 checking
+             views agreeing), voxel downsampling.
+    default  1600 px long side, 4 sources, the ray stage on every 2nd pixel and row (its
+             correction interpolated in between), 1 px / 0.01 relative depth, 3 of 8 checking
+             views agreeing.
     strict   the ray stage on every pixel, 0.3 px / 0.001 relative depth, 3 agreeing views,
              higher confidence threshold, statistical outlier removal.
 """
@@ -171,13 +171,15 @@ class DepthConfig(_Overridable):
     """Depth planes of the coarse cost volume, the same for every view (None: chosen per view by
     ``max_rel_interval``). More planes make the coarse intervals, and with them the ray stage's
     sampling range, finer, at the cost of a proportionally slower (but small) coarse stage."""
-    max_rel_interval: float | None = 0.01
+    max_rel_interval: float | None = None
     """Without ``num_depth``: per view, enough planes that one coarse interval is at most this
     fraction of the view's (geometric-mean) depth, between the trained 48 and ``max_num_depth``;
-    None keeps 48. Measured (bench_weights, session 4): 96 instead of 48 planes improved wide
-    ranges (held-out synthetic scenes: median error 47.6 -> 35.5 mm; fountain11, range ratio
-    2.1: < 1 % relative error 77.5 -> 83.0 %) and hurt tight ones (templeSR, ratio 1.2, where 48
-    planes are already 0.4 % apart: < 1 % 88.5 -> 80.8 %)."""
+    None (the default) keeps 48. Measured (session 4, benchmarks/RESULTS.md): 96 instead of 48
+    planes improved the depth maps of wide ranges (held-out synthetic scenes: median error 47.6
+    -> 35.5 mm; fountain11, range ratio 2.1: < 1 % relative error 77.5 -> 83.0 %) and hurt tight
+    ones (templeSR, ratio 1.2: < 1 % 88.5 -> 80.8 %); at 0.01 the fused clouds of two held-out
+    49-view scenes did not improve (overall 1.981 -> 2.057 and 1.592 -> 1.515 mm with GT
+    cameras) while the depth stage took 30 % longer, so it is off by default."""
     max_num_depth: int = 96
     """Upper bound of the planes chosen by ``max_rel_interval``."""
 
@@ -304,7 +306,7 @@ PRESETS: dict[str, ReconstructConfig] = {
     "fast": ReconstructConfig(
         sfm=SfMConfig(max_image_size=1000, max_num_features=4096, guided_matching=False),
         view_selection=ViewSelectionConfig(num_src=3),
-        depth=DepthConfig(max_size=800, max_rel_interval=None),
+        depth=DepthConfig(max_size=800),
         filter=FilterConfig(
             conf_threshold=0.3, min_consistent=2, check_sources=4, sample_mode="nearest"
         ),
