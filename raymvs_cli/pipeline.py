@@ -162,6 +162,12 @@ def predictor_options(config: ReconstructConfig) -> dict[str, Any]:
     return options
 
 
+def ranked_neighbours(config: ReconstructConfig) -> int:
+    """Neighbours ranked per view: the depth sources first, then the further views the filter
+    checks with (never fewer checking views than depth sources)."""
+    return max(config.view_selection.num_src, config.filter.check_sources)
+
+
 def resolve_device(device: str) -> str:
     """ "auto" -> "cuda" if available else "cpu" (RaymvsError for cuda without a GPU)."""
     from .weights import resolve_device as _resolve
@@ -185,8 +191,7 @@ def prepare_views(
     Writes ``work/pairs.txt`` and ``work/views.json``.
     """
     work_dir = Path(work_dir)
-    # ranked neighbours: the depth sources first, then the further views the filter checks with
-    num_src = max(config.view_selection.num_src, config.filter.check_sources)
+    num_src = ranked_neighbours(config)
     if mvsnet_scene is not None:
         from .io.scene import load_mvsnet_scene
 
@@ -356,9 +361,7 @@ def reconstruct(
     sources = {
         i: [j for j, _ in p[: config.view_selection.num_src]] for i, p in prepared.pairs.items()
     }
-    checks = {
-        i: [j for j, _ in p[: config.filter.check_sources]] for i, p in prepared.pairs.items()
-    }
+    checks = {i: [j for j, _ in p[: ranked_neighbours(config)]] for i, p in prepared.pairs.items()}
     depth_dir = work_dir / "depth"
     with timer("depth"):
         stats = run_depth(
@@ -415,7 +418,7 @@ def _filter_and_lift(
     depth_views = [
         v.resized(*network_size(v.width, v.height, config.depth.max_size)) for v in views
     ]
-    loader = functools.lru_cache(maxsize=2 * config.filter.check_sources + 4)(
+    loader = functools.lru_cache(maxsize=2 * ranked_neighbours(config) + 4)(
         lambda i: load_depth(depth_dir, views[i].name)
     )
     points_per_view: dict[str, int] = {}

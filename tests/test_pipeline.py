@@ -18,8 +18,8 @@ def scene(tmp_path):
     return info
 
 
-def _run(scene, tmp_path, predictor, **kw):
-    config = preset("default").with_overrides(num_src=3, max_size=48)
+def _run(scene, tmp_path, predictor, config=None, **kw):
+    config = config or preset("default").with_overrides(num_src=3, max_size=48)
     return reconstruct(
         None,
         tmp_path / "out.ply",
@@ -61,15 +61,7 @@ def test_filter_checks_with_more_views_than_the_depth_sources(
         num_src=3, max_size=48, min_consistent=min_consistent, check_sources=check_sources
     )
     pred = _OneViewWrong(scene["normal"], scene["offset"], wrong=wrong_view + 1)
-    summary = reconstruct(
-        None,
-        tmp_path / "out.ply",
-        tmp_path / "work",
-        config,
-        mvsnet_scene=scene["root"],
-        predictor=pred,
-        device="cpu",
-    )
+    summary = _run(scene, tmp_path, pred, config)
     assert all(c[0] == 4 for c in pred.calls)  # the network still gets ref + 3 sources
     assert (summary.points_per_view["00000000"] > 0) == view0_kept
 
