@@ -4,7 +4,9 @@ Usage::
 
     python benchmarks/bench_quality.py [--seeds 102 103 104] [--views 20] [--ref-views 4]
                                        [--depth-views 5] [--max-size N] [--preset default]
-                                       [--threads 2] [--weights PATH] [--out JSON] [--quick]
+                                       [--threads 2] [--weights PATH] [--cameras both|gt]
+                                       [--ray-stride N]
+                                       [--out JSON] [--quick]
 
 Scenes: ``generate_scene(seed, SynthConfig(views, 640, 512, texture_split="test",
 scale_range=(1, 1)))`` - seeds the weights never saw (checked against the weights' recipe
@@ -22,7 +24,8 @@ metadata), photo textures held out from training, cached under ``benchmarks/_dat
     clouds are scored against the scene's GT points inside its bbox, DTU-style
     (``evaluate_cloud``: downsample 0.2 mm, max_dist 20 mm, thresholds 1, 2, 4 mm): accuracy,
     completeness, overall (mm), and the SfM / GT-cameras ratio of accuracy and completeness.
-    Target: SfM no more than 25 % worse, i.e. both ratios <= 1.25.
+    Target: SfM no more than 25 % worse, i.e. both ratios <= 1.25. ``--cameras gt`` runs the
+    GT-cameras reconstruction only (half the time; enough to compare weights or filters).
 
 Prints the tables, writes everything as JSON to ``--out`` (default
 ``benchmarks/results/bench_quality.json``, ``..._quick.json`` with ``--quick``). Without shipped
@@ -64,6 +67,7 @@ from bench_pipeline import (
 ABS_THRESHOLDS = (1.0, 2.0, 4.0)  # mm, depth maps and clouds
 CLOUD = {"thresholds": ABS_THRESHOLDS, "max_dist": 20.0, "downsample": 0.2}  # DTU, mm
 RATIO_TARGET = 1.25
+MODES = ("gt_cameras", "sfm")  # the two reconstructions of part (b)
 DEPTH_KEYS = {"coarse": "coarse_depth", "final": "depth", "sdf": "depth_sdf"}
 # options whose default differs in --quick smoke mode: name -> (default, quick default)
 DEFAULTS = {
@@ -190,8 +194,11 @@ def sfm_to_gt(work_dir: Path, scene_dir: Path) -> tuple[np.ndarray, dict[str, fl
     return T, info
 
 
-def evaluate_clouds(model, scene_dir: Path, config) -> dict[str, Any]:
-    """Both reconstructions of one scene and their cloud scores (see the module docstring)."""
+def evaluate_clouds(
+    model, scene_dir: Path, config, modes: tuple[str, ...] = MODES
+) -> dict[str, Any]:
+    """The reconstructions of one scene (``modes``: GT cameras and / or SfM) and their cloud
+    scores (see the module docstring)."""
     from raymvs_cli.errors import RaymvsError
     from raymvs_cli.evaluation.align import apply_similarity
     from raymvs_cli.evaluation.cloud import evaluate_cloud
@@ -201,7 +208,8 @@ def evaluate_clouds(model, scene_dir: Path, config) -> dict[str, Any]:
     bbox = np.asarray(json.loads((scene_dir / "gt" / "meta.json").read_text())["bbox"])
     predictor = make_predictor(model, config)
     out: dict[str, Any] = {"scene": scene_dir.name, "gt_points": len(gt_xyz)}
-    for mode, gt_cameras in (("gt_cameras", True), ("sfm", False)):
+    for mode in modes:
+        gt_cameras = mode == "gt_cameras"
         work = DATA_DIR / "runs" / "bench_quality" / f"{scene_dir.name}_{mode}"
         try:
             summary, wall, ply = run_reconstruct(
@@ -226,7 +234,7 @@ def evaluate_clouds(model, scene_dir: Path, config) -> dict[str, Any]:
             xyz = apply_similarity(xyz, T)
         entry["cloud"] = evaluate_cloud(xyz, gt_xyz, bbox, **CLOUD)
         out[mode] = entry
-    gt_c, sfm_c = out["gt_cameras"].get("cloud"), out["sfm"].get("cloud")
+    gt_c, sfm_c = (out.get(m, {}).get("cloud") for m in MODES)
     if gt_c and sfm_c:
         out["ratio"] = {k: ratio(sfm_c[k], gt_c[k]) for k in ("accuracy", "completeness")}
     return out
@@ -251,6 +259,13 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--preset", default="default", choices=list(PRESETS), help="preset for (b)")
     ap.add_argument("--threads", type=int, help="torch / OpenCV / COLMAP threads (2)")
     ap.add_argument("--weights", help="weights file (default: the shipped weights)")
+    ap.add_argument("--ray-stride", type=int, help="ray stride override (the preset's)")
+    ap.add_argument(
+        "--cameras",
+        choices=("both", "gt"),
+        default="both",
+        help="(b) with GT cameras and from SfM (both), or GT cameras only (to compare weights)",
+    )
     ap.add_argument("--out", type=Path, help="JSON output (default: benchmarks/results/...)")
     ap.add_argument("--quick", action="store_true", help=quick_help(DEFAULTS))
     args = ap.parse_args()
@@ -276,8 +291,8 @@ def cloud_table(scenes: list[dict], mean: dict):
     table.add_column("SfM/GT comp.", justify="right")
     table.add_column("SfM registered, align rms", justify="right")
     for s in [*scenes, mean]:
-        for mode in ("gt_cameras", "sfm"):
-            e = s.get(mode, {})
+        for mode in [m for m in MODES if m in s]:
+            e = s[mode]
             c = e.get("cloud", {})
             r = s.get("ratio", {}) if mode == "sfm" else {}
             extra = ""
@@ -302,16 +317,17 @@ def cloud_table(scenes: list[dict], mean: dict):
 def mean_clouds(scenes: list[dict]) -> dict[str, Any]:
     """Mean accuracy / completeness / overall / F@2 per mode over the scored scenes."""
     keys = ("accuracy", "completeness", "overall", "fscore_2")
-    ok = [s for s in scenes if s["gt_cameras"].get("cloud") and s["sfm"].get("cloud")]
+    modes = [m for m in MODES if scenes and m in scenes[0]]
+    ok = [s for s in scenes if all(s[m].get("cloud") for m in modes)]
     out: dict[str, Any] = {"scene": f"mean ({len(ok)})", "scenes_scored": len(ok)}
-    for mode in ("gt_cameras", "sfm"):
+    for mode in modes:
         out[mode] = {
             "cloud": {k: float(np.mean([s[mode]["cloud"][k] for s in ok])) for k in keys}
             if ok
             else {},
             "points": int(np.mean([s[mode]["points"] for s in ok])) if ok else 0,
         }
-    if ok:
+    if ok and len(modes) == 2:
         gt_c, sfm_c = out["gt_cameras"]["cloud"], out["sfm"]["cloud"]
         out["ratio"] = {k: ratio(sfm_c[k], gt_c[k]) for k in ("accuracy", "completeness")}
         out["within_target"] = bool(
@@ -333,6 +349,9 @@ def main() -> None:
     held_out_check(args.seeds, weights_info)
     cfg = synth_config(args.views, width, height, args.supersample)
     config = pipeline_config(args.preset, args.threads, args.max_size)
+    if args.ray_stride is not None:
+        config = config.with_overrides(ray_stride=args.ray_stride)
+    modes = MODES if args.cameras == "both" else ("gt_cameras",)
 
     depth_views, clouds = [], []
     for seed in args.seeds:
@@ -346,7 +365,7 @@ def main() -> None:
                 args.max_size,
                 config.depth.ray_stride,
             )
-            clouds.append({"seed": seed, **evaluate_clouds(model, scene_dir, config)})
+            clouds.append({"seed": seed, **evaluate_clouds(model, scene_dir, config, modes)})
     depth = {
         name: merge_depth_metrics([v["metrics"][name] for v in depth_views]) for name in DEPTH_KEYS
     }
@@ -381,6 +400,8 @@ def main() -> None:
             "depth_views": args.depth_views,
             "max_size": args.max_size,
             "preset": args.preset,
+            "cameras": args.cameras,
+            "ray_stride": config.depth.ray_stride,
             "threads": args.threads,
             "cloud_eval": CLOUD,
             "depth_abs_thresholds_mm": ABS_THRESHOLDS,

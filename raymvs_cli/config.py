@@ -9,7 +9,7 @@ typo (``ValueError`` listing the valid fields)::
 Presets (:func:`preset`):
     fast     smaller images, fewer SIFT features and sources, a looser filter (2 of 4 checking
              views agreeing), voxel downsampling.
-    default  1600 px long side, 4 sources, the ray stage on every 2nd pixel and row (its
+    default  1600 px long side, 4 sources, the ray stage on every 3rd pixel and row (its
              correction interpolated in between), 1 px / 0.01 relative depth, 3 of 8 checking
              views agreeing.
     strict   the ray stage on every pixel, 0.3 px / 0.001 relative depth, 3 agreeing views,
@@ -49,10 +49,13 @@ class SfMConfig(_Overridable):
     """SIFT features per image (COLMAP default)."""
     exhaustive_max_images: int = 100
     """Exhaustive matching up to this many images, sequential matching beyond."""
-    guided_matching: bool = True
+    guided_matching: bool | None = None
     """Re-match each verified pair guided by its epipolar geometry (COLMAP's guided matching):
     more matches on wide baselines and dark, low-contrast photos (all 16 views of Middlebury's
-    templeSparseRing register with it, 13 without), at some extra matching time."""
+    templeSparseRing register with it, 13 without), for up to twice the matching time. True:
+    always; False: never; None (auto): match without it first and, only when mapping leaves
+    images unregistered, match again with it and map again (the model registering more images
+    is kept)."""
     sequential_overlap: int = 20
     """Sequential matching: match each image with this many following images (plus quadratic)."""
     camera_mode: str = "auto"
@@ -160,12 +163,14 @@ class DepthConfig(_Overridable):
     (most of the inference time). The final confidence never exceeds the coarse one, so at the
     photometric filter threshold (None, the default) no pixel that could pass the filter is
     skipped; 0 refines every pixel."""
-    ray_stride: int = 2
+    ray_stride: int = 3
     """Run the ray stage on every n-th pixel of every n-th row only (1/n^2 of its cost) and
     interpolate its correction of the coarse depth in between; 1 refines every pixel (the
-    ``strict`` preset). At 2 the measured depth errors on held-out synthetic scenes and on real
-    photos' sparse points equal those at 1 to within 0.3 percentage points (benchmarks/RESULTS.md,
-    bench_weights), for about a third of the time; depth edges are refined at half resolution."""
+    ``strict`` preset). Measured (benchmarks/RESULTS.md): at 2 the depth errors on held-out
+    synthetic scenes and on real photos' sparse points equal those at 1 to within 0.3
+    percentage points; at 3 those at 2 to within 0.1 points (templeSR, fountain11), and a
+    held-out 49-view scene's fused cloud scored 1.991 mm overall against 1.981 at 2, with the
+    reconstruction 19 % faster. Depth edges are refined at a third of the resolution."""
 
     num_depth: int | None = None
     """Depth planes of the coarse cost volume, the same for every view (None: chosen per view by

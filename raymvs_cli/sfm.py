@@ -5,8 +5,10 @@ The only module that imports pycolmap. Steps of :func:`run_sfm` (each cached in 
 1. List the photos (recursively; sub-folders may hold different cameras), decode each once and
    skip unreadable ones with a warning (at least 3 must remain).
 2. SIFT features on the CPU, images capped at ``max_image_size`` (``database.db``).
-3. Matching: exhaustive up to ``exhaustive_max_images`` photos, sequential beyond.
-4. Incremental mapping; the model with the most registered images is kept (``sparse/``).
+3. Matching: exhaustive up to ``exhaustive_max_images`` photos, sequential beyond; by default
+   without COLMAP's guided matching first (``matches.done`` records which).
+4. Incremental mapping; the model with the most registered images is kept (``sparse/``). When
+   images stay unregistered, steps 3-4 run again with guided matching (``guided_matching``).
 5. Undistortion to PINHOLE cameras (``dense/images``, ``dense/sparse``), so depth inference
    runs on undistorted photos.
 6. Conversion, once, to :class:`~raymvs_cli.types.View` (COLMAP's principal point is shifted by
@@ -377,12 +379,22 @@ def run_sfm(
             _extract(database, images_dir, good, config, dev)
             atomic_write_text(features_done, "\n".join(good) + "\n")
             progress(f"SfM: extracting features ({len(good)} images)", 1, 1)
-        if not matches_done.is_file():
-            progress("SfM: matching", 0, None)
-            _match(database, len(good), config, dev)
-            atomic_write_text(matches_done, "ok\n")
-            progress("SfM: matching", 1, 1)
+        guided = config.guided_matching is True
+        if matches_done.is_file():
+            guided = matches_done.read_text().strip() == "guided"
+        else:
+            _match_and_record(database, matches_done, len(good), config, dev, guided, progress)
         rec = _map(database, images_dir, sfm_dir, config, len(good), progress)
+        if config.guided_matching is None and not guided and _num_registered(rec) < len(good):
+            log.info(
+                "SfM registered %d of %d images; matching again with guided matching",
+                _num_registered(rec),
+                len(good),
+            )
+            _match_and_record(database, matches_done, len(good), config, dev, True, progress)
+            retry = _map(database, images_dir, sfm_dir, config, len(good), progress)
+            if _num_registered(retry) >= _num_registered(rec):
+                rec = retry
         reg = sorted(img.name for img in rec.images.values() if _call(img.has_pose))
         if len(reg) < config.min_registered:
             raise RaymvsError(
@@ -472,11 +484,35 @@ def _extract(database: Path, images_dir: Path, names: list[str], config: SfMConf
     )
 
 
-def _match(database: Path, num_images: int, config: SfMConfig, dev) -> None:
+def _match_and_record(
+    database: Path,
+    done: Path,
+    num_images: int,
+    config: SfMConfig,
+    dev,
+    guided: bool,
+    progress: ProgressFn,
+) -> None:
+    """Match all pairs afresh (earlier matches are cleared) and record how in ``done``."""
+    task = "SfM: matching" + (" (guided)" if guided else "")
+    progress(task, 0, None)
+    done.unlink(missing_ok=True)
+    db = pycolmap.Database.open(str(database))
+    try:
+        db.clear_matches()
+        db.clear_two_view_geometries()
+    finally:
+        db.close()
+    _match(database, num_images, config, dev, guided)
+    atomic_write_text(done, ("guided" if guided else "unguided") + "\n")
+    progress(task, 1, 1)
+
+
+def _match(database: Path, num_images: int, config: SfMConfig, dev, guided: bool) -> None:
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = config.num_threads
     matching.use_gpu = dev == pycolmap.Device.cuda
-    matching.guided_matching = config.guided_matching
+    matching.guided_matching = guided
     if num_images <= config.exhaustive_max_images:
         pycolmap.match_exhaustive(str(database), matching_options=matching, device=dev)
     else:

@@ -57,6 +57,8 @@ def test_registers_all_and_matches_gt_centres(photos, sfm_run):
         X = result.points.xyz[result.points.points_of_view(i)]
         assert ((X @ v.R.T + v.t)[:, 2] > 0).mean() > 0.99
     assert list((work / "sfm").glob("colmap.log.*"))  # COLMAP's log is in the work folder
+    # all registered without guided matching: the auto mode matched once, unguided
+    assert (work / "sfm" / "matches.done").read_text().strip() == "unguided"
 
 
 def test_cached_sfm_is_reused(photos, sfm_run, monkeypatch):
@@ -115,6 +117,38 @@ def test_unmatchable_images_are_an_error(tmp_path):
         write_image(tmp_path / "img" / f"{i}.png", rng.integers(0, 255, (64, 64, 3), np.uint8))
     with pytest.raises(RaymvsError, match="SfM registered"):
         sfm.run_sfm(tmp_path / "img", tmp_path / "work", CFG)
+
+
+def test_guided_matching_retried_when_images_stay_unregistered(photos, tmp_path, monkeypatch):
+    """Auto mode: an image that cannot register makes SfM match again with guided matching;
+    a resumed run reuses those matches and does not retry."""
+    images, _ = photos
+    shutil.copytree(images, tmp_path / "images")
+    h, w = read_image(next((tmp_path / "images").iterdir())).shape[:2]
+    noise = np.random.default_rng(1).integers(0, 255, (h, w, 3), np.uint8)
+    write_image(tmp_path / "images" / "zz_noise.png", noise)
+    calls = []
+    real = sfm._match
+
+    def recording(database, num_images, config, dev, guided):
+        calls.append(guided)
+        return real(database, num_images, config, dev, guided)
+
+    monkeypatch.setattr(sfm, "_match", recording)
+    result = sfm.run_sfm(tmp_path / "images", tmp_path / "work", CFG)
+    assert calls == [False, True]
+    assert result.unregistered == ["zz_noise.png"] and len(result.views) == 8
+    assert (tmp_path / "work" / "sfm" / "matches.done").read_text().strip() == "guided"
+    (tmp_path / "work" / "sfm" / "sfm.json").unlink()  # interrupted after matching
+    again = sfm.run_sfm(tmp_path / "images", tmp_path / "work", CFG)
+    assert calls == [False, True] and len(again.views) == 8
+    # explicit settings: matched once, guided or not
+    for flag in (True, False):
+        calls.clear()
+        sfm.run_sfm(
+            tmp_path / "images", tmp_path / f"w{flag}", CFG.with_overrides(guided_matching=flag)
+        )
+        assert calls == [flag]
 
 
 def test_collect_images(tmp_path):
