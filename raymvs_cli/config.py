@@ -49,13 +49,15 @@ class SfMConfig(_Overridable):
     """SIFT features per image (COLMAP default)."""
     exhaustive_max_images: int = 100
     """Exhaustive matching up to this many images, sequential matching beyond."""
-    guided_matching: bool | None = None
+    guided_matching: bool | None = True
     """Re-match each verified pair guided by its epipolar geometry (COLMAP's guided matching):
     more matches on wide baselines and dark, low-contrast photos (all 16 views of Middlebury's
     templeSparseRing register with it, 13 without), for up to twice the matching time. True:
     always; False: never; None (auto): match without it first and, only when mapping leaves
     images unregistered, match again with it and map again (the model registering more images
-    is kept)."""
+    is kept). Auto saved 23-33 s of SfM on a held-out 49-view scene (all registered unguided),
+    but its fewer sparse points gave narrower depth ranges and the fused cloud's completeness
+    fell from 2.08 to 3.39 mm (benchmarks/RESULTS.md, session 5), so the default stays True."""
     sequential_overlap: int = 20
     """Sequential matching: match each image with this many following images (plus quadratic)."""
     camera_mode: str = "auto"

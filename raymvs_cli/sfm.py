@@ -5,10 +5,10 @@ The only module that imports pycolmap. Steps of :func:`run_sfm` (each cached in 
 1. List the photos (recursively; sub-folders may hold different cameras), decode each once and
    skip unreadable ones with a warning (at least 3 must remain).
 2. SIFT features on the CPU, images capped at ``max_image_size`` (``database.db``).
-3. Matching: exhaustive up to ``exhaustive_max_images`` photos, sequential beyond; by default
-   without COLMAP's guided matching first (``matches.done`` records which).
-4. Incremental mapping; the model with the most registered images is kept (``sparse/``). When
-   images stay unregistered, steps 3-4 run again with guided matching (``guided_matching``).
+3. Matching: exhaustive up to ``exhaustive_max_images`` photos, sequential beyond; COLMAP's
+   guided matching on, off, or auto (``guided_matching``; ``matches.done`` records which ran).
+4. Incremental mapping; the model with the most registered images is kept (``sparse/``). In
+   auto mode, when images stay unregistered, steps 3-4 run again with guided matching.
 5. Undistortion to PINHOLE cameras (``dense/images``, ``dense/sparse``), so depth inference
    runs on undistorted photos.
 6. Conversion, once, to :class:`~raymvs_cli.types.View` (COLMAP's principal point is shifted by
@@ -384,17 +384,20 @@ def run_sfm(
             guided = matches_done.read_text().strip() == "guided"
         else:
             _match_and_record(database, matches_done, len(good), config, dev, guided, progress)
-        rec = _map(database, images_dir, sfm_dir, config, len(good), progress)
-        if config.guided_matching is None and not guided and _num_registered(rec) < len(good):
+        retry = config.guided_matching is None and not guided  # auto: guided if needed
+        rec = _map(database, images_dir, sfm_dir, config, len(good), progress, not retry)
+        if retry and (rec is None or _num_registered(rec) < len(good)):
             log.info(
                 "SfM registered %d of %d images; matching again with guided matching",
-                _num_registered(rec),
+                0 if rec is None else _num_registered(rec),
                 len(good),
             )
             _match_and_record(database, matches_done, len(good), config, dev, True, progress)
-            retry = _map(database, images_dir, sfm_dir, config, len(good), progress)
-            if _num_registered(retry) >= _num_registered(rec):
-                rec = retry
+            again = _map(database, images_dir, sfm_dir, config, len(good), progress, rec is None)
+            if again is not None and (
+                rec is None or _num_registered(again) >= _num_registered(rec)
+            ):
+                rec = again
         reg = sorted(img.name for img in rec.images.values() if _call(img.has_pose))
         if len(reg) < config.min_registered:
             raise RaymvsError(
@@ -531,8 +534,10 @@ def _map(
     config: SfMConfig,
     num_images: int,
     progress: ProgressFn,
+    required: bool = True,
 ):
-    """Incremental mapping; returns the model with the most registered images."""
+    """Incremental mapping; returns the model with the most registered images (None when
+    there is none and not ``required``; an error when it is)."""
     models_dir = sfm_dir / "models"
     if models_dir.exists():
         shutil.rmtree(models_dir)
@@ -563,6 +568,8 @@ def _map(
         next_image_callback=on_next_image,
     )
     if not models:
+        if not required:
+            return None
         raise RaymvsError(
             f"{images_dir}: SfM registered no images (no initial image pair found; are the "
             f"photos overlapping and textured? COLMAP log: {sfm_dir})"

@@ -12,6 +12,7 @@ from raymvs_cli.errors import RaymvsError
 from raymvs_cli.io.images import read_image, write_image
 
 CFG = SfMConfig(num_threads=1)
+AUTO = SfMConfig(num_threads=1, guided_matching=None)
 
 
 @pytest.fixture(scope="module")
@@ -57,8 +58,7 @@ def test_registers_all_and_matches_gt_centres(photos, sfm_run):
         X = result.points.xyz[result.points.points_of_view(i)]
         assert ((X @ v.R.T + v.t)[:, 2] > 0).mean() > 0.99
     assert list((work / "sfm").glob("colmap.log.*"))  # COLMAP's log is in the work folder
-    # all registered without guided matching: the auto mode matched once, unguided
-    assert (work / "sfm" / "matches.done").read_text().strip() == "unguided"
+    assert (work / "sfm" / "matches.done").read_text().strip() == "guided"  # the default
 
 
 def test_cached_sfm_is_reused(photos, sfm_run, monkeypatch):
@@ -111,12 +111,16 @@ def test_load_colmap_model_errors(photos, sfm_run, tmp_path):
         sfm.load_colmap_model(result.model_dir, tmp_path)
 
 
-def test_unmatchable_images_are_an_error(tmp_path):
+def test_unmatchable_images_are_an_error(tmp_path, monkeypatch):
     rng = np.random.default_rng(0)
     for i in range(3):
         write_image(tmp_path / "img" / f"{i}.png", rng.integers(0, 255, (64, 64, 3), np.uint8))
+    calls = []
+    real = sfm._match
+    monkeypatch.setattr(sfm, "_match", lambda *a: calls.append(a[-1]) or real(*a))
     with pytest.raises(RaymvsError, match="SfM registered"):
-        sfm.run_sfm(tmp_path / "img", tmp_path / "work", CFG)
+        sfm.run_sfm(tmp_path / "img", tmp_path / "work", AUTO)
+    assert calls == [False, True]  # no model without guided matching: tried with it too
 
 
 def test_guided_matching_retried_when_images_stay_unregistered(photos, tmp_path, monkeypatch):
@@ -135,14 +139,17 @@ def test_guided_matching_retried_when_images_stay_unregistered(photos, tmp_path,
         return real(database, num_images, config, dev, guided)
 
     monkeypatch.setattr(sfm, "_match", recording)
-    result = sfm.run_sfm(tmp_path / "images", tmp_path / "work", CFG)
+    result = sfm.run_sfm(tmp_path / "images", tmp_path / "work", AUTO)
     assert calls == [False, True]
     assert result.unregistered == ["zz_noise.png"] and len(result.views) == 8
     assert (tmp_path / "work" / "sfm" / "matches.done").read_text().strip() == "guided"
     (tmp_path / "work" / "sfm" / "sfm.json").unlink()  # interrupted after matching
-    again = sfm.run_sfm(tmp_path / "images", tmp_path / "work", CFG)
+    again = sfm.run_sfm(tmp_path / "images", tmp_path / "work", AUTO)
     assert calls == [False, True] and len(again.views) == 8
-    # explicit settings: matched once, guided or not
+    # all photos registering: auto matches once, unguided; explicit settings match once
+    calls.clear()
+    sfm.run_sfm(images, tmp_path / "w_auto", AUTO)
+    assert calls == [False]
     for flag in (True, False):
         calls.clear()
         sfm.run_sfm(
