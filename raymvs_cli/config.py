@@ -8,7 +8,9 @@ typo (``ValueError`` listing the valid fields)::
 
 Presets (:func:`preset`):
     fast     smaller images, fewer SIFT features and sources, a looser filter (2 of 4 checking
-             views agreeing), voxel downsampling.
+             views agreeing), voxel downsampling. SfM keeps guided matching: without it a
+             held-out 49-view scene had 2,989 sparse points and depth ranges that missed 28.8 %
+             of its geometry (foreground objects in front of the near end).
     default  1600 px long side, 4 sources, the ray stage on every 3rd pixel and row (its
              correction interpolated in between), 1 px / 0.01 relative depth, 3 of 8 checking
              views agreeing.
@@ -311,7 +313,7 @@ class ReconstructConfig:
 
 PRESETS: dict[str, ReconstructConfig] = {
     "fast": ReconstructConfig(
-        sfm=SfMConfig(max_image_size=1000, max_num_features=4096, guided_matching=False),
+        sfm=SfMConfig(max_image_size=1000, max_num_features=4096),
         view_selection=ViewSelectionConfig(num_src=3),
         depth=DepthConfig(max_size=800),
         filter=FilterConfig(
