@@ -314,10 +314,9 @@ def cloud_table(scenes: list[dict], mean: dict):
     return table
 
 
-def mean_clouds(scenes: list[dict]) -> dict[str, Any]:
+def mean_clouds(scenes: list[dict], modes: tuple[str, ...] = MODES) -> dict[str, Any]:
     """Mean accuracy / completeness / overall / F@2 per mode over the scored scenes."""
     keys = ("accuracy", "completeness", "overall", "fscore_2")
-    modes = [m for m in MODES if scenes and m in scenes[0]]
     ok = [s for s in scenes if all(s[m].get("cloud") for m in modes)]
     out: dict[str, Any] = {"scene": f"mean ({len(ok)})", "scenes_scored": len(ok)}
     for mode in modes:
@@ -369,7 +368,7 @@ def main() -> None:
     depth = {
         name: merge_depth_metrics([v["metrics"][name] for v in depth_views]) for name in DEPTH_KEYS
     }
-    mean = mean_clouds(clouds)
+    mean = mean_clouds(clouds, modes)
 
     console.print(format_depth_table(depth, title="depth maps vs GT (mm)"))
     intervals = [v["interval_mm"] for v in depth_views if v["interval_mm"]]

@@ -57,9 +57,10 @@ class SfMConfig(_Overridable):
     templeSparseRing register with it, 13 without), for up to twice the matching time. True:
     always; False: never; None (auto): match without it first and, only when mapping leaves
     images unregistered, match again with it and map again (the model registering more images
-    is kept). Auto saved 23-33 s of SfM on a held-out 49-view scene (all registered unguided),
-    but its fewer sparse points gave narrower depth ranges and the fused cloud's completeness
-    fell from 2.08 to 3.39 mm (benchmarks/RESULTS.md, session 5), so the default stays True."""
+    is kept). On a held-out 49-view scene auto (all registered unguided) took 44.2 s of SfM
+    against 80.8 s for True, but its fewer sparse points made depth ranges that missed 28 % of
+    the geometry and the SfM cloud's completeness fell from 2.12 to 3.39 mm
+    (benchmarks/RESULTS.md, session 5), so the default stays True."""
     sequential_overlap: int = 20
     """Sequential matching: match each image with this many following images (plus quadratic)."""
     camera_mode: str = "auto"

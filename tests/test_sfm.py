@@ -111,26 +111,9 @@ def test_load_colmap_model_errors(photos, sfm_run, tmp_path):
         sfm.load_colmap_model(result.model_dir, tmp_path)
 
 
-def test_unmatchable_images_are_an_error(tmp_path, monkeypatch):
-    rng = np.random.default_rng(0)
-    for i in range(3):
-        write_image(tmp_path / "img" / f"{i}.png", rng.integers(0, 255, (64, 64, 3), np.uint8))
-    calls = []
-    real = sfm._match
-    monkeypatch.setattr(sfm, "_match", lambda *a: calls.append(a[-1]) or real(*a))
-    with pytest.raises(RaymvsError, match="SfM registered"):
-        sfm.run_sfm(tmp_path / "img", tmp_path / "work", AUTO)
-    assert calls == [False, True]  # no model without guided matching: tried with it too
-
-
-def test_guided_matching_retried_when_images_stay_unregistered(photos, tmp_path, monkeypatch):
-    """Auto mode: an image that cannot register makes SfM match again with guided matching;
-    a resumed run reuses those matches and does not retry."""
-    images, _ = photos
-    shutil.copytree(images, tmp_path / "images")
-    h, w = read_image(next((tmp_path / "images").iterdir())).shape[:2]
-    noise = np.random.default_rng(1).integers(0, 255, (h, w, 3), np.uint8)
-    write_image(tmp_path / "images" / "zz_noise.png", noise)
+@pytest.fixture
+def match_calls(monkeypatch):
+    """The ``guided`` flag of every matching pass ``run_sfm`` runs (matching still runs)."""
     calls = []
     real = sfm._match
 
@@ -139,6 +122,28 @@ def test_guided_matching_retried_when_images_stay_unregistered(photos, tmp_path,
         return real(database, num_images, config, dev, guided)
 
     monkeypatch.setattr(sfm, "_match", recording)
+    return calls
+
+
+def test_unmatchable_images_are_an_error(tmp_path, match_calls):
+    calls = match_calls
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        write_image(tmp_path / "img" / f"{i}.png", rng.integers(0, 255, (64, 64, 3), np.uint8))
+    with pytest.raises(RaymvsError, match="SfM registered"):
+        sfm.run_sfm(tmp_path / "img", tmp_path / "work", AUTO)
+    assert calls == [False, True]  # no model without guided matching: tried with it too
+
+
+def test_guided_matching_retried_when_images_stay_unregistered(photos, tmp_path, match_calls):
+    """Auto mode: an image that cannot register makes SfM match again with guided matching;
+    a resumed run reuses those matches and does not retry."""
+    images, _ = photos
+    shutil.copytree(images, tmp_path / "images")
+    h, w = read_image(next((tmp_path / "images").iterdir())).shape[:2]
+    noise = np.random.default_rng(1).integers(0, 255, (h, w, 3), np.uint8)
+    write_image(tmp_path / "images" / "zz_noise.png", noise)
+    calls = match_calls
     result = sfm.run_sfm(tmp_path / "images", tmp_path / "work", AUTO)
     assert calls == [False, True]
     assert result.unregistered == ["zz_noise.png"] and len(result.views) == 8
