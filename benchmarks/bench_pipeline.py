@@ -152,13 +152,10 @@ def run_reconstruct(scene_dir: Path, work: Path, config, predictor, gt_cameras: 
 
 def make_predictor(model, config):
     """The predictor ``reconstruct`` builds itself, for an already loaded model: the config's
-    coarse-confidence gate and ray stride (``pipeline.predictor_options``)."""
-    import functools
+    coarse-confidence gate and ray stride (``pipeline.predictor_options``), feature cache."""
+    from raymvs_cli.pipeline import model_predictor, predictor_options
 
-    from raymvs_cli.inference import predict_depth
-    from raymvs_cli.pipeline import predictor_options
-
-    return functools.partial(predict_depth, model, **predictor_options(config))
+    return model_predictor(model, **predictor_options(config))
 
 
 # ---- the measurement (in a subprocess) ------------------------------------------------------

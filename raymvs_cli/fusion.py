@@ -246,14 +246,18 @@ def postprocess(cloud: PointCloud, config: FusionConfig) -> PointCloud:
 
 def fuse_views(
     clouds: Iterable[PointCloud], out_ply: str | os.PathLike, config: FusionConfig
-) -> PointCloud:
+) -> int:
     """Stage wrapper: concatenate per-view clouds, post-process, write ``out_ply`` atomically.
+    Without post-processing (no voxel downsampling, no outlier removal) the views' clouds are
+    written one after the other, never concatenated in memory.
 
     Returns:
-        the cloud that was written.
+        the number of points written.
     """
-    from .io.ply import write_ply
+    from .io.ply import write_ply_chunks
 
-    cloud = postprocess(PointCloud.concatenate(clouds), config)
-    write_ply(out_ply, cloud.xyz, cloud.rgb, cloud.normals if config.normals else None)
-    return cloud
+    clouds = list(clouds)
+    if config.voxel_size > 0 or config.outlier_neighbors > 0:
+        clouds = [postprocess(PointCloud.concatenate(clouds), config)]
+    chunks = [(c.xyz, c.rgb, c.normals if config.normals else None) for c in clouds]
+    return write_ply_chunks(out_ply, chunks)

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .models.feature_cache import FeatureCache
 from .models.raymvsnet import RayMVSNet
 
 
@@ -55,6 +56,7 @@ def predict_depth(
     num_depth: int | None = None,
     max_rel_interval: float | None = None,
     max_num_depth: int = 96,
+    feature_cache: FeatureCache | None = None,
 ) -> dict[str, np.ndarray]:
     """Depth of the reference view (index 0).
 
@@ -73,6 +75,9 @@ def predict_depth(
         num_depth: depth planes of the coarse volume (None: as trained; see RayMVSNet.forward).
         max_rel_interval, max_num_depth: without ``num_depth``, choose the planes from the depth
             range (:func:`planes_for_range`); None keeps the trained number.
+        feature_cache: a :class:`~raymvs_cli.models.feature_cache.FeatureCache` shared between
+            calls: an image seen before (as reference or source) reuses its 2D U-Net features.
+            A memo keyed by the pixels: the result does not depend on it.
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
     "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W).
     """
@@ -99,6 +104,7 @@ def predict_depth(
             min_confidence=min_confidence,
             ray_stride=ray_stride,
             num_depth=num_depth,
+            feature_cache=feature_cache,
         )
     keys = {
         "depth": "depth",

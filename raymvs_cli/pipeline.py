@@ -122,14 +122,22 @@ def check_writable(path: str | os.PathLike, what: str, is_dir: bool = False) -> 
 
 
 def default_predictor(weights: str | os.PathLike | None, device: str, **options: Any) -> Predictor:
-    """``predict_depth`` bound to the model of ``weights`` (None = shipped default weights) and
-    to ``options`` (``predict_depth`` keywords, see ``predictor_options``)."""
-    from .inference import predict_depth
+    """:func:`model_predictor` of the model of ``weights`` (None = shipped default weights)."""
     from .weights import load_weights
 
     model, meta = load_weights(weights, device)
     log.info("weights: %s", meta.get("path", weights))
-    return functools.partial(predict_depth, model, **options)
+    return model_predictor(model, **options)
+
+
+def model_predictor(model: Any, **options: Any) -> Predictor:
+    """``predict_depth`` bound to a loaded model and to ``options`` (``predict_depth`` keywords,
+    see ``predictor_options``), with a feature cache: each image's 2D U-Net features are
+    computed once, not once per reference view it serves (as reference or source)."""
+    from .inference import predict_depth
+    from .models.feature_cache import FeatureCache
+
+    return functools.partial(predict_depth, model, feature_cache=FeatureCache(), **options)
 
 
 def weights_digest(weights: str | os.PathLike | None) -> str:
@@ -380,9 +388,9 @@ def reconstruct(
         views, sources, checks, with_depth, depth_dir, work_dir / "masks", config, timer, progress
     )
     with timer("fusion"):
-        cloud = fuse_views(clouds, out_ply, config.fusion)
-    log.info("wrote %s: %d points from %d views", out_ply, len(cloud), len(clouds))
-    if len(cloud) == 0:
+        n_points = fuse_views(clouds, out_ply, config.fusion)
+    log.info("wrote %s: %d points from %d views", out_ply, n_points, len(clouds))
+    if n_points == 0:
         log.warning(
             "no point survived filtering (confidence >= %g and %d consistent views); the "
             "depth maps and masks in %s show where it failed",
@@ -399,7 +407,7 @@ def reconstruct(
         skipped_images=prepared.skipped,
         views=len(views),
         views_fused=sum(1 for n in points_per_view.values() if n > 0),
-        points=len(cloud),
+        points=n_points,
         points_per_view=points_per_view,
         depth_computed=len(stats.computed),
         depth_cached=len(stats.cached),

@@ -367,6 +367,22 @@ def test_ply_round_trip(tmp_path, with_rgb, with_normals):
         np.testing.assert_array_equal(out["normals"], normals)
 
 
+def test_ply_written_in_chunks_equals_one_write(tmp_path):
+    from raymvs_cli.io.ply import write_ply_chunks
+
+    rng = np.random.default_rng(0)
+    parts = [
+        (rng.normal(size=(n, 3)), rng.integers(0, 256, (n, 3), dtype=np.uint8), rng.random((n, 3)))
+        for n in (5, 0, 7)
+    ]
+    assert write_ply_chunks(tmp_path / "chunks.ply", parts) == 12
+    write_ply(tmp_path / "one.ply", *(np.concatenate([p[i] for p in parts]) for i in range(3)))
+    assert (tmp_path / "chunks.ply").read_bytes() == (tmp_path / "one.ply").read_bytes()
+    with pytest.raises(ValueError, match="same attributes"):
+        write_ply_chunks(tmp_path / "bad.ply", [parts[0], (parts[2][0], None, None)])
+    assert not (tmp_path / "bad.ply").exists()
+
+
 def test_ply_empty(tmp_path):
     write_ply(tmp_path / "e.ply", np.zeros((0, 3)))
     assert read_ply(tmp_path / "e.ply")["xyz"].shape == (0, 3)

@@ -387,3 +387,73 @@ def test_overfit_one_small_scene_final_beats_coarse():
     coarse = np.mean([h["err_coarse_int"] for h in hist[-20:]])
     assert final < coarse
     assert final < 0.3 * first["err_final_int"]
+
+
+def test_geometry_stays_float32_under_bf16_autocast():
+    """Training runs under bf16 autocast; the plane sweep's variance and the ray points'
+    projections must still be computed in float32 (as at inference), or they are off by ~0.4 %
+    (bf16's 8-bit mantissa): a fifth of a coarse interval, a pixel or two."""
+    torch.manual_seed(0)
+    model = RayMVSNet(ModelConfig(unet_base_channels=8, num_depth=16)).eval()
+    images, K, T, _, _ = toy_batch(H=48, W=64)
+    T[..., :3, 3] *= 100.0  # a DTU-like scale: points ~500 units from the origin
+    dmin, dmax = torch.tensor([400.0]), torch.tensor([700.0])
+    uv = torch.rand(1, 50, 2) * torch.tensor([63.0, 47.0])
+    depths = dmin + torch.rand(1, 16, 50) * (dmax - dmin)
+    costs = []
+    model.unet3d.register_forward_pre_hook(lambda mod, args: costs.append(args[0]))
+
+    with torch.no_grad():
+        feats = model.extract_features(images)
+    quarter, full = feats["quarter"], feats["full"]
+
+    def run(autocast: bool):
+        with torch.no_grad(), torch.autocast("cpu", torch.bfloat16, enabled=autocast):
+            model.coarse_stage(quarter, K, T, dmin, dmax)
+            with model._geometry(full):
+                tokens, _ = model._fetch_ray_features(full, K, T, uv, depths)
+        return costs.pop(), tokens
+
+    cost32, tok32 = run(False)
+    cost, tok = run(True)  # the same fp32 features in, the geometry under autocast
+    assert cost.dtype == torch.float32 and torch.allclose(cost, cost32, rtol=1e-5, atol=1e-6)
+    assert torch.allclose(tok, tok32, rtol=1e-5, atol=1e-6)
+    model.geometry_autocast = True  # the old behaviour: visibly off
+    cost16, tok16 = run(True)
+    assert (cost16.float() - cost32).abs().mean() > 0.02 * cost32.abs().mean()
+    assert (tok16.float() - tok32).abs().mean() > 0.02 * tok32.abs().mean()
+
+
+def test_feature_cache_reuses_features_and_changes_nothing():
+    """Each image goes through the 2D U-Net once however many references it serves; the depth
+    maps equal the uncached ones; a changed image is recomputed; memory stays bounded."""
+    from raymvs_cli.inference import predict_depth
+    from raymvs_cli.models.feature_cache import FeatureCache
+
+    torch.manual_seed(0)
+    model = RayMVSNet(ModelConfig(unet_base_channels=8, num_depth=16)).eval()
+    images, K, T, dmin, dmax = toy_batch(V=4, H=37, W=53)  # padded to 48 x 64 inside
+    images, K, T = images[0], K[0], T[0]
+    calls = []
+    model.feature_net.register_forward_pre_hook(lambda mod, args: calls.append(args[0].shape[0]))
+    cache = FeatureCache()
+    order = [[0, 1, 2], [1, 0, 2], [2, 1, 3], [3, 2, 1]]  # reference first, then its sources
+    args = [(model, images[ids], K[ids], T[ids], float(dmin), float(dmax)) for ids in order]
+    plain = [predict_depth(*a, ray_stride=2) for a in args]
+    calls.clear()
+    for a, ref in zip(args, plain, strict=True):
+        cached = predict_depth(*a, ray_stride=2, feature_cache=cache)
+        for key in ("depth", "confidence", "coarse_depth"):
+            np.testing.assert_allclose(cached[key], ref[key], rtol=1e-5, atol=1e-5)
+    assert calls == [3, 1]  # views 0, 1, 2 at the first call, view 3 at the third
+    assert cache.misses == 4 and cache.hits == 8
+    changed = images.clone()
+    changed[0, :, 5, 5] += 0.5  # another image: a miss, not a stale hit
+    ids = [0, 1, 2]
+    predict_depth(model, changed[ids], K[ids], T[ids], 3.0, 7.0, feature_cache=cache)
+    assert cache.misses == 5
+    one_view = cache._bytes / len(cache._items)
+    small = FeatureCache(max_bytes=int(2.5 * one_view))
+    for ids in order:
+        predict_depth(model, images[ids], K[ids], T[ids], 3.0, 7.0, feature_cache=small)
+        assert small._bytes <= 2.5 * one_view + 1

@@ -147,6 +147,61 @@ def test_resume_continues_the_exact_schedule(mini_dtu, tmp_path):
     ).exists()
 
 
+def _params(module):
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def test_second_phase_trains_the_ray_stage_on_a_frozen_coarse_stage_with_a_weight_average(
+    mini_dtu, tmp_path
+):
+    torch.manual_seed(0)
+    first = _trainer(mini_dtu, tmp_path / "p1", max_steps=1)
+    first.fit()
+    init = torch.load(tmp_path / "p1" / "last.pt", weights_only=True)["model"]
+    phase2 = dict(
+        init_from=str(tmp_path / "p1" / "last.pt"), freeze=("features", "coarse"), ema_decay=0.8
+    )
+    tr = _trainer(mini_dtu, tmp_path / "p2", **phase2)
+    assert all(torch.equal(v, init[k]) for k, v in tr.model.state_dict().items())
+    frozen = {n: _params(getattr(tr.model, n)) for n in ("feature_net", "unet3d")}
+    raw = []  # the raw weights after each step, to recompute the average by hand
+    tr.fit(lambda r: raw.append(_params(tr.model)))
+    assert len(raw) == 4
+    for name, before in frozen.items():  # weights and batch-norm statistics unchanged
+        after = getattr(tr.model, name).state_dict()
+        assert all(torch.equal(v, after[k]) for k, v in before.items()), name
+    key = next(k for k in init if k.startswith("ray_field") and k.endswith("weight"))
+    assert not torch.equal(raw[-1][key], init[key])  # the ray stage did learn
+    expected = init[key].clone()
+    for n, w in enumerate(raw, start=1):  # decay ramp min(d, n / (9 + n)), d = 0.8
+        d = min(0.8, n / (9 + n))
+        expected = d * expected + (1 - d) * w[key]
+    last = torch.load(tmp_path / "p2" / "last.pt", weights_only=True)
+    assert torch.allclose(last["model"][key], expected, atol=1e-6)
+    assert torch.equal(last["train_model"][key], raw[-1][key])
+    # what inference loads (best.pt / exported weights) is the average
+    model, _ = load_weights(tmp_path / "p2" / "best.pt")
+    best = torch.load(tmp_path / "p2" / "best.pt", weights_only=True)
+    assert torch.equal(model.state_dict()[key], best["model"][key])
+    assert not torch.equal(best["model"][key], best["train_model"][key])
+    # an interrupted second phase resumes to the same raw weights and the same average
+    torch.manual_seed(1)
+    part = _trainer(mini_dtu, tmp_path / "p2b", max_steps=2, **phase2)
+    part.fit()
+    resumed = _trainer(mini_dtu, tmp_path / "p2b", **phase2)
+    resumed.load(tmp_path / "p2b" / "last.pt")
+    resumed.fit()
+    again = torch.load(tmp_path / "p2b" / "last.pt", weights_only=True)
+    for k in ("model", "train_model"):
+        for name, v in last[k].items():
+            assert torch.allclose(v.float(), again[k][name].float(), atol=1e-6), (k, name)
+
+
+def test_freeze_rejects_unknown_parts():
+    with pytest.raises(ValueError, match="freeze"):
+        TrainConfig.from_dict({"freeze": ["coarse", "transformer"]})
+
+
 def test_learning_rate_schedule_matches_the_paper():
     cfg = TrainConfig(lr=5e-4, warmup_steps=0)
     assert learning_rate(cfg, 0, 10) == 5e-4
@@ -235,6 +290,52 @@ def test_train_cli_runs_and_rejects_typos(mini_dtu, tmp_path):
     res = runner.invoke(cli, ["train", "--resume", str(tmp_path / "r"), "--epochs", "2"])
     assert res.exit_code == 0, res.output
     assert len((tmp_path / "r" / "val.jsonl").read_text().splitlines()) == 2
+
+
+def test_train_cli_fine_tunes_from_weights(mini_dtu, tmp_path):
+    """--init-from takes the model config of the weights it starts from; --freeze without it,
+    or a broken weights file, is a one-line error."""
+    from raymvs_cli.cli import cli
+    from raymvs_cli.errors import RaymvsError
+    from raymvs_cli.models.raymvsnet import RayMVSNet
+
+    torch.manual_seed(0)
+    export_weights(tmp_path / "w.pt", RayMVSNet(ModelConfig(**SMALL)), {})
+    runner = CliRunner()
+    base = ["train", "--dataset", "dtu", "--data-root", str(mini_dtu), "--crop", "128x160"]
+    small = ["--batch-size", "1", "--steps-per-epoch", "1", "--epochs", "1", "--workers", "0"]
+    small += ["--precision", "fp32", "--rays", "64"]
+    res = runner.invoke(cli, [*base, "--freeze", "coarse", "--out", str(tmp_path / "a")])
+    assert res.exit_code != 0 and "--init-from" in str(res.exception or res.output)
+    (tmp_path / "bad.pt").write_bytes(b"junk")
+    res = runner.invoke(cli, [*base, "--init-from", str(tmp_path / "bad.pt"), "--out", "x"])
+    assert res.exit_code != 0 and "bad.pt" in str(res.exception or res.output)
+    assert isinstance(res.exception, RaymvsError | SystemExit)  # a one-line error, not a crash
+    res = runner.invoke(
+        cli,
+        [
+            *base,
+            *small,
+            "--init-from",
+            str(tmp_path / "w.pt"),
+            "--freeze",
+            "features",
+            "--freeze",
+            "coarse",
+            "--ema",
+            "0.9",
+            "--out",
+            str(tmp_path / "r"),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    saved = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert saved["model"]["unet_base_channels"] == SMALL["unet_base_channels"]
+    assert saved["train"]["freeze"] == ["features", "coarse"]
+    assert saved["train"]["ema_decay"] == 0.9
+    start = torch.load(tmp_path / "w.pt", weights_only=True)["model"]
+    after = torch.load(tmp_path / "r" / "last.pt", weights_only=True)["train_model"]
+    assert all(torch.equal(start[k], after[k]) for k in start if k.startswith("feature_net"))
 
 
 def test_shipped_default_weights_load_strictly_and_run():

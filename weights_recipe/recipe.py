@@ -152,17 +152,12 @@ def main() -> None:
     cfg = TrainConfig.from_dict(conf["train"])
     model_cfg = ModelConfig.from_dict(conf.get("model", {}))
     run = work / "run"
-    train_set, val_set = build_datasets(train_root, "mvsnet", cfg, val_root)
     meta = {
         "data_root": str(train_root),
         "val_root": str(val_root),
         "layout": "mvsnet",
         "dataset": "synthetic",
     }
-    trainer = Trainer(run, train_set, val_set, cfg, model_cfg, meta)
-    if (run / "last.pt").exists():
-        trainer.load(run / "last.pt")
-        log.info("resuming training at step %d", trainer.step)
     t1 = time.time()
 
     def on_step(r: dict) -> None:
@@ -181,12 +176,31 @@ def main() -> None:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, stop)
-    try:
-        result = trainer.fit(on_step)
-    except KeyboardInterrupt:
-        accumulate_timings(work, {"data": t_data, "train": time.time() - t1, "final_eval": 0.0})
-        log.info("interrupted at step %d; rerun the same command to resume", trainer.step)
-        raise SystemExit(130) from None
+    # phase 1: [train] from a random network; phase 2 (optional [phase2] table: the [train]
+    # options it overrides): from phase 1's best checkpoint, in its own run folder
+    phases = [(run, cfg)]
+    if "phase2" in conf:
+        cfg2 = TrainConfig.from_dict(
+            {**conf["train"], **conf["phase2"], "init_from": str(run / "best.pt")}
+        )
+        phases.append((work / "run_phase2", cfg2))
+    history: list = []
+    steps = 0
+    for run_dir, phase_cfg in phases:
+        train_set, val_set = build_datasets(train_root, "mvsnet", phase_cfg, val_root)
+        trainer = Trainer(run_dir, train_set, val_set, phase_cfg, model_cfg, meta)
+        if (run_dir / "last.pt").exists():
+            trainer.load(run_dir / "last.pt")
+            log.info("%s: resuming training at step %d", run_dir.name, trainer.step)
+        try:
+            result = trainer.fit(on_step)
+        except KeyboardInterrupt:
+            accumulate_timings(work, {"data": t_data, "train": time.time() - t1, "final_eval": 0.0})
+            log.info("interrupted at step %d; rerun the same command to resume", trainer.step)
+            raise SystemExit(130) from None
+        history += [{**h, "phase": run_dir.name} for h in result["history"]]
+        steps += result["steps"]
+        run = run_dir
     t_train = time.time() - t1
 
     best = run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
@@ -209,10 +223,10 @@ def main() -> None:
         "recipe_config": conf,
         "train_seed": d["train_seed"],
         "val_seed": d["val_seed"],
-        "steps": result["steps"],
+        "steps": steps,
         "exported_step": best_step,
         "final_eval": final,
-        "val_history": result["history"],
+        "val_history": history,
         "machine": f"{platform.machine()} {platform.processor()} {torch.get_num_threads()} threads",
         "torch": str(torch.__version__),
         "timings_s": accumulate_timings(

@@ -104,6 +104,19 @@ def read_config_file(path: Path) -> dict[str, Any]:
 @click.option("--max-steps", type=int)
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), help="Run folder.")
 @click.option(
+    "--init-from",
+    type=click.Path(path_type=Path),
+    help="Start from these weights (a run's checkpoint or exported weights, e.g. the shipped "
+    "ones) instead of a random network; its model config is used.",
+)
+@click.option(
+    "--freeze",
+    type=click.Choice(["features", "coarse"]),
+    multiple=True,
+    help="Keep this part fixed (with --init-from): features, coarse. Repeatable.",
+)
+@click.option("--ema", "ema_decay", type=float, help="Weight moving-average decay (e.g. 0.995).")
+@click.option(
     "--resume",
     "resume_dir",
     type=click.Path(path_type=Path),
@@ -149,14 +162,23 @@ def command(
     else:
         try:
             train_cfg = TrainConfig.from_dict(file_cfg.get("train", {}))
+            init_from = flags.pop("init_from", None)
+            flags["freeze"] = tuple(flags.get("freeze") or ()) or None
+            if init_from is not None:
+                flags["init_from"] = str(Path(init_from).resolve())
             train_cfg = with_overrides(train_cfg, **flags)
+            if train_cfg.freeze and not train_cfg.init_from:
+                raise RaymvsError("--freeze needs --init-from (it would freeze random weights)")
             model_over = dict(file_cfg.get("model", {}))
             for opt in model_options:
                 if "=" not in opt:
                     raise click.BadParameter(f"{opt!r}: expected KEY=VALUE")
                 k, v = opt.split("=", 1)
                 model_over[k.strip()] = parse_value(v.strip())
-            model_cfg = ModelConfig().with_overrides(**model_over)
+            base = ModelConfig()
+            if train_cfg.init_from:
+                base = _checkpoint_model_config(Path(train_cfg.init_from))
+            model_cfg = base.with_overrides(**model_over)
         except ValueError as exc:
             raise RaymvsError(str(exc)) from None
         out_dir = Path(out_dir or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
@@ -206,6 +228,14 @@ def command(
 
         console.print(format_depth_table(last, title="validation (last epoch)"))
     console.print(f"done: {result['steps']} steps; checkpoints in {out_dir}")
+
+
+def _checkpoint_model_config(path: Path):
+    """The model config stored with a checkpoint (clear error if unreadable)."""
+    from ..weights import load_weights
+
+    model, _ = load_weights(path)  # raises RaymvsError for a missing / corrupt file
+    return model.config
 
 
 def _generate(root: Path, n: int, seed: int) -> None:

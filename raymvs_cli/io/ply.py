@@ -16,6 +16,7 @@ positions, colours and normals are returned.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,31 +61,30 @@ def write_ply(
 
     Positions and normals are stored as float32, colours as uchar.
     """
-    path = Path(path)
-    xyz = np.asarray(xyz)
-    if xyz.ndim != 2 or xyz.shape[1] != 3:
-        raise ValueError(f"write_ply {path}: xyz must be (N, 3), got {xyz.shape}")
-    n = xyz.shape[0]
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
-    if normals is not None:
-        normals = np.asarray(normals)
-        if normals.shape != (n, 3):
-            raise ValueError(f"write_ply {path}: normals must be ({n}, 3), got {normals.shape}")
-        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
-    if rgb is not None:
-        rgb = np.asarray(rgb)
-        if rgb.shape != (n, 3):
-            raise ValueError(f"write_ply {path}: rgb must be ({n}, 3), got {rgb.shape}")
-        if rgb.dtype != np.uint8:
-            raise ValueError(f"write_ply {path}: rgb must be uint8, got {rgb.dtype}")
-        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    vertices = np.empty(n, dtype=np.dtype(fields))
-    vertices["x"], vertices["y"], vertices["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    if normals is not None:
-        vertices["nx"], vertices["ny"], vertices["nz"] = normals[:, 0], normals[:, 1], normals[:, 2]
-    if rgb is not None:
-        vertices["red"], vertices["green"], vertices["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    write_ply_chunks(path, [(xyz, rgb, normals)])
 
+
+def write_ply_chunks(
+    path: str | os.PathLike,
+    chunks: Sequence[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]],
+) -> int:
+    """:func:`write_ply` of the concatenation of ``(xyz, rgb, normals)`` chunks (one per view,
+    say) without concatenating them in memory; every chunk must have the same attributes.
+    Returns the number of points written."""
+    path = Path(path)
+    if not chunks:
+        chunks = [(np.zeros((0, 3), np.float32), None, None)]
+    has_rgb, has_normals = chunks[0][1] is not None, chunks[0][2] is not None
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if has_normals:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if has_rgb:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    for _, rgb, normals in chunks:
+        if (rgb is not None) != has_rgb or (normals is not None) != has_normals:
+            raise ValueError(f"write_ply {path}: chunks must all have the same attributes")
+    records = [_vertex_bytes(path, *c, np.dtype(fields).itemsize) for c in chunks]
+    n = sum(len(r) for r in records)
     header = ["ply", "format binary_little_endian 1.0", "comment written by raymvs"]
     header.append(f"element vertex {n}")
     type_names = {"<f4": "float", "u1": "uchar"}
@@ -93,7 +93,44 @@ def write_ply(
     with atomic_write(path) as tmp:
         with open(tmp, "wb") as f:
             f.write(("\n".join(header) + "\n").encode("ascii"))
-            vertices.tofile(f)
+            for r in records:
+                r.tofile(f)
+    return n
+
+
+def _vertex_bytes(
+    path: Path,
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    normals: np.ndarray | None,
+    itemsize: int,
+) -> np.ndarray:
+    """(N, itemsize) uint8 vertex records: xyz, normals as float32, colours as uchar. One block
+    copy per attribute (field-by-field assignment into a structured array is ~3x slower)."""
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"write_ply {path}: xyz must be (N, 3), got {xyz.shape}")
+    n = xyz.shape[0]
+    blocks = [xyz]
+    if normals is not None:
+        normals = np.asarray(normals)
+        if normals.shape != (n, 3):
+            raise ValueError(f"write_ply {path}: normals must be ({n}, 3), got {normals.shape}")
+        blocks.append(normals)
+    blocks = [np.ascontiguousarray(b, dtype="<f4").view(np.uint8) for b in blocks]
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != (n, 3):
+            raise ValueError(f"write_ply {path}: rgb must be ({n}, 3), got {rgb.shape}")
+        if rgb.dtype != np.uint8:
+            raise ValueError(f"write_ply {path}: rgb must be uint8, got {rgb.dtype}")
+        blocks.append(np.ascontiguousarray(rgb))
+    out = np.empty((n, itemsize), np.uint8)
+    col = 0
+    for b in blocks:
+        out[:, col : col + b.shape[1]] = b
+        col += b.shape[1]
+    return out
 
 
 # ---- reading -------------------------------------------------------------------------------

@@ -18,6 +18,8 @@ size works. The ray stage runs in chunks of rays so memory stays bounded at any 
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -33,6 +35,7 @@ from .cost_volume import (
     regress_depth,
 )
 from .epipolar_transformer import EpipolarTransformer, view_summary
+from .feature_cache import FeatureCache
 from .feature_unet import FeatureUNet
 from .ray_field import RayField, normalized_positions, sdf_zero_crossing
 
@@ -95,6 +98,23 @@ class RayMVSNet(nn.Module):
             cfg.ray_model,
             cfg.use_sdf_head,
         )
+        self.geometry_autocast = False
+        """True: under autocast, the plane-sweep warps and variance, the ray points and their
+        projections run in the autocast dtype too. bfloat16 has 8 bits of mantissa: world points
+        and pixel coordinates lose ~0.4 % (1-2 px at 320 px, a fifth of a coarse interval), and
+        the variance E[x^2] - E[x]^2 cancels. False (default): that geometry runs in float32,
+        as it does without autocast (CPU inference), and only the networks' layers use bf16.
+        True reproduces training runs made before this switch existed (the shipped phase 1)."""
+
+    def _geometry(self, x: torch.Tensor):
+        """Context for geometric computations: float32 even under autocast (see above)."""
+        if self.geometry_autocast or not torch.is_autocast_enabled(x.device.type):
+            return contextlib.nullcontext()
+        return torch.autocast(x.device.type, enabled=False)
+
+    def _geo(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` as the geometric computations take it (float32 unless geometry_autocast)."""
+        return x if self.geometry_autocast else x.float()
 
     # ------------------------------------------------------------------ stages
     def extract_features(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -122,9 +142,9 @@ class RayMVSNet(nn.Module):
         if D < 4 or D % 4:
             raise ValueError(f"num_depth must be a positive multiple of 4, got {D}")
         hyp = depth_hypotheses(depth_min, depth_max, D, cfg.depth_spacing)
-        cost = self.cost_volume(
-            quarter, quarter_intrinsics(K), cam_from_world, hyp.to(quarter.dtype)
-        )
+        with self._geometry(quarter):
+            q = self._geo(quarter)
+            cost = self.cost_volume(q, quarter_intrinsics(K), cam_from_world, hyp.to(q.dtype))
         reg = self.unet3d(cost)
         out = regress_depth(reg["logits"], hyp)
         out["volume"] = reg["features"]
@@ -182,28 +202,11 @@ class RayMVSNet(nn.Module):
         # points are ordered (B, K, R): channels-first tensors below are (C, ..., N = B*K*R)
         depths = start.unsqueeze(1) + x.view(1, Ks, 1) * (end - start).unsqueeze(1)  # (B, K, R)
 
-        # world points on the reference rays
-        T_ref = cam_from_world[:, 0]
-        uv1 = torch.cat([uv, torch.ones_like(uv[..., :1])], -1)  # (B, R, 3)
-        rays = uv1 @ torch.linalg.inv(K[:, 0]).transpose(1, 2)  # z = 1
-        cam_pts = rays.unsqueeze(1) * depths.unsqueeze(-1)  # (B, K, R, 3)
-        world_from_cam = torch.linalg.inv(T_ref)
-        pts = (
-            cam_pts @ world_from_cam[:, None, :3, :3].transpose(-1, -2)
-            + world_from_cam[:, None, None, :3, 3]
-        )
-
+        # world points on the reference rays, and their features in each view (float32)
+        with self._geometry(full):
+            tokens, vmask = self._fetch_ray_features(full, K, cam_from_world, uv, depths)
         parts = []
-        if cfg.use_image_feature:
-            feats, valid = [], []
-            for v in range(V):
-                f, m = fetch_point_features(
-                    full[:, v], K[:, v], cam_from_world[:, v], pts, channels_last=False
-                )
-                feats.append(f)  # (B, C, K, R)
-                valid.append(m)  # (B, K, R)
-            tokens = torch.stack(feats, 2).permute(1, 2, 0, 3, 4).reshape(C, V, -1)  # (C, V, N)
-            vmask = torch.stack(valid, 0).reshape(V, -1)
+        if tokens is not None:
             if self.epipolar_transformer is not None:
                 tokens = self.epipolar_transformer(tokens, vmask)
             parts.append(view_summary(tokens, vmask))
@@ -217,13 +220,15 @@ class RayMVSNet(nn.Module):
             grid = torch.stack(
                 [gx.unsqueeze(1).expand_as(gz), gy.unsqueeze(1).expand_as(gz), gz], -1
             )  # (B, K, R, 3)
-            fv = F.grid_sample(
-                vol,
-                grid.unsqueeze(1).to(vol.dtype),
-                mode="bilinear",
-                padding_mode="border",
-                align_corners=True,
-            )  # (B, C_v, 1, K, R)
+            with self._geometry(vol):
+                vol = self._geo(vol)
+                fv = F.grid_sample(
+                    vol,
+                    grid.unsqueeze(1).to(vol.dtype),
+                    mode="bilinear",
+                    padding_mode="border",
+                    align_corners=True,
+                )  # (B, C_v, 1, K, R)
             parts.append(fv.squeeze(2).transpose(0, 1).reshape(fv.shape[1], -1))
         point_feat = torch.cat([p.to(parts[0].dtype) for p in parts], 0)  # (F, N)
         point_feat = point_feat.unflatten(1, (B, Ks, R)).transpose(1, 2).reshape(-1, Ks, B * R)
@@ -255,6 +260,39 @@ class RayMVSNet(nn.Module):
         out["confidence"] = conf_c.clamp(0, 1) * agree
         return out
 
+    def _fetch_ray_features(
+        self,
+        full: torch.Tensor,
+        K: torch.Tensor,
+        cam_from_world: torch.Tensor,
+        uv: torch.Tensor,
+        depths: torch.Tensor,
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The views' image features F^I at the points ``depths`` (B, K, R) on the reference
+        rays through ``uv`` (B, R, 2): tokens (C, V, N = B*K*R) and the (V, N) validity mask,
+        or (None, None) without image features."""
+        if not self.config.use_image_feature:
+            return None, None
+        V, C = full.shape[1:3]
+        T_ref = cam_from_world[:, 0]
+        uv1 = torch.cat([uv, torch.ones_like(uv[..., :1])], -1)  # (B, R, 3)
+        rays = uv1 @ torch.linalg.inv(K[:, 0]).transpose(1, 2)  # z = 1
+        cam_pts = rays.unsqueeze(1) * depths.unsqueeze(-1)  # (B, K, R, 3)
+        world_from_cam = torch.linalg.inv(T_ref)
+        pts = (
+            cam_pts @ world_from_cam[:, None, :3, :3].transpose(-1, -2)
+            + world_from_cam[:, None, None, :3, 3]
+        )
+        feats, valid = [], []
+        for v in range(V):
+            f, m = fetch_point_features(
+                self._geo(full[:, v]), K[:, v], cam_from_world[:, v], pts, channels_last=False
+            )
+            feats.append(f)  # (B, C, K, R)
+            valid.append(m)  # (B, K, R)
+        tokens = torch.stack(feats, 2).permute(1, 2, 0, 3, 4).reshape(C, V, -1)  # (C, V, N)
+        return tokens, torch.stack(valid, 0).reshape(V, -1)
+
     # ------------------------------------------------------------------ full forward
     def forward(
         self,
@@ -269,6 +307,7 @@ class RayMVSNet(nn.Module):
         min_confidence: float = 0.0,
         ray_stride: int = 1,
         num_depth: int | None = None,
+        feature_cache: FeatureCache | None = None,
     ) -> dict[str, torch.Tensor]:
         """Depth of the reference view (index 0).
 
@@ -292,6 +331,8 @@ class RayMVSNet(nn.Module):
             num_depth: depth planes of the coarse volume (None: the config's, as trained); more
                 planes make the coarse intervals, and the ray stage's sampling range with them,
                 finer.
+            feature_cache: reuse the 2D U-Net features of images seen in earlier calls (a
+                reconstruction passes each image ~5 times, as reference and as source).
         Returns:
             coarse maps at 1/4 resolution: "coarse_depth", "coarse_confidence", "coarse_std"
             (B, ceil(H/4), ceil(W/4)); and per ray (B, R) or per pixel (B, H, W): "depth",
@@ -306,7 +347,10 @@ class RayMVSNet(nn.Module):
         if (Hp, Wp) != (H, W):
             images = F.pad(images.flatten(0, 1), (0, Wp - W, 0, Hp - H), mode="replicate")
             images = images.unflatten(0, (B, V))
-        feats = self.extract_features(images)
+        if feature_cache is None:
+            feats = self.extract_features(images)
+        else:
+            feats = feature_cache.features(self, images, self.extract_features)
         coarse = self.coarse_stage(
             feats["quarter"], K, cam_from_world, depth_min, depth_max, num_depth
         )

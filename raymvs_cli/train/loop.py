@@ -36,7 +36,7 @@ from ..models.config import ModelConfig
 from ..models.cost_volume import hypothesis_interval
 from ..models.losses import LossWeights, raymvsnet_loss
 from ..models.raymvsnet import RayMVSNet, sample_map
-from ..weights import resolve_device
+from ..weights import read_weights_file, resolve_device
 from .dataset import MVSDataset
 
 logger = logging.getLogger(__name__)
@@ -92,6 +92,10 @@ class TrainConfig:
     """Gradient-norm clip."""
     precision: str = "bf16"
     """"bf16" autocast (fp32 master weights) or "fp32"."""
+    geometry_autocast: bool = False
+    """With bf16: also run the plane sweep, the cost-volume variance and the ray points'
+    projections in bf16 (see ``RayMVSNet.geometry_autocast``; their precision is then ~0.4 %,
+    1-2 px). Only to reproduce the runs made before float32 geometry (the shipped phase 1)."""
     seed: int = 0
     """Seed of the sample order, augmentation and ray sampling."""
     device: str = "auto"
@@ -110,12 +114,26 @@ class TrainConfig:
     """Steps between ``log.csv`` rows."""
     max_steps: int | None = None
     """Stop after this many steps in total (None: epochs x steps_per_epoch)."""
+    init_from: str | None = None
+    """Checkpoint (``raymvs train`` run file or exported weights) whose model weights start the
+    run instead of a random initialisation: a second training phase. The schedule, optimizer
+    and step count start afresh."""
+    freeze: tuple[str, ...] = ()
+    """Parts kept fixed: ``"features"`` (2D U-Net), ``"coarse"`` (cost volume + 3D U-Net). The
+    paper's authors trained the ray stage on a fixed coarse stage; with both frozen a step
+    back-propagates through the ray stage only (which is most of a step's time anyway: with
+    both frozen, 2048 rays per sample took 1.7 s per step, the whole network with 1024 1.6 s)."""
+    ema_decay: float = 0.0
+    """Exponential moving average of the weights (0: off). Validation, ``best.pt``,
+    ``epoch_XXX.pt`` and the weights that inference loads are the average; the raw weights
+    stay in the checkpoint for resuming. The decay ramps up as min(d, (1 + n) / (10 + n))."""
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["crop"] = list(self.crop)
         d["val_crop"] = None if self.val_crop is None else list(self.val_crop)
         d["val_abs_thresholds"] = list(self.val_abs_thresholds)
+        d["freeze"] = list(self.freeze)
         return d
 
     @classmethod
@@ -133,9 +151,21 @@ class TrainConfig:
             data["val_crop"] = tuple(data["val_crop"])
         if "val_abs_thresholds" in data:
             data["val_abs_thresholds"] = tuple(data["val_abs_thresholds"])
+        if "freeze" in data:
+            data["freeze"] = tuple(data["freeze"])
+            bad = set(data["freeze"]) - set(FREEZABLE)
+            if bad:
+                raise ValueError(f"freeze: unknown part(s) {sorted(bad)}; valid: {list(FREEZABLE)}")
         if isinstance(data.get("loss"), dict):
             data["loss"] = LossWeights(**data["loss"])
         return cls(**data)
+
+
+FREEZABLE: dict[str, tuple[str, ...]] = {
+    "features": ("feature_net",),
+    "coarse": ("cost_volume", "unet3d"),
+}
+"""Parts of RayMVSNet that ``TrainConfig.freeze`` can keep fixed -> their submodules."""
 
 
 def learning_rate(cfg: TrainConfig, step: int, steps_per_epoch: int) -> float:
@@ -202,7 +232,24 @@ class Trainer:
         self.device = resolve_device(cfg.device)
         torch.manual_seed(cfg.seed)
         self.model = RayMVSNet(model_cfg).to(self.device)
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.model.geometry_autocast = cfg.geometry_autocast
+        if cfg.init_from:
+            init = read_weights_file(Path(cfg.init_from))
+            try:
+                self.model.load_state_dict(init["model"], strict=True)
+            except RuntimeError as exc:
+                first = str(exc).splitlines()[0]
+                raise RaymvsError(
+                    f"{cfg.init_from}: weights do not match the model config ({first})"
+                ) from None
+        self.frozen = [getattr(self.model, name) for part in cfg.freeze for name in FREEZABLE[part]]
+        for module in self.frozen:
+            module.requires_grad_(False)
+        trainable = [p for p in self.model.parameters() if p.requires_grad]
+        self.opt = torch.optim.Adam(trainable, lr=cfg.lr)
+        self.ema: dict[str, torch.Tensor] | None = None
+        if cfg.ema_decay > 0:
+            self.ema = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         self.train_set = train_set
         self.val_set = val_set
         self.steps_per_epoch = cfg.steps_per_epoch or max(1, len(train_set) // cfg.batch_size)
@@ -216,8 +263,11 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpoints
     def state(self) -> dict[str, Any]:
+        extra = {} if self.ema is None else {"train_model": self.model.state_dict()}
         return {
-            "model": self.model.state_dict(),
+            # what inference loads: the weight average when there is one
+            "model": self.model.state_dict() if self.ema is None else self.ema,
+            **extra,
             "model_config": self.model_cfg.to_dict(),
             "train_config": self.cfg.to_dict(),
             "optimizer": self.opt.state_dict(),
@@ -236,7 +286,9 @@ class Trainer:
 
     def load(self, path: Path) -> None:
         data = torch.load(path, map_location="cpu", weights_only=True)
-        self.model.load_state_dict(data["model"], strict=True)
+        self.model.load_state_dict(data.get("train_model", data["model"]), strict=True)
+        if self.ema is not None:
+            self.ema = {k: v.to(self.device) for k, v in data["model"].items()}
         self.opt.load_state_dict(data["optimizer"])
         self.step = int(data["step"])
         self.best = float(data["best"])
@@ -253,8 +305,11 @@ class Trainer:
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=use_bf16):
             images, K, T = batch["images"], batch["K"], batch["cam_from_world"]
             dmin, dmax = batch["depth_min"], batch["depth_max"]
-            feats = m.extract_features(images)
-            coarse = m.coarse_stage(feats["quarter"], K, T, dmin, dmax)
+            frozen = set(cfg.freeze)
+            with torch.set_grad_enabled(torch.is_grad_enabled() and "features" not in frozen):
+                feats = m.extract_features(images)
+            with torch.set_grad_enabled(torch.is_grad_enabled() and frozen != set(FREEZABLE)):
+                coarse = m.coarse_stage(feats["quarter"], K, T, dmin, dmax)
         gt = batch["depth"]
         B, H, W = gt.shape
         interval = (dmax - dmin) / (self.model_cfg.num_depth - 1)
@@ -326,8 +381,21 @@ class Trainer:
         ]
         return out, gt_rays, gt_coarse, interval
 
+    def _update_ema(self) -> None:
+        if self.ema is None:
+            return
+        d = min(self.cfg.ema_decay, (1 + self.step) / (10 + self.step))
+        with torch.no_grad():
+            for k, v in self.model.state_dict().items():
+                if v.dtype.is_floating_point:
+                    self.ema[k].mul_(d).add_(v.detach(), alpha=1 - d)
+                else:
+                    self.ema[k].copy_(v)
+
     def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         self.model.train()
+        for module in self.frozen:
+            module.eval()  # fixed batch-norm statistics too
         out, gt_rays, gt_coarse, interval = self._forward(batch, True, self.cfg.rays_per_sample)
         loss_in = dict(out)
         loss_in["coarse_depth"] = out["coarse_depth_map"]
@@ -337,6 +405,7 @@ class Trainer:
         if self.cfg.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
         self.opt.step()
+        self._update_ema()
         with torch.no_grad():
             valid = gt_rays > 0
             iv = interval.reshape(-1, 1).expand_as(gt_rays)
@@ -352,6 +421,16 @@ class Trainer:
         """Depth metrics of coarse / final (l) / SDF zero crossing on held-out samples."""
         if self.val_set is None:
             return {}
+        if self.ema is not None:  # validate the weight average, then restore the raw weights
+            raw = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+            self.model.load_state_dict(self.ema)
+            try:
+                return self._validate()
+            finally:
+                self.model.load_state_dict(raw)
+        return self._validate()
+
+    def _validate(self) -> dict[str, dict[str, float]]:
         self.model.eval()
         n = min(self.cfg.val_samples, len(self.val_set))
         idx = np.linspace(0, len(self.val_set) - 1, n).round().astype(int)

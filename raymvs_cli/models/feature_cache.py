@@ -1,0 +1,84 @@
+"""Per-image feature maps kept between depth predictions (a memo, not state that changes results).
+
+A reconstruction predicts the depth of every view from the view and ~4 neighbours, so each image
+passes through the 2D U-Net about five times. :class:`FeatureCache` keeps the U-Net's outputs of
+recently seen images, keyed by a digest of the (padded) image itself, so a neighbour's features
+are computed once. The depth maps stay a function of their inputs only: an entry is reused only
+for the same pixels, model and precision; a different image is a miss.
+
+Memory is bounded by ``max_bytes`` (least recently used entries go first): at 640x512 one view's
+features take ~12 MB in float32, so the default 512 MiB holds ~40 views (a 1600x1200 view: ~75 MB).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+from collections.abc import Callable
+
+import torch
+
+
+class FeatureCache:
+    """LRU memo of ``extract_features`` per image (see the module docstring)."""
+
+    def __init__(self, max_bytes: int = 512 * 2**20):
+        self.max_bytes = int(max_bytes)
+        self._items: OrderedDict[tuple, dict[str, torch.Tensor]] = OrderedDict()
+        self._bytes = 0
+        self.hits = 0
+        self.misses = 0
+
+    @staticmethod
+    def _key(model: torch.nn.Module, image: torch.Tensor) -> tuple:
+        digest = hashlib.blake2b(
+            image.detach().contiguous().cpu().numpy().tobytes(), digest_size=16
+        ).hexdigest()
+        autocast = torch.is_autocast_enabled(image.device.type)
+        return (
+            id(model),
+            str(image.device),
+            tuple(image.shape),
+            str(image.dtype),
+            autocast,
+            digest,
+        )
+
+    def features(
+        self,
+        model: torch.nn.Module,
+        images: torch.Tensor,
+        extract: Callable[[torch.Tensor], dict[str, torch.Tensor]],
+    ) -> dict[str, torch.Tensor]:
+        """``extract(images)`` for images (1, V, 3, H, W), computing only the views not cached.
+
+        Returns the same dict as ``extract``: each value (1, V, C, h, w)."""
+        if images.shape[0] != 1:
+            return extract(images)  # batches (training) are not cached
+        keys = [self._key(model, images[0, v]) for v in range(images.shape[1])]
+        missing = [v for v, k in enumerate(keys) if k not in self._items]
+        self.hits += len(keys) - len(missing)
+        self.misses += len(missing)
+        if missing:
+            new = extract(images[:, missing])
+            for i, v in enumerate(missing):
+                self._put(keys[v], {name: t[0, i].clone() for name, t in new.items()})
+        for k in keys:
+            self._items.move_to_end(k)
+        entries = [self._items[k] for k in keys]
+        out = {name: torch.stack([e[name] for e in entries])[None] for name in entries[0]}
+        self._evict()
+        return out
+
+    def _put(self, key: tuple, entry: dict[str, torch.Tensor]) -> None:
+        self._items[key] = entry
+        self._bytes += sum(t.numel() * t.element_size() for t in entry.values())
+
+    def _evict(self) -> None:
+        while self._bytes > self.max_bytes and len(self._items) > 1:
+            _, entry = self._items.popitem(last=False)
+            self._bytes -= sum(t.numel() * t.element_size() for t in entry.values())
+
+    def clear(self) -> None:
+        self._items.clear()
+        self._bytes = 0
