@@ -50,7 +50,6 @@ def reproject_source(
     src_K: torch.Tensor,
     src_from_ref: torch.Tensor,
     sample_mode: str = "bilinear",
-    pixels: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Reference pixels -> source -> back to the reference (steps 2a-2c).
 
@@ -61,9 +60,6 @@ def reproject_source(
         src_K: (3, 3) source intrinsics.
         src_from_ref: (4, 4) reference camera -> source camera.
         sample_mode: "bilinear" (only where all four neighbours are valid) or "nearest".
-        pixels: optional (N,) flat indices (v * W + u) of the reference pixels to round-trip;
-            the outputs are then (N,) instead of (H, W) (the filter passes the pixels that
-            passed the photometric test only).
     Returns:
         reproj_err: (H, W) |p' - p| in reference pixels (inf where invalid).
         reproj_depth: (H, W) depth d' of the round trip in the reference camera (0 if invalid).
@@ -85,19 +81,14 @@ def reproject_source(
     B = (K_r @ R.T @ torch.linalg.inv(K_s)).tolist()
     c = (-(K_r @ R.T @ t)).tolist()
     dev = ref_depth.device
-    d = torch.nan_to_num(ref_depth.to(dtype), nan=0.0, posinf=0.0, neginf=0.0)
-    if pixels is None:  # the whole grid: u as a row (1, W), v as a column (H, 1)
-        u = torch.arange(W, device=dev, dtype=torch.float64)[None, :]
-        v = torch.arange(H, device=dev, dtype=torch.float64)[:, None]
-    else:  # a pixel list: u, v (N,)
-        u = (pixels % W).to(torch.float64)
-        v = torch.div(pixels, W, rounding_mode="floor").to(torch.float64)
-        d = d.reshape(-1)[pixels]
+    u = torch.arange(W, device=dev, dtype=torch.float64)
+    v = torch.arange(H, device=dev, dtype=torch.float64)
 
     def grid_affine(row: int) -> torch.Tensor:
-        # A[row] . [u, v, 1] as a broadcast sum (of a row and a column on the whole grid)
-        return (A[row, 0] * u).float() + (A[row, 1] * v + A[row, 2]).float()
+        # A[row] . [u, v, 1] over the pixel grid as a broadcast sum of a row and a column
+        return (A[row, 0] * u)[None, :].float() + (A[row, 1] * v + A[row, 2])[:, None].float()
 
+    d = torch.nan_to_num(ref_depth.to(dtype), nan=0.0, posinf=0.0, neginf=0.0)
     # 2a: project the reference pixels into the source
     z_s = grid_affine(2).mul_(d).add_(b[2])
     safe_z = z_s.clamp(min=geometry.EPS)
@@ -109,19 +100,18 @@ def reproject_source(
     stacked = torch.stack([d_src, (d_src > 0).to(dtype)])[None]  # (1, 2, Hs, Ws)
     grid = torch.stack(
         [u_s * (2.0 / max(Ws - 1, 1)) - 1.0, v_s * (2.0 / max(Hs - 1, 1)) - 1.0], dim=-1
-    )
-    grid = grid.reshape(1, -1, grid.shape[-2], 2)  # (1, H, W, 2) or (1, 1, N, 2)
+    )[None]
     sampled = F.grid_sample(
         stacked, grid, mode=sample_mode, padding_mode="zeros", align_corners=True
-    )[0].reshape(2, *u_s.shape)
+    )[0]
     d_s, v_ok = sampled[0], sampled[1]
     # 2c: lift (u_s, v_s) at d_s in the source camera, project back into the reference
     z_r = (u_s * B[2][0]).add_(v_s, alpha=B[2][1]).add_(B[2][2]).mul_(d_s).add_(c[2])
     safe_zr = z_r.clamp(min=geometry.EPS)
     du = (u_s * B[0][0]).add_(v_s, alpha=B[0][1]).add_(B[0][2]).mul_(d_s).add_(c[0])
-    du = du.div_(safe_zr).sub_(u.float())
+    du = du.div_(safe_zr).sub_(u.float()[None, :])
     dv = (u_s * B[1][0]).add_(v_s, alpha=B[1][1]).add_(B[1][2]).mul_(d_s).add_(c[1])
-    dv = dv.div_(safe_zr).sub_(v.float())
+    dv = dv.div_(safe_zr).sub_(v.float()[:, None])
     err = du.square_().add_(dv.square_()).sqrt_()
     valid = (v_ok > 0.999).logical_and_(d > 0)
     valid.logical_and_(z_s > geometry.EPS).logical_and_(z_r > geometry.EPS)
@@ -157,9 +147,8 @@ def filter_depth(
         dict with
         ``mask``: (H, W) bool, pixels kept;
         ``depth``: (H, W) averaged depth where kept, 0 elsewhere;
-        ``num_consistent``: (H, W) int64, agreeing sources per pixel (counted only where the
-        photometric test passed, 0 elsewhere: the others are not round-tripped at all);
-        ``photometric``: (H, W) bool; ``geometric``: (H, W) bool (the same restriction).
+        ``num_consistent``: (H, W) int64, agreeing sources per pixel;
+        ``photometric``: (H, W) bool; ``geometric``: (H, W) bool.
     """
     if ref_depth.dim() != 2:
         raise ValueError(f"ref_depth: expected (H, W), got {tuple(ref_depth.shape)}")
@@ -177,32 +166,24 @@ def filter_depth(
             )
         photometric = photometric & (ref_conf >= config.conf_threshold)
 
-    # the geometric test only for the pixels that passed the photometric one (flat indices)
-    pixels = photometric.reshape(-1).nonzero().squeeze(1)
-    d_pix = d_ref.reshape(-1)[pixels]
     T_ref_inv = torch.linalg.inv(ref_cam_from_world.double())
-    count_pix = torch.zeros(len(pixels), dtype=torch.int64)
-    depth_sum = d_pix.clone()
-    tol = d_pix * config.max_rel_depth_diff  # depth tolerance per pixel
+    count = torch.zeros(H, W, dtype=torch.int64)
+    depth_sum = d_ref.clone()
+    tol = d_ref * config.max_rel_depth_diff  # (H, W) depth tolerance
     for src_depth, K_s, T_s in zip(src_depths, src_Ks, src_cam_from_worlds, strict=True):
         src_from_ref = T_s.double() @ T_ref_inv
         err, reproj_depth, _ = reproject_source(
-            d_ref, ref_K.double(), src_depth, K_s.double(), src_from_ref, config.sample_mode, pixels
+            d_ref, ref_K.double(), src_depth, K_s.double(), src_from_ref, config.sample_mode
         )
         # invalid pixels have err = inf and fail the first test
-        ok = (err < config.max_reproj_error).logical_and_((reproj_depth - d_pix).abs_() < tol)
-        count_pix += ok
+        ok = (err < config.max_reproj_error).logical_and_((reproj_depth - d_ref).abs_() < tol)
+        count += ok
         depth_sum += reproj_depth.masked_fill_(~ok, 0.0)
     need = min(config.min_consistent, S) if required is None else required
     need = max(1, need)  # no source: nothing is verified
-    count = torch.zeros(H * W, dtype=torch.int64)
-    count[pixels] = count_pix
-    count = count.reshape(H, W)
     geometric = count >= need
     mask = photometric & geometric
-    depth = torch.zeros(H * W, dtype=d_ref.dtype)
-    depth[pixels] = depth_sum / (1 + count_pix)
-    depth = torch.where(mask, depth.reshape(H, W), torch.zeros_like(d_ref))
+    depth = torch.where(mask, depth_sum / (1 + count), torch.zeros_like(d_ref))
     return {
         "mask": mask,
         "depth": depth,

@@ -110,23 +110,6 @@ def test_reprojection_error_on_a_plane():
     assert 1e-3 < errs["nearest"].max() < 0.2
 
 
-def test_reprojection_of_a_pixel_list_equals_the_whole_grid():
-    """The filter round-trips only the pixels that passed the photometric test: the list path
-    must give exactly the whole-grid values at those pixels."""
-    T0, T1, d0, d1 = _two_views()
-    rel = t(T1 @ np.linalg.inv(T0))
-    pixels = torch.tensor([0, 5, 37, W * 7 + 3, W * H // 2 + 11, W * H - 1])
-    for mode in ("nearest", "bilinear"):
-        whole = reproject_source(torch.from_numpy(d0), t(K), torch.from_numpy(d1), t(K), rel, mode)
-        some = reproject_source(
-            torch.from_numpy(d0), t(K), torch.from_numpy(d1), t(K), rel, mode, pixels
-        )
-        for a, b in zip(whole, some, strict=True):
-            assert b.shape == (len(pixels),)
-            torch.testing.assert_close(a.reshape(-1)[pixels], b, rtol=1e-6, atol=1e-6)
-        assert some[2].sum() >= 3  # mostly valid pixels: the comparison is not vacuous
-
-
 def test_plane_perturbed_fails():
     T0, T1, d0, d1 = _two_views()
     cfg = FilterConfig(conf_threshold=0.0, min_consistent=1)
