@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
-from collections.abc import Callable
 
 import torch
 
@@ -31,9 +30,8 @@ class FeatureCache:
 
     @staticmethod
     def _key(model: torch.nn.Module, image: torch.Tensor) -> tuple:
-        digest = hashlib.blake2b(
-            image.detach().contiguous().cpu().numpy().tobytes(), digest_size=16
-        ).hexdigest()
+        pixels = image.detach().contiguous().cpu().numpy()
+        digest = hashlib.blake2b(pixels.data, digest_size=16).hexdigest()  # no copy
         autocast = torch.is_autocast_enabled(image.device.type)
         return (
             id(model),
@@ -44,15 +42,10 @@ class FeatureCache:
             digest,
         )
 
-    def features(
-        self,
-        model: torch.nn.Module,
-        images: torch.Tensor,
-        extract: Callable[[torch.Tensor], dict[str, torch.Tensor]],
-    ) -> dict[str, torch.Tensor]:
-        """``extract(images)`` for images (1, V, 3, H, W), computing only the views not cached.
-
-        Returns the same dict as ``extract``: each value (1, V, C, h, w)."""
+    def features(self, model: torch.nn.Module, images: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``model.extract_features(images)`` for images (1, V, 3, H, W), computing only the
+        views not cached. Returns the same dict: each value (1, V, C, h, w)."""
+        extract = model.extract_features
         if images.shape[0] != 1:
             return extract(images)  # batches (training) are not cached
         keys = [self._key(model, images[0, v]) for v in range(images.shape[1])]

@@ -350,7 +350,7 @@ class RayMVSNet(nn.Module):
         if feature_cache is None:
             feats = self.extract_features(images)
         else:
-            feats = feature_cache.features(self, images, self.extract_features)
+            feats = feature_cache.features(self, images)
         coarse = self.coarse_stage(
             feats["quarter"], K, cam_from_world, depth_min, depth_max, num_depth
         )
