@@ -16,7 +16,8 @@ Steps of :func:`render_points`:
    coloured clouds), which shows shape on uncoloured clouds. Uncoloured points are light grey.
 
 :func:`auto_camera` picks a viewpoint that frames the cloud: it looks at the robust centre
-(the median) from the mean direction of the given cameras, or else along the cloud's smallest
+(the median) from the mean direction of the given cameras (from the first one when they
+surround the scene, as a ring does), or else along the cloud's smallest
 principal axis (the normal of a mostly flat scene, on the side its normals face); azimuth and
 elevation orbit from there. Unless a distance is given, the focal length and principal point are
 then set so that the central 98 % of the points fill about 90 % of the frame.
@@ -34,6 +35,9 @@ from scipy.spatial import cKDTree
 logger = logging.getLogger(__name__)
 
 DEFAULT_GREY = (200, 200, 200)
+SURROUND_MEAN = 0.5
+"""Cameras whose mean unit direction from the cloud centre is shorter than this surround the
+scene (a ring has ~sin(elevation)); :func:`auto_camera` then looks from one of them."""
 
 
 @dataclass(frozen=True)
@@ -114,6 +118,24 @@ def _rotate(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
     )
 
 
+def camera_direction(offsets: np.ndarray) -> tuple[np.ndarray | None, int | None]:
+    """Viewing direction from the photos' camera positions (``offsets``: (M, 3) centres minus
+    the cloud centre, in photo order): the mean of their unit directions, or, when the cameras
+    surround the scene (that mean shorter than :data:`SURROUND_MEAN`: a ring looks at the
+    scene from every side and its mean points straight up or down), the direction of the
+    first camera. Returns ``(direction, index of the camera looked from or None)``;
+    ``(None, None)`` when no camera is away from the centre."""
+    norms = np.linalg.norm(offsets, axis=1)
+    ok = np.flatnonzero(norms > 1e-12)
+    if not len(ok):
+        return None, None
+    dirs = offsets[ok] / norms[ok, None]
+    mean = dirs.mean(0)
+    if np.linalg.norm(mean) >= SURROUND_MEAN:
+        return mean, None
+    return dirs[0], int(ok[0])
+
+
 def auto_camera(
     xyz: np.ndarray,
     width: int = 1280,
@@ -133,8 +155,9 @@ def auto_camera(
         width, height: image size.
         normals: optional (N, 3) normals: choose the side of the principal axis they face.
         cam_centres: optional (M, 3) centres of the cameras that took the photos: view from their
-            mean direction as seen from the cloud centre.
-        cam_ups: optional (M, 3) world "up" of those cameras (``-y`` axis): image up.
+            mean direction as seen from the cloud centre (:func:`camera_direction`).
+        cam_ups: optional (M, 3) world "up" of those cameras (``-y`` axis): image up (their
+            mean, or the up of the camera looked from).
         azimuth, elevation: degrees, orbit from the automatic direction (about image up, then
             about image right; positive elevation looks from higher up).
         distance: eye distance from the centre (default: outside the cloud's robust extent).
@@ -158,11 +181,12 @@ def auto_camera(
     axis_big, axis_small = Vt[0], Vt[2]
     up = np.cross(axis_small, axis_big)  # second principal axis: image up, longest side across
     if cam_centres is not None and len(cam_centres):
-        direction = np.mean(np.asarray(cam_centres, dtype=np.float64) - centre, axis=0)
-        if np.linalg.norm(direction) < 1e-12:
+        direction, k = camera_direction(np.asarray(cam_centres, dtype=np.float64) - centre)
+        if direction is None:
             direction = axis_small
         if cam_ups is not None and len(cam_ups):
-            up = np.mean(np.asarray(cam_ups, dtype=np.float64), axis=0)
+            ups = np.asarray(cam_ups, dtype=np.float64)
+            up = np.mean(ups, axis=0) if k is None else ups[k]
     else:
         direction = axis_small.copy()
         if normals is not None and len(normals):

@@ -93,6 +93,43 @@ def test_auto_camera_frames_the_cloud_and_look_at_convention():
     np.testing.assert_allclose(T[:3, :3], np.eye(3), atol=1e-12)  # y down, z forward
 
 
+def ring(n: int, elevation_deg: float, span_deg: float = 360.0) -> tuple[np.ndarray, np.ndarray]:
+    """Centres and world-up vectors (camera -y) of ``n`` cameras at distance 5 around the
+    origin, ``elevation_deg`` above the z = 0 plane (world up +z), over ``span_deg``."""
+    e = np.radians(elevation_deg)
+    az = np.radians(np.linspace(0.0, span_deg, n, endpoint=span_deg < 360.0))
+    centres = 5.0 * np.stack([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.full(n, np.sin(e))], 1)
+    ups = []
+    for c in centres:
+        fwd = -c / np.linalg.norm(c)
+        right = np.cross(fwd, [0.0, 0, 1])
+        right /= np.linalg.norm(right)
+        ups.append(np.cross(right, fwd))  # camera -y in the world, towards +z
+    return centres, np.array(ups)
+
+
+def test_auto_camera_looks_from_a_camera_when_they_surround_the_scene():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1, 1, (2000, 3)) * [0.5, 0.5, 1.0]  # a tall box at the origin
+    centres, ups = ring(16, 20.0)
+
+    def eye_dir(cam: RenderCamera) -> np.ndarray:
+        eye = -cam.cam_from_world[:3, :3].T @ cam.cam_from_world[:3, 3]
+        return eye / np.linalg.norm(eye)
+
+    # a full ring: their mean direction is straight up (length sin 20 deg); look from the first
+    # camera (the first photo)
+    cam = auto_camera(pts, W, H, cam_centres=centres, cam_ups=ups)
+    np.testing.assert_allclose(eye_dir(cam), centres[0] / 5.0, atol=0.02)
+    image_up = -cam.cam_from_world[1, :3]  # world direction of image up
+    assert image_up @ [0, 0, 1.0] > 0.9  # that camera's up: the box stands upright
+    # a half ring (DTU-like): the mean direction, between the cameras
+    half, half_ups = ring(9, 20.0, span_deg=180.0)
+    cam = auto_camera(pts, W, H, cam_centres=half, cam_ups=half_ups)
+    mean = np.mean(half / 5.0, 0)
+    np.testing.assert_allclose(eye_dir(cam), mean / np.linalg.norm(mean), atol=0.02)
+
+
 def test_empty_and_behind_camera_render_background():
     img = render_points(square(z=-5.0), head_on())  # everything behind the camera
     assert (img == 255).all()
