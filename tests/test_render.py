@@ -98,7 +98,9 @@ def ring(n: int, elevation_deg: float, span_deg: float = 360.0) -> tuple[np.ndar
     origin, ``elevation_deg`` above the z = 0 plane (world up +z), over ``span_deg``."""
     e = np.radians(elevation_deg)
     az = np.radians(np.linspace(0.0, span_deg, n, endpoint=span_deg < 360.0))
-    centres = 5.0 * np.stack([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.full(n, np.sin(e))], 1)
+    centres = 5.0 * np.stack(
+        [np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.full(n, np.sin(e))], 1
+    )
     ups = []
     for c in centres:
         fwd = -c / np.linalg.norm(c)
