@@ -154,6 +154,7 @@ def homography_warp(
     T_ref: torch.Tensor,
     depths: torch.Tensor,
     ref_size: tuple[int, int] | None = None,
+    zero_invalid: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Warp source features onto D fronto-parallel planes of the reference camera (plane sweep).
 
@@ -162,6 +163,8 @@ def homography_warp(
         K_src, K_ref: (B, 3, 3); T_src, T_ref: (B, 4, 4) cam_from_world.
         depths: (B, D) one depth per plane, or (B, D, H, W) per-pixel hypotheses.
         ref_size: (H, W) of the reference grid (required when depths is (B, D)).
+        zero_invalid: make ``warped`` exactly 0 where ``valid`` is False (sampling there is
+            pointed outside the source, which costs less than masking the warped volume).
     Returns:
         warped: (B, C, D, H, W) source features seen from each reference pixel at each depth.
         valid: (B, D, H, W) bool, the point is in front of the source camera and inside its image.
@@ -187,7 +190,10 @@ def homography_warp(
     z = x[..., 2]
     src_uv = x[..., :2] / z.unsqueeze(-1).clamp(min=EPS)  # (B, D, HW, 2)
     valid = (z > EPS) & in_image(src_uv, Hs, Ws)
-    grid = pixels_to_grid(src_uv, Hs, Ws).reshape(B, D * H, W, 2)
+    grid = pixels_to_grid(src_uv, Hs, Ws)
+    if zero_invalid:  # a point 3 image widths outside gets no bilinear weight: exactly 0
+        grid = grid.masked_fill(~valid.unsqueeze(-1), -4.0)
+    grid = grid.reshape(B, D * H, W, 2)
     warped = F.grid_sample(
         src_feat, grid, mode="bilinear", padding_mode="zeros", align_corners=True
     )

@@ -101,6 +101,19 @@ def test_homography_warp_plane_reproduces_reference():
     assert err_wrong.mean() > 10 * err_true.mean()
 
 
+def test_homography_warp_zero_invalid_equals_masking():
+    K, T_ref, T_src, ref_img, src_img = _plane_scene()
+    t = lambda a: torch.tensor(a, dtype=torch.float64)[None]  # noqa: E731
+    feat = torch.stack([t(src_img), t(src_img) ** 2 + 1.0], dim=1)  # (1, 2, H, W), non-zero
+    depths = torch.tensor([[0.5, 4.0, 5.0, 6.0]], dtype=torch.float64)  # 0.5: mostly outside
+    args = (feat, t(K), t(T_src), t(K), t(T_ref), depths)
+    warped, valid = homography_warp(*args, ref_size=ref_img.shape)
+    zeroed, valid2 = homography_warp(*args, ref_size=ref_img.shape, zero_invalid=True)
+    assert torch.equal(valid, valid2) and 0.05 < valid.float().mean() < 0.95
+    assert (warped[:, :, ~valid[0]] != 0).any()  # plain warps leave values where invalid
+    torch.testing.assert_close(zeroed, warped * valid[:, None], rtol=0, atol=0)
+
+
 def test_fetch_point_features_validity_and_values():
     K = torch.tensor([[[10.0, 0, 2], [0, 10.0, 1], [0, 0, 1]]])
     T = torch.eye(4)[None]

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from raymvs_cli.geometry import fetch_point_features
+from raymvs_cli.geometry import fetch_point_features, homography_warp
 from raymvs_cli.models.config import ModelConfig
-from raymvs_cli.models.cost_volume import regress_depth
+from raymvs_cli.models.cost_volume import CostVolume, regress_depth
 from raymvs_cli.models.epipolar_transformer import EpipolarTransformer
 from raymvs_cli.models.losses import raymvsnet_loss, sdf_ground_truth
 from raymvs_cli.models.ray_field import RayField, sdf_zero_crossing
@@ -34,6 +34,41 @@ def toy_batch(B=1, V=3, H=40, W=56, seed=0):
     )
     images = torch.rand(B, V, 3, H, W, generator=g)
     return images, K, T, torch.full((B,), 3.0), torch.full((B,), 7.0)
+
+
+def test_cost_volume_is_the_variance_over_the_views_that_see_each_voxel():
+    images, K, T, dmin, dmax = toy_batch(V=4, H=24, W=32)
+    feats = torch.randn(1, 4, 5, 24, 32, generator=torch.Generator().manual_seed(1))
+    hyp = torch.linspace(1.0, 9.0, 12)[None]  # the near planes fall outside some sources
+    with torch.no_grad():
+        vol = CostVolume()(feats, K, T, hyp)
+    # reference: float64, explicit masked population variance over the reference view and the
+    # sources whose warp lands inside their image
+    f64 = feats.double()
+    stack, masks = [f64[:, 0].unsqueeze(2).expand(-1, -1, 12, -1, -1)], [torch.ones(1, 12, 24, 32)]
+    for v in range(1, 4):
+        w, m = homography_warp(
+            f64[:, v],
+            K[:, v].double(),
+            T[:, v].double(),
+            K[:, 0].double(),
+            T[:, 0].double(),
+            hyp.double(),
+            ref_size=(24, 32),
+        )
+        stack.append(w)
+        masks.append(m.double())
+    x = torch.stack(stack)  # (V, 1, C, D, H, W)
+    m = torch.stack(masks)[:, :, None]  # (V, 1, 1, D, H, W)
+    assert 0.1 < m[1:].mean() < 0.95  # some voxels are seen by some of the sources only
+    n = m.sum(0)
+    mean = (x * m).sum(0) / n
+    var = ((x - mean).square() * m).sum(0) / n
+    torch.testing.assert_close(vol.double(), var, rtol=1e-4, atol=1e-5)
+    # gradients flow through the in-place accumulation
+    fg = feats.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(CostVolume()(fg, K, T, hyp).sum(), fg)
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
 
 
 def test_forward_shapes_any_size_and_padding():

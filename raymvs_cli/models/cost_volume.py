@@ -73,6 +73,8 @@ class CostVolume(nn.Module):
         B, V, C, h, w = features.shape
         D = hypotheses.shape[1]
         ref = features[:, 0].unsqueeze(2).expand(B, C, D, h, w)
+        # running sums updated in place (the volumes are the stage's largest tensors; fresh
+        # ones per view cost more than the arithmetic); warps are 0 outside the source
         total = ref.clone()
         total_sq = ref.square()
         count = torch.ones(B, 1, D, h, w, device=features.device, dtype=features.dtype)
@@ -85,14 +87,13 @@ class CostVolume(nn.Module):
                 cam_from_world[:, 0],
                 hypotheses,
                 ref_size=(h, w),
+                zero_invalid=True,
             )
-            m = valid.unsqueeze(1).to(warped.dtype)
-            warped = warped * m
-            total = total + warped
-            total_sq = total_sq + warped.square()
-            count = count + m
-        mean = total / count
-        return (total_sq / count - mean.square()).clamp(min=0.0)
+            total.add_(warped)
+            total_sq.addcmul_(warped, warped)
+            count.add_(valid.unsqueeze(1).to(warped.dtype))
+        mean = total.div_(count)
+        return total_sq.div_(count).sub_(mean.square()).clamp_(min=0.0)
 
 
 def conv3d_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
