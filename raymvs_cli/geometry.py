@@ -191,7 +191,7 @@ def homography_warp(
     src_uv = x[..., :2] / z.unsqueeze(-1).clamp(min=EPS)  # (B, D, HW, 2)
     valid = (z > EPS) & in_image(src_uv, Hs, Ws)
     grid = pixels_to_grid(src_uv, Hs, Ws)
-    if zero_invalid:  # a point 3 image widths outside gets no bilinear weight: exactly 0
+    if zero_invalid:  # 1.5 image sizes outside: no bilinear weight, the sample is exactly 0
         grid = grid.masked_fill(~valid.unsqueeze(-1), -4.0)
     grid = grid.reshape(B, D * H, W, 2)
     warped = F.grid_sample(

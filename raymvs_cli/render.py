@@ -37,7 +37,7 @@ logger = logging.getLogger(__name__)
 DEFAULT_GREY = (200, 200, 200)
 SURROUND_MEAN = 0.5
 """Cameras whose mean unit direction from the cloud centre is shorter than this surround the
-scene (a ring has ~sin(elevation)); :func:`auto_camera` then looks from one of them."""
+scene (a ring has ~sin(elevation)); :func:`auto_camera` then looks from the first of them."""
 
 
 @dataclass(frozen=True)
