@@ -77,12 +77,13 @@ def outside_hull(xyz: np.ndarray, views, sils: list[np.ndarray]) -> np.ndarray:
 
 
 def render(xyz, rgb, normals, views, out_dir: Path) -> None:
-    """``front.png`` (auto viewpoint from the cameras) and ``camera0.png`` (first camera's)."""
+    """``front.png`` (``raymvs view``'s viewpoint from the work folder's cameras) and
+    ``camera0.png`` (the first camera's)."""
+    from raymvs_cli.commands.view import _cameras
     from raymvs_cli.render import RenderCamera, render_png
 
-    T = np.stack([v.cam_from_world for v in views])
-    centres = -np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])
-    render_png(out_dir / "front.png", xyz, rgb, normals, cam_centres=centres, cam_ups=-T[:, 1, :3])
+    centres, ups = _cameras(out_dir / "work")
+    render_png(out_dir / "front.png", xyz, rgb, normals, cam_centres=centres, cam_ups=ups)
     v = views[0]
     render_png(
         out_dir / "camera0.png",
