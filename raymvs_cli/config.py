@@ -270,6 +270,35 @@ class FusionConfig(_Overridable):
 
 
 _SECTIONS = ("sfm", "view_selection", "depth_range", "depth", "filter", "fusion")
+_TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
+
+
+def _parse_value(key: str, raw: str, annotation: str) -> Any:
+    """``raw`` as a value of a field annotated ``annotation`` (e.g. ``'float | None'``)."""
+    kinds = [k.strip() for k in annotation.split("|")]
+    if "None" in kinds and raw.lower() in ("none", "null"):
+        return None
+    kind = next(k for k in kinds if k != "None")
+    word = raw.lower()
+    try:
+        if kind == "bool":
+            if word not in _TRUE + _FALSE:
+                raise ValueError
+            return word in _TRUE
+        if kind == "int":
+            return int(raw)
+        if kind == "float":
+            value = float(raw)
+            if value != value or value in (float("inf"), float("-inf")):
+                raise ValueError
+            return value
+    except ValueError:
+        allowed = {"bool": "true or false", "int": "an integer", "float": "a finite number"}[kind]
+        none = " or none" if "None" in kinds else ""
+        raise ValueError(f"{key} must be {allowed}{none}, got {raw!r}") from None
+    if not raw:
+        raise ValueError(f"{key} must not be empty")
+    return raw
 
 
 @dataclass(frozen=True)
@@ -303,6 +332,28 @@ class ReconstructConfig:
         for s, kw in per_section.items():
             sections[s] = sections.get(s, getattr(self, s)).with_overrides(**kw)
         return replace(self, **sections)
+
+    def with_settings(self, settings: list[str] | tuple[str, ...]) -> ReconstructConfig:
+        """``with_overrides`` from ``KEY=VALUE`` texts (the command line's ``--set``).
+
+        Each value is read as its field's type: ``true`` / ``false`` (also 1 / 0, yes / no, on /
+        off), an integer, a finite number, a word, or ``none`` where the field may be None.
+        Raises ValueError with a one-line message on a malformed text, an unknown key or a value
+        of the wrong type (and, from the sections' checks, on an out-of-range value).
+        """
+        by_field = {f.name: f for s in _SECTIONS for f in fields(getattr(self, s))}
+        overrides: dict[str, Any] = {}
+        for text in settings:
+            key, sep, raw = text.partition("=")
+            key, raw = key.strip().replace("-", "_"), raw.strip()
+            if not sep or not key:
+                raise ValueError(f"expected KEY=VALUE, got {text!r}")
+            if key not in by_field:
+                raise ValueError(
+                    f"unknown setting {key!r}; valid settings: {', '.join(sorted(by_field))}"
+                )
+            overrides[key] = _parse_value(key, raw, str(by_field[key].type))
+        return self.with_overrides(**overrides)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested dict (for ``summary.json``)."""

@@ -251,6 +251,36 @@ def test_depth_command_on_mvsnet_scene_with_rays(tmp_path, capsys, monkeypatch):
     assert_one_line_error(code, err, "outside")
 
 
+def test_set_overrides_a_setting_and_refiltering_reuses_depth(tmp_path, capsys, monkeypatch):
+    plane_scene(tmp_path / "scene")
+    out = tmp_path / "o.ply"
+    args = ["reconstruct", str(out), "--mvsnet-scene", str(tmp_path / "scene"), "--num-src", "3"]
+    first = PlanePredictor([0, 0, 1], 5.0)
+    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: first)
+    code, _, err = run_cli(args, capsys)
+    assert code == 0, err
+    assert len(first.calls) == 5
+    summary = json.loads((tmp_path / "o_work" / "summary.json").read_text())
+    assert summary["config"]["filter"]["min_consistent"] == 3
+    # a new filter: the depth maps come from the cache, the cloud and summary are new
+    again = PlanePredictor([0, 0, 1], 5.0)
+    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: again)
+    code, _, err = run_cli(
+        args + ["--set", "min_consistent=1", "--set", "max_reproj_error=2"], capsys
+    )
+    assert code == 0, err
+    assert again.calls == []
+    summary = json.loads((tmp_path / "o_work" / "summary.json").read_text())
+    assert summary["config"]["filter"]["min_consistent"] == 1
+    assert summary["config"]["filter"]["max_reproj_error"] == 2.0
+    assert summary["depth_cached"] == 5 and summary["depth_computed"] == 0
+    # a bad setting is a usage error before any work
+    out.unlink()
+    code, _, err = run_cli(args + ["--set", "min_consistent=many"], capsys)
+    assert code == 2 and "--set" in err and "min_consistent must be an integer" in err
+    assert not out.exists()
+
+
 def test_debug_and_quiet_may_follow_the_command(tmp_path, capsys, fake_weights):
     from raymvs_cli.errors import RaymvsError
 

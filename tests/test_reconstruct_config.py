@@ -35,3 +35,43 @@ def test_field_names_unique_across_sections():
     names = [k for section in ReconstructConfig().to_dict().values() for k in section]
     assert len(names) == len(set(names))
     assert set(PRESETS) == {"fast", "default", "strict"}
+
+
+def test_settings_from_text_take_each_fields_type():
+    cfg = preset("default").with_settings(
+        [
+            "max_reproj_error=2",
+            "min-consistent = 2",
+            "guided_matching=none",
+            "save_png=off",
+            "sample_mode=nearest",
+            "max_rel_interval=0.01",
+        ]
+    )
+    assert cfg.filter.max_reproj_error == 2.0 and isinstance(cfg.filter.max_reproj_error, float)
+    assert cfg.filter.min_consistent == 2 and isinstance(cfg.filter.min_consistent, int)
+    assert cfg.sfm.guided_matching is None and cfg.depth.save_png is False
+    assert cfg.filter.sample_mode == "nearest" and cfg.depth.max_rel_interval == 0.01
+    assert preset("default").with_settings([]) == preset("default")
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("max_reproj_error", "expected KEY=VALUE"),
+        ("=3", "expected KEY=VALUE"),
+        ("max_reproj_eror=2", "unknown setting 'max_reproj_eror'; valid settings: camera_mode"),
+        ("max_reproj_error=abc", "max_reproj_error must be a finite number, got 'abc'"),
+        ("max_reproj_error=nan", "finite number"),
+        ("max_reproj_error=none", "finite number"),
+        ("min_consistent=2.5", "min_consistent must be an integer"),
+        ("save_png=maybe", "save_png must be true or false"),
+        ("max_reproj_error=-1", "thresholds must be positive"),
+        ("sample_mode=cubic", "sample_mode must be one of"),
+        ("camera_mode=", "camera_mode must not be empty"),
+    ],
+)
+def test_bad_settings_are_one_line_errors(text, message):
+    with pytest.raises(ValueError, match=message) as info:
+        preset("default").with_settings([text])
+    assert "\n" not in str(info.value)

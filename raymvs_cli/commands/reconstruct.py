@@ -59,6 +59,14 @@ def default_work_dir(out_ply: Path) -> Path:
     show_default=True,
     help="Quality / speed trade-off of all stages.",
 )
+@click.option(
+    "--set",
+    "settings",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override one setting of the preset (repeatable), e.g. --set max_reproj_error=2: any "
+    "field of raymvs_cli/config.py (filter and fusion changes reuse the cached depth maps).",
+)
 @click.option("--overwrite", is_flag=True, help="Recompute cached SfM and depth maps.")
 @click.option(
     "--colmap-model",
@@ -80,6 +88,7 @@ def command(
     max_size: int | None,
     num_src: int | None,
     preset_name: str,
+    settings: tuple[str, ...],
     overwrite: bool,
     colmap_model: Path | None,
     mvsnet_scene: Path | None,
@@ -108,6 +117,10 @@ def command(
         raise click.UsageError(f"OUT must be a .ply file, got {out_ply}")
     overrides = {k: v for k, v in (("max_size", max_size), ("num_src", num_src)) if v is not None}
     config = preset(preset_name).with_overrides(**overrides)
+    try:
+        config = config.with_settings(settings)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--set") from None
     work_dir = work if work is not None else default_work_dir(out_ply)
 
     with RichProgress() as progress:
