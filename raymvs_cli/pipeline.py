@@ -27,6 +27,7 @@ import os
 import tempfile
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -434,27 +435,43 @@ def _filter_and_lift(
     todo = [i for i, v in enumerate(views) if v.name in with_depth]
     task = "filtering + fusion"
     progress(task, 0, len(todo))
-    for k, i in enumerate(todo):
-        ref = depth_views[i]
-        srcs = [j for j in checks.get(i, []) if views[j].name in with_depth]
-        n_sources = sum(views[j].name in with_depth for j in sources.get(i, []))
-        required = min(config.filter.min_consistent, max(n_sources, 1))
-        with timer("filter"):
-            filtered = filter_view(i, depth_views, srcs, loader, config.filter, required)
-        write_image(mask_dir / f"{ref.name}_mask.png", mask_to_rgb(filtered.mask))
-        with timer("fusion"):
-            image = read_image(views[i].image_path)
-            if image.shape[:2] != (ref.height, ref.width):
-                image = cv2.resize(image, (ref.width, ref.height), interpolation=cv2.INTER_AREA)
-            cloud = depth_to_points(
-                filtered.depth,
-                filtered.mask,
-                image,
-                ref.K,
-                ref.cam_from_world,
-                normals=config.fusion.normals,
-            )
-        points_per_view[ref.name] = len(cloud)
-        clouds.append(cloud)
-        progress(task, k + 1, len(todo))
+    # each photo (the colours) is decoded in a thread while the view before it is filtered
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        photo = pool.submit(read_image, views[todo[0]].image_path) if todo else None
+        for k, i in enumerate(todo):
+            current = photo
+            if k + 1 < len(todo):
+                photo = pool.submit(read_image, views[todo[k + 1]].image_path)
+            points_per_view[views[i].name], cloud = _filter_and_lift_one(
+                i, current, views, depth_views, sources, checks, with_depth, loader, mask_dir,
+                config, timer,
+            )  # fmt: skip
+            clouds.append(cloud)
+            progress(task, k + 1, len(todo))
     return points_per_view, clouds
+
+
+def _filter_and_lift_one(
+    i, photo, views, depth_views, sources, checks, with_depth, loader, mask_dir, config, timer
+):
+    """One view of :func:`_filter_and_lift`; ``photo``: the future of its decoded image."""
+    ref = depth_views[i]
+    srcs = [j for j in checks.get(i, []) if views[j].name in with_depth]
+    n_sources = sum(views[j].name in with_depth for j in sources.get(i, []))
+    required = min(config.filter.min_consistent, max(n_sources, 1))
+    with timer("filter"):
+        filtered = filter_view(i, depth_views, srcs, loader, config.filter, required)
+    write_image(mask_dir / f"{ref.name}_mask.png", mask_to_rgb(filtered.mask))
+    with timer("fusion"):
+        image = photo.result()
+        if image.shape[:2] != (ref.height, ref.width):
+            image = cv2.resize(image, (ref.width, ref.height), interpolation=cv2.INTER_AREA)
+        cloud = depth_to_points(
+            filtered.depth,
+            filtered.mask,
+            image,
+            ref.K,
+            ref.cam_from_world,
+            normals=config.fusion.normals,
+        )
+    return len(cloud), cloud
