@@ -442,36 +442,26 @@ def _filter_and_lift(
             current = photo
             if k + 1 < len(todo):
                 photo = pool.submit(read_image, views[todo[k + 1]].image_path)
-            points_per_view[views[i].name], cloud = _filter_and_lift_one(
-                i, current, views, depth_views, sources, checks, with_depth, loader, mask_dir,
-                config, timer,
-            )  # fmt: skip
+            ref = depth_views[i]
+            srcs = [j for j in checks.get(i, []) if views[j].name in with_depth]
+            n_sources = sum(views[j].name in with_depth for j in sources.get(i, []))
+            required = min(config.filter.min_consistent, max(n_sources, 1))
+            with timer("filter"):
+                filtered = filter_view(i, depth_views, srcs, loader, config.filter, required)
+            write_image(mask_dir / f"{ref.name}_mask.png", mask_to_rgb(filtered.mask))
+            with timer("fusion"):
+                image = current.result()
+                if image.shape[:2] != (ref.height, ref.width):
+                    image = cv2.resize(image, (ref.width, ref.height), interpolation=cv2.INTER_AREA)
+                cloud = depth_to_points(
+                    filtered.depth,
+                    filtered.mask,
+                    image,
+                    ref.K,
+                    ref.cam_from_world,
+                    normals=config.fusion.normals,
+                )
+            points_per_view[ref.name] = len(cloud)
             clouds.append(cloud)
             progress(task, k + 1, len(todo))
     return points_per_view, clouds
-
-
-def _filter_and_lift_one(
-    i, photo, views, depth_views, sources, checks, with_depth, loader, mask_dir, config, timer
-):
-    """One view of :func:`_filter_and_lift`; ``photo``: the future of its decoded image."""
-    ref = depth_views[i]
-    srcs = [j for j in checks.get(i, []) if views[j].name in with_depth]
-    n_sources = sum(views[j].name in with_depth for j in sources.get(i, []))
-    required = min(config.filter.min_consistent, max(n_sources, 1))
-    with timer("filter"):
-        filtered = filter_view(i, depth_views, srcs, loader, config.filter, required)
-    write_image(mask_dir / f"{ref.name}_mask.png", mask_to_rgb(filtered.mask))
-    with timer("fusion"):
-        image = photo.result()
-        if image.shape[:2] != (ref.height, ref.width):
-            image = cv2.resize(image, (ref.width, ref.height), interpolation=cv2.INTER_AREA)
-        cloud = depth_to_points(
-            filtered.depth,
-            filtered.mask,
-            image,
-            ref.K,
-            ref.cam_from_world,
-            normals=config.fusion.normals,
-        )
-    return len(cloud), cloud
