@@ -114,14 +114,17 @@ def held_out_check(seeds: list[int], weights_info: dict) -> None:
         raise SystemExit(f"seed(s) {clash} were used to train / validate the weights")
 
 
-def pipeline_config(preset_name: str, threads: int, max_size: int | None):
-    """The preset with COLMAP's threads capped and the optional network size."""
+def pipeline_config(
+    preset_name: str, threads: int, max_size: int | None, settings: list[str] | None = None
+):
+    """The preset with COLMAP's threads capped, the optional network size and ``KEY=VALUE``
+    settings (as ``reconstruct --set``)."""
     from raymvs_cli.config import preset
 
     overrides: dict[str, Any] = {"num_threads": threads}
     if max_size is not None:
         overrides["max_size"] = max_size
-    return preset(preset_name).with_overrides(**overrides)
+    return preset(preset_name).with_overrides(**overrides).with_settings(settings or [])
 
 
 def run_reconstruct(scene_dir: Path, work: Path, config, predictor, gt_cameras: bool, progress):
@@ -169,7 +172,7 @@ def measure(args: argparse.Namespace, scene_dir: Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     model, weights_info = load_model(args.weights)
     load_s = time.perf_counter() - t0
-    config = pipeline_config(args.preset, args.threads, args.max_size)
+    config = pipeline_config(args.preset, args.threads, args.max_size, args.set)
     mode = "gt-cameras" if args.mvsnet_scene else "sfm"
     work = DATA_DIR / "runs" / "bench_pipeline" / f"{scene_dir.name}_{mode}"
     try:
@@ -215,6 +218,7 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--supersample", type=int, help="renderer anti-aliasing (2)")
     ap.add_argument("--max-size", type=int, help="network input long side (preset: 1600)")
     ap.add_argument("--preset", default="default", choices=list(PRESETS), help="pipeline preset")
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="config setting (repeat)")
     ap.add_argument(
         "--mvsnet-scene", action="store_true", help="use the GT cameras + pair.txt, not SfM"
     )
@@ -272,6 +276,7 @@ def main() -> None:
             "synth": asdict(cfg),
             "max_size": args.max_size,
             "preset": args.preset,
+            "settings": args.set or [],
             "mvsnet_scene": args.mvsnet_scene,
             "threads": args.threads,
         },

@@ -69,6 +69,16 @@ CLOUD = {"thresholds": ABS_THRESHOLDS, "max_dist": 20.0, "downsample": 0.2}  # D
 RATIO_TARGET = 1.25
 MODES = ("gt_cameras", "sfm")  # the two reconstructions of part (b)
 DEPTH_KEYS = {"coarse": "coarse_depth", "final": "depth", "sdf": "depth_sdf"}
+
+
+def depth_keys(maps: dict[str, Any]) -> dict[str, str]:
+    """Metric name -> map key of ``predict_depth``'s output: DEPTH_KEYS, and with photometric
+    refinement "final" = the network's depth and "photo" = the refined one."""
+    if "depth_network" not in maps:
+        return DEPTH_KEYS
+    return {**DEPTH_KEYS, "final": "depth_network", "photo": "depth"}
+
+
 # options whose default differs in --quick smoke mode: name -> (default, quick default)
 DEFAULTS = {
     "seeds": ([102, 103, 104], [102]),
@@ -115,9 +125,11 @@ def evaluate_depth(
     max_size: int | None,
     ray_stride: int = 1,
     num_depth: int | None = None,
+    photo_refine: dict[str, Any] | None = None,
 ):
-    """Per reference view: depth_metrics of the coarse / final / SDF depth, and the time
-    (every pixel refined; ``ray_stride`` > 1 as the presets; ``num_depth`` coarse planes)."""
+    """Per reference view: depth_metrics of the coarse / final / SDF depth (and of the
+    photometrically refined one with ``photo_refine``), and the time (every pixel refined;
+    ``ray_stride`` > 1 as the presets; ``num_depth`` coarse planes)."""
     from raymvs_cli.depth import load_image, network_size
     from raymvs_cli.inference import predict_depth
     from raymvs_cli.io.pfm import read_pfm
@@ -145,6 +157,7 @@ def evaluate_depth(
             v.depth_max,
             ray_stride=ray_stride,
             num_depth=num_depth,
+            photo_refine=photo_refine,
         )
         seconds = time.perf_counter() - t0
         gt = read_pfm(scene.gt_depth_paths[ref]).astype(np.float64)
@@ -153,7 +166,7 @@ def evaluate_depth(
         iv = coarse_interval(model, gt, v.depth_min, v.depth_max)  # as trained: comparable
         metrics = {
             name: depth_metrics(out[key], gt, interval=iv, abs_thresholds=ABS_THRESHOLDS)
-            for name, key in DEPTH_KEYS.items()
+            for name, key in depth_keys(out).items()
         }
         per_view.append(
             {
@@ -257,6 +270,7 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--supersample", type=int, help="renderer anti-aliasing (2)")
     ap.add_argument("--max-size", type=int, help="network input long side (full image size)")
     ap.add_argument("--preset", default="default", choices=list(PRESETS), help="preset for (b)")
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="config setting (repeat)")
     ap.add_argument("--threads", type=int, help="torch / OpenCV / COLMAP threads (2)")
     ap.add_argument("--weights", help="weights file (default: the shipped weights)")
     ap.add_argument("--ray-stride", type=int, help="ray stride override (the preset's)")
@@ -338,6 +352,7 @@ def mean_clouds(scenes: list[dict], modes: tuple[str, ...] = MODES) -> dict[str,
 def main() -> None:
     from raymvs_cli.console import setup_logging
     from raymvs_cli.metrics import format_depth_table, merge_depth_metrics
+    from raymvs_cli.pipeline import predictor_options
 
     args = parse_args()
     setup_logging(quiet=True)
@@ -347,7 +362,7 @@ def main() -> None:
     model, weights_info = load_model(args.weights)
     held_out_check(args.seeds, weights_info)
     cfg = synth_config(args.views, width, height, args.supersample)
-    config = pipeline_config(args.preset, args.threads, args.max_size)
+    config = pipeline_config(args.preset, args.threads, args.max_size, args.set)
     if args.ray_stride is not None:
         config = config.with_overrides(ray_stride=args.ray_stride)
     modes = MODES if args.cameras == "both" else ("gt_cameras",)
@@ -363,10 +378,12 @@ def main() -> None:
                 args.depth_views,
                 args.max_size,
                 config.depth.ray_stride,
+                photo_refine=predictor_options(config).get("photo_refine"),
             )
             clouds.append({"seed": seed, **evaluate_clouds(model, scene_dir, config, modes)})
     depth = {
-        name: merge_depth_metrics([v["metrics"][name] for v in depth_views]) for name in DEPTH_KEYS
+        name: merge_depth_metrics([v["metrics"][name] for v in depth_views])
+        for name in (depth_views[0]["metrics"] if depth_views else DEPTH_KEYS)
     }
     mean = mean_clouds(clouds, modes)
 
@@ -399,6 +416,7 @@ def main() -> None:
             "depth_views": args.depth_views,
             "max_size": args.max_size,
             "preset": args.preset,
+            "settings": args.set or [],
             "cameras": args.cameras,
             "ray_stride": config.depth.ray_stride,
             "threads": args.threads,

@@ -105,7 +105,7 @@ def measure(scene: Path, args: argparse.Namespace, console) -> dict[str, Any]:
         shutil.rmtree(out_dir)
     out_dir.mkdir(parents=True)
     ply = out_dir / "fused.ply"
-    config = pipeline_config(args.preset, args.threads, None)
+    config = pipeline_config(args.preset, args.threads, None, args.set)
     t0 = time.perf_counter()
     summary = reconstruct(
         scene / "images", ply, out_dir / "work", config, weights=args.weights, device="cpu"
@@ -148,6 +148,7 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("scenes", type=Path, nargs="+", help="folders with images/")
     ap.add_argument("--weights", help="weights file (shipped default)")
     ap.add_argument("--preset", default="default", choices=sorted(PRESETS))
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="config setting (repeat)")
     ap.add_argument("--hull", nargs="*", default=[], help="scene names with a dark background")
     ap.add_argument("--hull-grey", type=float, default=20.0, help="silhouette grey level (20)")
     ap.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads (2)")
@@ -197,6 +198,7 @@ def main() -> None:
             "machine": machine_info(args.threads),
             "weights": args.weights or "shipped default",
             "preset": args.preset,
+            "settings": args.set or [],
             "hull_grey": args.hull_grey,
             "results": results,
         },

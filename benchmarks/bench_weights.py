@@ -5,12 +5,13 @@ Usage::
     python benchmarks/bench_weights.py [--weights A.pt B.pt ...] [--seeds 102 103] [--views 10]
                                        [--ref-views 3] [--depth-views 5]
                                        [--real ../shared/data/templeSR ...] [--real-refs 4]
-                                       [--ray-strides 1 2] [--num-depth 48 96] [--threads 2]
-                                       [--out JSON]
+                                       [--ray-strides 1 2] [--num-depth 48 96] [--photo]
+                                       [--threads 2] [--out JSON]
 
 For each weights file (default: the shipped weights), each ray stride (default 1: every pixel
 refined; 2: the presets' stride-2 ray stage) and each number of coarse depth planes (default: as
-trained), at the full image size (``predict_depth``):
+trained), at the full image size (``predict_depth``; with ``--photo`` also the photometrically
+refined depth, ``DepthConfig``'s default refinement, as the "photo" row):
 
 (a) held-out synthetic scenes (``bench_quality``'s scenes: test textures, millimetres): coarse,
     final and SDF depth against the exact GT depth, pixel-weighted over ``--ref-views`` reference
@@ -42,7 +43,7 @@ from bench_depth import (  # helpers shared by the benchmark scripts
     write_json,
 )
 from bench_pipeline import cached_scene, held_out_check, synth_config
-from bench_quality import DEPTH_KEYS, evaluate_depth
+from bench_quality import DEPTH_KEYS, depth_keys, evaluate_depth
 
 
 def read_sparse(scene_dir: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -69,6 +70,7 @@ def evaluate_real(
     views: int,
     ray_stride: int = 1,
     num_depth: int | None = None,
+    photo_refine: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Per reference view: relative depth error at the view's sparse points."""
     from raymvs_cli.config import ViewSelectionConfig
@@ -99,13 +101,14 @@ def evaluate_real(
             v.depth_max,
             ray_stride=ray_stride,
             num_depth=num_depth,
+            photo_refine=photo_refine,
         )
         seconds = time.perf_counter() - t0
         uv, z = sparse_points_in_view(xyz, visibility[ref], v)
         u, w = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
         inside = (u >= 0) & (u < v.width) & (w >= 0) & (w < v.height) & (z > 0)
         rel = {}
-        for name, key in DEPTH_KEYS.items():
+        for name, key in depth_keys(maps).items():
             d = maps[key][w[inside], u[inside]].astype(np.float64)
             rel[name] = np.abs(d - z[inside]) / z[inside]
         out.append(
@@ -116,7 +119,7 @@ def evaluate_real(
 
 def merge_real(per_view: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     res = {}
-    for name in DEPTH_KEYS:
+    for name in per_view[0]["rel"] if per_view else DEPTH_KEYS:
         r = np.concatenate([v["rel"][name] for v in per_view]) if per_view else np.zeros(0)
         res[name] = {
             "points": int(r.size),
@@ -148,6 +151,9 @@ def parse_args() -> argparse.Namespace:
         default=[0],
         help="coarse depth planes at inference (0: as trained)",
     )
+    ap.add_argument(
+        "--photo", action="store_true", help="also the photometrically refined depth ('photo')"
+    )
     ap.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads (2)")
     ap.add_argument("--out", type=Path, help="JSON output (benchmarks/results/bench_weights.json)")
     return ap.parse_args()
@@ -163,7 +169,12 @@ def main() -> None:
     if missing:
         raise SystemExit(f"not a scene with sparse/visibility.npy: {', '.join(map(str, missing))}")
     results = []
+    from raymvs_cli.config import DepthConfig
     from raymvs_cli.metrics import merge_depth_metrics
+
+    photo = DepthConfig().refine_options() if args.photo else None
+    photo = photo.to_dict() if photo else None
+    keys = {**DEPTH_KEYS, "photo": "depth"} if photo else DEPTH_KEYS
 
     runs = [(w, s, d) for w in args.weights for s in args.ray_strides for d in args.num_depth]
     for weights, stride, planes in runs:
@@ -174,10 +185,12 @@ def main() -> None:
         for seed in args.seeds:
             scene_dir = cached_scene(seed, synth_config(args.views, 640, 512))
             synth += evaluate_depth(
-                model, scene_dir, args.ref_views, args.depth_views, None, stride, num_depth
+                model, scene_dir, args.ref_views, args.depth_views, None, stride, num_depth, photo
             )
         real = {
-            str(p): evaluate_real(model, p, args.real_refs, args.depth_views, stride, num_depth)
+            str(p): evaluate_real(
+                model, p, args.real_refs, args.depth_views, stride, num_depth, photo
+            )
             for p in args.real
         }
         results.append(
@@ -185,8 +198,9 @@ def main() -> None:
                 "weights": info,
                 "ray_stride": stride,
                 "num_depth": num_depth or model.config.num_depth,
+                "photo_refine": photo,
                 "synthetic": {
-                    k: merge_depth_metrics([v["metrics"][k] for v in synth]) for k in DEPTH_KEYS
+                    k: merge_depth_metrics([v["metrics"][k] for v in synth]) for k in keys
                 }
                 if synth
                 else {},
@@ -219,7 +233,7 @@ def main() -> None:
         ):
             t.add_column(c)
         for r in results:
-            for k in DEPTH_KEYS:
+            for k in keys:
                 m = r["synthetic"][k]
                 t.add_row(
                     run_label(r),
@@ -241,7 +255,7 @@ def main() -> None:
         ):
             t.add_column(c)
         for r in results:
-            for k in DEPTH_KEYS:
+            for k in keys:
                 m = r["real"][str(p)][k]
                 t.add_row(
                     run_label(r),

@@ -23,6 +23,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+from .photometric import RefineOptions
+
 _CAMERA_MODES = ("auto", "per_image", "per_folder", "single")
 _SAMPLE_MODES = ("nearest", "bilinear")
 
@@ -192,6 +194,20 @@ class DepthConfig(_Overridable):
     cameras) while the depth stage took 30 % longer, so it is off by default."""
     max_num_depth: int = 96
     """Upper bound of the planes chosen by ``max_rel_interval``."""
+    photo_refine: bool = True
+    """Refine the network's depth by a normalised cross-correlation search along each ray
+    (raymvs_cli/photometric.py): where the photos show texture and agree, the depth moves to
+    the best-matching offset; elsewhere it stays the network's."""
+    photo_range: float = 1.0
+    """Photometric refinement: search the network's depth +- this many coarse intervals."""
+    photo_samples: int = 9
+    """Photometric refinement: depths tried per pixel (odd)."""
+    photo_radius: int = 3
+    """Photometric refinement: NCC window radius in pixels of the network input."""
+    photo_top: int = 2
+    """Photometric refinement: a depth's score is the mean NCC of this many best sources."""
+    photo_min_ncc: float = 0.3
+    """Photometric refinement: peaks scoring lower keep the network's depth."""
 
     def __post_init__(self) -> None:
         if self.num_depth is not None and (self.num_depth < 4 or self.num_depth % 4):
@@ -209,9 +225,25 @@ class DepthConfig(_Overridable):
             raise ValueError(f"DepthConfig.max_size must be >= 16, got {self.max_size}")
         if self.ray_stride < 1:
             raise ValueError(f"DepthConfig.ray_stride must be >= 1, got {self.ray_stride}")
+        try:
+            self.refine_options()
+        except ValueError as exc:
+            raise ValueError(f"DepthConfig: {exc}") from None
         gate = self.refine_min_confidence
         if gate is not None and not 0 <= gate <= 1:
             raise ValueError(f"DepthConfig.refine_min_confidence must be in [0, 1], got {gate}")
+
+    def refine_options(self) -> RefineOptions | None:
+        """The photometric refinement's parameters (None when ``photo_refine`` is off)."""
+        if not self.photo_refine:
+            return None
+        return RefineOptions(
+            half_range=self.photo_range,
+            samples=self.photo_samples,
+            radius=self.photo_radius,
+            top=self.photo_top,
+            min_ncc=self.photo_min_ncc,
+        )
 
 
 @dataclass(frozen=True)

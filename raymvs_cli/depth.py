@@ -132,10 +132,20 @@ def confidence_to_rgb(conf: np.ndarray) -> np.ndarray:
     return np.repeat(g[..., None], 3, axis=2)
 
 
+EXTRA_MAPS = {"coarse_depth": "coarse", "depth_network": "network"}
+"""Depth maps written beside the depth when present: map key -> file-name suffix."""
+
+
 def write_maps(
-    out_dir: Path, name: str, view: View, maps: dict[str, np.ndarray], png: bool = True
+    out_dir: Path,
+    name: str,
+    view: View,
+    maps: dict[str, np.ndarray],
+    png: bool = True,
+    extras: Sequence[str] = ("coarse_depth",),
 ) -> None:
-    """Write depth / confidence (and coarse depth when present) as PFM (+ PNG), atomically.
+    """Write depth / confidence and the ``extras`` present in ``maps`` (keys of EXTRA_MAPS) as
+    PFM (+ PNG), atomically.
 
     The depth PFM is written last: its presence marks the view as done.
     """
@@ -145,12 +155,12 @@ def write_maps(
     if png:
         write_image(out_dir / f"{name}_conf.png", confidence_to_rgb(maps["confidence"]))
         write_image(out_dir / f"{name}.png", colorize_depth(maps["depth"], None, *rng))
-    if "coarse_depth" in maps and maps["coarse_depth"].shape == maps["depth"].shape:
-        write_pfm(out_dir / f"{name}_coarse.pfm", maps["coarse_depth"])
-        if png:
-            write_image(
-                out_dir / f"{name}_coarse.png", colorize_depth(maps["coarse_depth"], None, *rng)
-            )
+    for key in extras:
+        if key in maps and maps[key].shape == maps["depth"].shape:
+            suffix = EXTRA_MAPS[key]
+            write_pfm(out_dir / f"{name}_{suffix}.pfm", maps[key])
+            if png:
+                write_image(out_dir / f"{name}_{suffix}.png", colorize_depth(maps[key], None, *rng))
     write_pfm(conf_pfm, maps["confidence"])
     write_pfm(depth_pfm, maps["depth"])
 

@@ -13,8 +13,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from .models.cost_volume import hypothesis_interval
 from .models.feature_cache import FeatureCache
 from .models.raymvsnet import RayMVSNet
+from .photometric import RefineOptions, refine_depth
 
 
 def _as_tensor(x: Any, dtype=torch.float32) -> torch.Tensor:
@@ -57,6 +59,7 @@ def predict_depth(
     max_rel_interval: float | None = None,
     max_num_depth: int = 96,
     feature_cache: FeatureCache | None = None,
+    photo_refine: RefineOptions | dict[str, Any] | None = None,
 ) -> dict[str, np.ndarray]:
     """Depth of the reference view (index 0).
 
@@ -78,8 +81,13 @@ def predict_depth(
         feature_cache: a :class:`~raymvs_cli.models.feature_cache.FeatureCache` shared between
             calls: an image seen before (as reference or source) reuses its 2D U-Net features.
             A memo keyed by the pixels: the result does not depend on it.
+        photo_refine: refine the network's depth by an NCC search along each ray
+            (:mod:`raymvs_cli.photometric`; a :class:`RefineOptions` or its fields as a dict);
+            None: the network's depth as it is.
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
-    "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W).
+    "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W); with ``photo_refine``
+    also "depth_network" (the depth before refinement), "photo_score" (best NCC) and
+    "photo_refined" (bool, where the refined depth was taken).
     """
     model.eval()
     dev = torch.device(device) if device is not None else next(model.parameters()).device
@@ -106,6 +114,20 @@ def predict_depth(
             num_depth=num_depth,
             feature_cache=feature_cache,
         )
+    if photo_refine is not None:  # float32, outside autocast
+        if not isinstance(photo_refine, RefineOptions):
+            photo_refine = RefineOptions(**photo_refine)
+        planes = num_depth or model.config.num_depth
+        depth = out["depth"].float()
+        interval = hypothesis_interval(depth, dmin, dmax, planes, model.config.depth_spacing)
+        with torch.inference_mode():
+            refined, accepted, score = refine_depth(
+                imgs[0], Kt[0], Tt[0], depth[0], interval[0], photo_refine
+            )
+        out["depth_network"] = out["depth"]
+        out["depth"] = refined[None]
+        out["photo_score"] = score[None]
+        out["photo_refined"] = accepted[None]
     keys = {
         "depth": "depth",
         "confidence": "confidence",
@@ -115,9 +137,13 @@ def predict_depth(
         "ray_start": "ray_start",
         "ray_end": "ray_end",
         "sdf": "sdf",
+        "depth_network": "depth_network",
+        "photo_score": "photo_score",
     }
     result = {}
     for name, key in keys.items():
         if key in out:
             result[name] = out[key][0].float().cpu().numpy()
+    if "photo_refined" in out:
+        result["photo_refined"] = out["photo_refined"][0].cpu().numpy()
     return result

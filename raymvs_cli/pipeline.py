@@ -158,7 +158,8 @@ def refine_gate(config: ReconstructConfig) -> float:
 
 def predictor_options(config: ReconstructConfig) -> dict[str, Any]:
     """The ``predict_depth`` keywords a reconstruction uses: the coarse-confidence gate, the
-    ray-stage stride and the depth planes (fixed, or the per-view rule) of the preset."""
+    ray-stage stride, the depth planes (fixed, or the per-view rule) and the photometric
+    refinement of the preset."""
     options: dict[str, Any] = {
         "min_confidence": refine_gate(config),
         "ray_stride": config.depth.ray_stride,
@@ -168,6 +169,9 @@ def predictor_options(config: ReconstructConfig) -> dict[str, Any]:
         options["num_depth"] = depth.num_depth
     elif depth.max_rel_interval is not None:
         options.update(max_rel_interval=depth.max_rel_interval, max_num_depth=depth.max_num_depth)
+    refine = depth.refine_options()
+    if refine is not None:
+        options["photo_refine"] = refine.to_dict()
     return options
 
 

@@ -18,7 +18,9 @@ from _pipeline_helpers import (
 
 from raymvs_cli import pipeline
 from raymvs_cli.cli import main
+from raymvs_cli.config import DepthConfig
 from raymvs_cli.io.images import write_image
+from raymvs_cli.io.pfm import read_pfm
 from raymvs_cli.io.ply import read_ply
 
 
@@ -227,9 +229,19 @@ def test_photos_end_to_end_with_a_corrupt_image(tmp_path, capsys, monkeypatch):
 
 def test_depth_command_on_mvsnet_scene_with_rays(tmp_path, capsys, monkeypatch):
     plane_scene(tmp_path / "scene")
-    monkeypatch.setattr(
-        pipeline, "default_predictor", lambda w, d, **kw: PlanePredictor([0, 0, 1], 5)
-    )
+    options = []
+
+    def predictor(weights, device, **kw):
+        options.append(kw)
+        plane = PlanePredictor([0, 0, 1], 5)
+
+        def refined(*args, **kwargs):  # as predict_depth with photo_refine: both depths
+            maps = plane(*args, **kwargs)
+            return {**maps, "depth_network": maps["depth"] * 1.01}
+
+        return refined if "photo_refine" in kw else plane
+
+    monkeypatch.setattr(pipeline, "default_predictor", predictor)
     out = tmp_path / "d"
     argv = ["depth", str(tmp_path / "scene"), "--view", "00000001", "--out", str(out)]
     argv += ["--ray", "10,12", "--ray", "47,39"]
@@ -245,8 +257,18 @@ def test_depth_command_on_mvsnet_scene_with_rays(tmp_path, capsys, monkeypatch):
         "00000001_coarse.png",
         "00000001_ray_10_12.png",
         "00000001_ray_47_39.png",
+        "00000001_network.pfm",
+        "00000001_network.png",
     ):
         assert expected in names
+    assert options[-1]["photo_refine"] == DepthConfig().refine_options().to_dict()
+    np.testing.assert_allclose(
+        read_pfm(out / "00000001_network.pfm"), read_pfm(out / "00000001.pfm") * 1.01, rtol=1e-6
+    )
+    code, _, err = run_cli(argv + ["--out", str(tmp_path / "plain"), "--no-photo-refine"], capsys)
+    assert code == 0, err
+    assert "photo_refine" not in options[-1]
+    assert not (tmp_path / "plain" / "00000001_network.pfm").exists()
     code, _, err = run_cli(argv[:-4] + ["--ray", "480,2"], capsys)
     assert_one_line_error(code, err, "outside")
 

@@ -1,8 +1,10 @@
 """``raymvs depth SOURCE --view NAME``: one depth map, with plots of the implicit field on rays.
 
 SOURCE is a photo folder (SfM runs, or is reused, in a work folder), a ``raymvs reconstruct``
-work folder, or an MVSNet scene. Writes depth, coarse depth and confidence (PFM + PNG) and,
-per ``--ray X,Y``, a plot of the K SDF samples along that pixel's ray.
+work folder, or an MVSNet scene. Writes depth, coarse depth and confidence (PFM + PNG), with
+the photometric refinement (on by default, as ``reconstruct``) also the network's own depth
+(``NAME_network.pfm``/``.png``), and, per ``--ray X,Y``, a plot of the K SDF samples along that
+pixel's ray.
 """
 
 from __future__ import annotations
@@ -82,6 +84,7 @@ def plot_ray(
     ax.axhline(0.0, color="grey", lw=0.8)
     lines = [
         ("depth", "tab:red", "-", "predicted depth"),
+        ("depth_network", "tab:brown", "-", "network depth (before photometric refinement)"),
         ("depth_sdf", "tab:purple", ":", "SDF zero crossing"),
         ("coarse_depth", "tab:orange", "--", "coarse depth"),
     ]
@@ -141,6 +144,12 @@ def plot_ray(
 @click.option(
     "--num-src", type=click.IntRange(1), default=4, show_default=True, help="Source views."
 )
+@click.option(
+    "--photo-refine/--no-photo-refine",
+    default=True,
+    show_default=True,
+    help="Refine the network's depth photometrically (NCC along each ray), as reconstruct.",
+)
 def command(
     source: Path,
     view_name: str,
@@ -151,6 +160,7 @@ def command(
     device: str,
     max_size: int,
     num_src: int,
+    photo_refine: bool,
 ) -> None:
     """Predict the depth map of one view of SOURCE and plot the 1D implicit field on rays."""
     from ..config import preset
@@ -169,8 +179,13 @@ def command(
     out_dir = out_dir if out_dir is not None else Path(f"depth_{view_name}")
     check_writable(out_dir, "output folder", is_dir=True)
     dev = resolve_device(device)
-    predictor = default_predictor(weights, dev)
-    config = preset("default").with_overrides(max_size=max_size, num_src=num_src)
+    config = preset("default").with_overrides(
+        max_size=max_size, num_src=num_src, photo_refine=photo_refine
+    )
+    refine = config.depth.refine_options()
+    predictor = default_predictor(
+        weights, dev, **({"photo_refine": refine.to_dict()} if refine else {})
+    )
 
     kind = kind_of_source(source)
     if kind == "work":
@@ -194,7 +209,7 @@ def command(
     with console.status(f"depth of {ref.name} from {len(srcs)} source views"):
         maps = infer_view(ref, srcs, predictor, dev, max_size)
     dv = depth_view(ref, maps["depth"])
-    write_maps(out_dir, ref.name, dv, maps, png=True)
+    write_maps(out_dir, ref.name, dv, maps, png=True, extras=("coarse_depth", "depth_network"))
 
     gt = None
     if i in prepared.gt_depth_paths and prepared.gt_depth_paths[i].is_file():

@@ -1,0 +1,196 @@
+"""Photometric depth refinement: a normalised cross-correlation search along each ray.
+
+The network's final depth is precise to a fraction of a coarse interval; on textured surfaces the
+photos themselves pin it down further. For every reference pixel p with depth d(p), ``samples``
+depths d(p) + o * interval(p) are tried, o evenly spaced in [-half_range, +half_range] (coarse
+intervals: scale-free). At each offset o the whole source image is warped into the reference
+through the per-pixel depths d + o * interval, so a window follows the surface the network
+predicted (shifted by o) rather than a fronto-parallel plane; the score of a source is the
+normalised cross-correlation (NCC, invariant to gain and bias) of the grey-level windows of
+radius ``radius`` around p, and the score of the offset the mean of the ``top`` best sources
+(occlusion-robust, as in COLMAP's and Gipuma's photo-consistency). A parabola through the best
+offset and its two neighbours gives the sub-sample peak.
+
+A pixel takes the refined depth only when the peak is inside the searched range (not at its
+ends), its score is at least ``min_ncc`` and its reference window has texture (standard
+deviation >= ``min_std`` of the grey range); every other pixel keeps its depth. The geometric
+consistency filter downstream then sees depths that agree across views to a fraction of a
+pixel, as the photos allow.
+
+Pure torch (CPU or GPU) on the arrays :func:`raymvs_cli.inference.predict_depth` already
+holds: a function of (images, cameras, depth), like the depth stage itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+
+_LUMA = (0.299, 0.587, 0.114)
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """Parameters of :func:`refine_depth` (see the module docstring)."""
+
+    half_range: float = 1.0
+    """Search depth d +- half_range coarse intervals."""
+    samples: int = 9
+    """Depths tried per pixel (odd: the network's depth is one of them)."""
+    radius: int = 3
+    """NCC window radius in pixels (7x7 at 3)."""
+    top: int = 2
+    """Mean of this many best-scoring sources per depth (occlusions lose the others)."""
+    min_ncc: float = 0.3
+    """A peak scoring lower keeps the network's depth."""
+    min_std: float = 0.01
+    """Reference windows flatter than this (grey levels in [0, 1]) keep the network's depth."""
+
+    def __post_init__(self) -> None:
+        if self.samples < 3 or self.samples % 2 == 0:
+            raise ValueError(f"RefineOptions.samples must be odd and >= 3, got {self.samples}")
+        if not self.half_range > 0:
+            raise ValueError(f"RefineOptions.half_range must be positive, got {self.half_range}")
+        if self.radius < 1:
+            raise ValueError(f"RefineOptions.radius must be >= 1, got {self.radius}")
+        if self.top < 1:
+            raise ValueError(f"RefineOptions.top must be >= 1, got {self.top}")
+        if not -1.0 <= self.min_ncc < 1.0:
+            raise ValueError(f"RefineOptions.min_ncc must be in [-1, 1), got {self.min_ncc}")
+
+    def to_dict(self) -> dict[str, float | int]:
+        return asdict(self)
+
+
+def _grey(images: torch.Tensor) -> torch.Tensor:
+    """(V, 3, H, W) in [0, 1] -> (V, 1, H, W) luma."""
+    w = images.new_tensor(_LUMA).view(1, 3, 1, 1)
+    return (images * w).sum(1, keepdim=True)
+
+
+def _box(x: torch.Tensor, radius: int, count: torch.Tensor) -> torch.Tensor:
+    """Mean over the (2r+1)^2 window of (N, C, H, W), borders averaged over the pixels inside
+    the image (``count``: (H, W) pixels inside each window, :func:`_window_count`). Separable
+    sums of shifted slices: exact to float32 rounding, and on the CPU faster than avg_pool2d
+    without padded pixels."""
+    H, W = x.shape[-2:]
+    k = 2 * radius + 1
+    p = F.pad(x, (radius, radius, radius, radius))
+    rows = p[..., :W].clone()
+    for i in range(1, k):
+        rows += p[..., i : i + W]
+    out = rows[..., :H, :].clone()
+    for i in range(1, k):
+        out += rows[..., i : i + H, :]
+    return out / count
+
+
+def _window_count(H: int, W: int, radius: int, device: torch.device) -> torch.Tensor:
+    """(H, W) number of image pixels in each pixel's (2r+1)^2 window."""
+    ys = torch.arange(H, device=device)
+    xs = torch.arange(W, device=device)
+    ny = (ys + radius).clamp(max=H - 1) - (ys - radius).clamp(min=0) + 1
+    nx = (xs + radius).clamp(max=W - 1) - (xs - radius).clamp(min=0) + 1
+    return (ny[:, None] * nx[None, :]).float()
+
+
+def refine_depth(
+    images: torch.Tensor,
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    depth: torch.Tensor,
+    interval: torch.Tensor,
+    options: RefineOptions = RefineOptions(),
+    mask: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Refine the reference depth (view 0) by an NCC search along each ray.
+
+    Args:
+        images: (V, 3, H, W) float in [0, 1], reference first; all the same size.
+        K: (V, 3, 3) intrinsics in pixels of these images; cam_from_world: (V, 4, 4).
+        depth: (H, W) reference depth (non-finite or <= 0: left alone).
+        interval: (H, W) (or broadcastable) coarse interval at each pixel, scene units.
+        options: search parameters.
+        mask: optional (H, W) bool, pixels to refine (default: all with a valid depth).
+    Returns:
+        depth: (H, W) float32, refined where accepted, the input elsewhere.
+        accepted: (H, W) bool.
+        score: (H, W) float32 best aggregated NCC (-1 where nothing was comparable).
+    """
+    V, _, H, W = images.shape
+    if V < 2:
+        raise ValueError("photometric refinement needs at least one source view")
+    dev = images.device
+    d0 = depth.float().to(dev)
+    valid = torch.isfinite(d0) & (d0 > 0)
+    if mask is not None:
+        valid &= mask.to(dev)
+    d_safe = torch.where(valid, d0, torch.ones_like(d0))
+    step_map = torch.broadcast_to(interval.float().to(dev), (H, W))
+    step_map = torch.where(torch.isfinite(step_map), step_map, torch.zeros_like(step_map))
+
+    grey = _grey(images.float())
+    ref, src = grey[:1], grey[1:]  # (1, 1, H, W), (S, 1, H, W)
+    S = src.shape[0]
+    r = options.radius
+    count = _window_count(H, W, r, dev)
+    mean_r = _box(ref, r, count)
+    std_r = (_box(ref * ref, r, count) - mean_r.square()).clamp(min=0).sqrt()
+
+    # source pixel ~ A [u, v, 1] d + b (A = K_s R K_r^-1, b = K_s t), composed in float64
+    Kd, Td = K.double().to(dev), cam_from_world.double().to(dev)
+    rel = Td[1:] @ torch.linalg.inv(Td[0])  # (S, 4, 4) reference camera -> source camera
+    A = (Kd[1:] @ rel[:, :3, :3] @ torch.linalg.inv(Kd[0])).float()
+    b = (Kd[1:] @ rel[:, :3, 3:]).float()  # (S, 3, 1)
+    v, u = torch.meshgrid(
+        torch.arange(H, device=dev, dtype=torch.float32),
+        torch.arange(W, device=dev, dtype=torch.float32),
+        indexing="ij",
+    )
+    pix = torch.stack([u, v, torch.ones_like(u)]).reshape(3, H * W)
+    rays = A @ pix  # (S, 3, H*W)
+    scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], device=dev).view(1, 2, 1)
+
+    n = options.samples
+    offsets = torch.linspace(-options.half_range, options.half_range, n, device=dev)
+    top = min(options.top, S)
+    scores = torch.empty(n, H, W, device=dev)
+    for k in range(n):
+        d = (d_safe + offsets[k] * step_map).reshape(1, 1, H * W)
+        q = rays * d + b  # (S, 3, H*W)
+        z = q[:, 2:]
+        uv = q[:, :2] / z.clamp(min=1e-6)
+        grid = (uv * scale - 1).transpose(1, 2).reshape(S, H, W, 2)
+        warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        inside = (grid.abs() <= 1).all(-1) & (z.reshape(S, H, W) > 0)
+        stats = _box(torch.cat([warped, warped.square(), warped * ref], 1), r, count)
+        mean_w = stats[:, 0]
+        var_w = (stats[:, 1] - mean_w.square()).clamp(min=0)
+        cov = stats[:, 2] - mean_w * mean_r[:, 0]
+        ncc = cov / (std_r[:, 0] * var_w.sqrt()).clamp(min=1e-6)
+        ncc = torch.where(inside & (var_w > 0.25 * options.min_std**2), ncc, -1.0)
+        scores[k] = ncc.topk(top, 0).values.mean(0) if top < S else ncc.mean(0)
+
+    best, kb = scores.max(0)
+    kc = kb.clamp(1, n - 2)
+    c0 = scores.gather(0, (kc - 1)[None])[0]
+    c1 = scores.gather(0, kc[None])[0]
+    c2 = scores.gather(0, (kc + 1)[None])[0]
+    curvature = c0 - 2 * c1 + c2
+    frac = torch.where(
+        curvature < -1e-6, 0.5 * (c0 - c2) / curvature.clamp(max=-1e-6), torch.zeros_like(c1)
+    ).clamp(-0.5, 0.5)
+    spacing = 2 * options.half_range / (n - 1)
+    offset = offsets[0] + (kc.float() + frac) * spacing
+    accepted = (
+        valid
+        & (kb > 0)
+        & (kb < n - 1)
+        & (best >= options.min_ncc)
+        & (std_r[0, 0] >= options.min_std)
+        & (step_map > 0)
+    )
+    out = torch.where(accepted, d_safe + offset * step_map, d0)
+    return out, accepted, best

@@ -1,0 +1,142 @@
+"""Photometric depth refinement (raymvs_cli/photometric.py) on exactly rendered textured planes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from _planes import look_at, plane_depth
+
+from raymvs_cli.photometric import RefineOptions, refine_depth
+
+H, W = 96, 128
+K = np.array([[110.0, 0, 63.5], [0, 110.0, 47.5], [0, 0, 1]])
+NORMAL = np.array([0.25, -0.1, 1.0]) / np.linalg.norm([0.25, -0.1, 1.0])  # a slanted plane
+OFFSET = float(NORMAL @ np.array([0.0, 0.0, 10.0]))
+
+
+def texture(X: np.ndarray) -> np.ndarray:
+    """Grey level of world points: a few sinusoids (band-limited, so bilinear warps are exact
+    to well below a pixel)."""
+    x, y, z = X[..., 0], X[..., 1], X[..., 2]
+    g = 0.5 + 0.15 * np.sin(7.1 * x + 2.3 * y) + 0.12 * np.sin(3.7 * y - 5.3 * x + 1.0 * z)
+    return g + 0.1 * np.sin(9.7 * y + 1.3 * x + 0.4)
+
+
+def render(cam_from_world: np.ndarray, flat: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(3, H, W) image in [0, 1] and (H, W) depth of the plane seen by the camera."""
+    d = plane_depth(K, cam_from_world, NORMAL, OFFSET, W, H).astype(np.float64)
+    u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+    cam = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T * d[..., None]
+    world_from_cam = np.linalg.inv(cam_from_world)
+    X = cam @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+    g = np.full((H, W), 0.5) if flat else texture(X)
+    return np.repeat(g[None], 3, 0).astype(np.float32), d.astype(np.float32)
+
+
+def scene(flat: bool = False):
+    centres = [(0.0, 0.0, 0.0), (1.0, 0.1, 0.0), (-0.9, -0.2, 0.1)]  # baselines ~1/10 depth
+    T = np.stack([look_at(c, (0.0, 0.0, 10.0)) for c in centres])
+    rendered = [render(t, flat) for t in T]
+    images = torch.as_tensor(np.stack([r[0] for r in rendered]))
+    Ks = torch.as_tensor(np.stack([K] * 3), dtype=torch.float32)
+    return images, Ks, torch.as_tensor(T, dtype=torch.float32), torch.as_tensor(rendered[0][1])
+
+
+def test_refinement_recovers_an_offset_depth_on_a_textured_slanted_plane():
+    images, Ks, T, gt = scene()
+    interval = 0.01 * gt  # 1 % of the depth per coarse interval: 3-4 px of disparity per interval
+    start = gt + 0.4 * interval
+    depth, accepted, score = refine_depth(images, Ks, T, start, interval, RefineOptions())
+    inner = torch.zeros(H, W, dtype=torch.bool)
+    inner[8:-8, 8:-8] = True
+    assert accepted[inner].float().mean() > 0.9
+    err_before = ((start - gt) / interval)[inner & accepted].abs()
+    err_after = ((depth - gt) / interval)[inner & accepted].abs()
+    assert err_before.median() == pytest.approx(0.4, abs=1e-4)
+    assert err_after.median() < 0.05  # a tenth of the 0.25-interval sample spacing and better
+    assert score[inner].median() > 0.95
+    # pixels not accepted are left exactly as they were
+    torch.testing.assert_close(depth[~accepted], start[~accepted], rtol=0, atol=0)
+
+
+def test_refinement_leaves_textureless_masked_and_invalid_pixels_alone():
+    images, Ks, T, gt = scene(flat=True)
+    interval = 0.01 * gt
+    start = gt + 0.4 * interval
+    depth, accepted, _ = refine_depth(images, Ks, T, start, interval, RefineOptions())
+    assert not accepted.any()
+    torch.testing.assert_close(depth, start, rtol=0, atol=0)
+
+    images, Ks, T, gt = scene()
+    start = gt + 0.4 * interval
+    start[10:20, 10:20] = float("nan")
+    start[30:40, 30:40] = 0.0
+    mask = torch.ones(H, W, dtype=torch.bool)
+    mask[50:60, 50:60] = False
+    depth, accepted, _ = refine_depth(images, Ks, T, start, interval, RefineOptions(), mask)
+    assert torch.isnan(depth[10:20, 10:20]).all() and (depth[30:40, 30:40] == 0).all()
+    assert not accepted[10:20, 10:20].any() and not accepted[30:40, 30:40].any()
+    assert not accepted[50:60, 50:60].any()
+    torch.testing.assert_close(depth[50:60, 50:60], start[50:60, 50:60], rtol=0, atol=0)
+    assert accepted[60:80, 60:100].float().mean() > 0.9  # the rest of the image still is
+
+
+def test_a_peak_outside_the_searched_range_is_not_taken():
+    images, Ks, T, gt = scene()
+    interval = 0.01 * gt
+    start = gt + 2.5 * interval  # the true depth lies beyond the +-1 interval search
+    depth, accepted, _ = refine_depth(images, Ks, T, start, interval, RefineOptions())
+    inner = torch.zeros(H, W, dtype=torch.bool)
+    inner[8:-8, 8:-8] = True
+    assert accepted[inner].float().mean() < 0.05  # the best score sits at the range's end
+    wider = RefineOptions(half_range=3.0, samples=25)
+    depth, accepted, _ = refine_depth(images, Ks, T, start, interval, wider)
+    assert accepted[inner].float().mean() > 0.9
+    assert ((depth - gt) / interval)[inner & accepted].abs().median() < 0.05
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [dict(samples=4), dict(samples=1), dict(half_range=0.0), dict(radius=0), dict(top=0)],
+)
+def test_options_are_checked(bad):
+    with pytest.raises(ValueError):
+        RefineOptions(**bad)
+
+
+def test_predict_depth_refines_and_keeps_the_network_depth():
+    from raymvs_cli.inference import predict_depth
+    from raymvs_cli.models.config import ModelConfig
+    from raymvs_cli.models.raymvsnet import RayMVSNet
+
+    torch.manual_seed(0)
+    model = RayMVSNet(ModelConfig(unet_base_channels=8, num_depth=16)).eval()
+    images, Ks, T, gt = scene()
+    lo, hi = float(gt.min()) * 0.9, float(gt.max()) * 1.1
+    plain = predict_depth(model, images, Ks, T, lo, hi, ray_stride=2)
+    refined = predict_depth(model, images, Ks, T, lo, hi, ray_stride=2, photo_refine={})
+    np.testing.assert_array_equal(refined["depth_network"], plain["depth"])
+    np.testing.assert_array_equal(refined["confidence"], plain["confidence"])
+    took = refined["photo_refined"]
+    assert took.dtype == bool and took.shape == (H, W)
+    np.testing.assert_array_equal(refined["depth"][~took], plain["depth"][~took])
+    # the search spans +-1 interval of the 16 planes: accepted pixels moved at most that far
+    step = (hi - lo) / 15
+    assert np.abs(refined["depth"] - plain["depth"])[took].max() <= step * (1 + 1e-4)
+    assert refined["photo_score"].shape == (H, W)
+
+
+@pytest.mark.parametrize("radius, size", [(1, (5, 7)), (3, (20, 31)), (3, (4, 4)), (5, (9, 30))])
+def test_box_mean_matches_brute_force_at_borders(radius, size):
+    from raymvs_cli.photometric import _box, _window_count
+
+    H, W = size
+    x = torch.rand(2, 3, H, W, generator=torch.Generator().manual_seed(radius))
+    got = _box(x, radius, _window_count(H, W, radius, x.device))
+    want = torch.zeros_like(x)
+    for i in range(H):
+        for j in range(W):
+            window = x[..., max(0, i - radius) : i + radius + 1, max(0, j - radius) : j + radius + 1]
+            want[..., i, j] = window.mean((-1, -2))
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
