@@ -12,8 +12,10 @@ Presets (:func:`preset`):
              held-out 49-view scene had 2,989 sparse points and depth ranges that missed 28.8 %
              of its geometry (foreground objects in front of the near end).
     default  1600 px long side, 4 sources, the ray stage on every 3rd pixel and row (its
-             correction interpolated in between), 1 px / 0.01 relative depth, 3 of 8 checking
-             views agreeing.
+             correction interpolated in between), photometric refinement of its depth (13
+             depths within 1.5 coarse intervals, 7x7 NCC, best 2 sources), 1 px / 0.01
+             relative depth, 3 of 8 checking views agreeing. All presets refine
+             photometrically (``photo_refine``).
     strict   the ray stage on every pixel, 0.3 px / 0.001 relative depth, 3 agreeing views,
              higher confidence threshold, statistical outlier removal.
 """
@@ -197,16 +199,18 @@ class DepthConfig(_Overridable):
     photo_refine: bool = True
     """Refine the network's depth by a normalised cross-correlation search along each ray
     (raymvs_cli/photometric.py): where the photos show texture and agree, the depth moves to
-    the best-matching offset; elsewhere it stays the network's."""
-    photo_range: float = 1.0
+    the best-matching offset; elsewhere it stays the network's. Measured (benchmarks/RESULTS.md,
+    session 9): two held-out 49-view DTU-like scenes' fused clouds (GT cameras) went from
+    1.839 to 1.177 and from 1.453 to 1.148 mm overall, for ~0.8 s per 640x512 view."""
+    photo_range: float = RefineOptions.half_range
     """Photometric refinement: search the network's depth +- this many coarse intervals."""
-    photo_samples: int = 9
+    photo_samples: int = RefineOptions.samples
     """Photometric refinement: depths tried per pixel (odd)."""
-    photo_radius: int = 3
+    photo_radius: int = RefineOptions.radius
     """Photometric refinement: NCC window radius in pixels of the network input."""
-    photo_top: int = 2
+    photo_top: int = RefineOptions.top
     """Photometric refinement: a depth's score is the mean NCC of this many best sources."""
-    photo_min_ncc: float = 0.3
+    photo_min_ncc: float = RefineOptions.min_ncc
     """Photometric refinement: peaks scoring lower keep the network's depth."""
 
     def __post_init__(self) -> None:

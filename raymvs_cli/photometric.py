@@ -35,15 +35,15 @@ _LUMA = (0.299, 0.587, 0.114)
 class RefineOptions:
     """Parameters of :func:`refine_depth` (see the module docstring)."""
 
-    half_range: float = 1.0
+    half_range: float = 1.5
     """Search depth d +- half_range coarse intervals."""
-    samples: int = 9
+    samples: int = 13
     """Depths tried per pixel (odd: the network's depth is one of them)."""
     radius: int = 3
     """NCC window radius in pixels (7x7 at 3)."""
     top: int = 2
     """Mean of this many best-scoring sources per depth (occlusions lose the others)."""
-    min_ncc: float = 0.3
+    min_ncc: float = 0.1
     """A peak scoring lower keeps the network's depth."""
     min_std: float = 0.01
     """Reference windows flatter than this (grey levels in [0, 1]) keep the network's depth."""

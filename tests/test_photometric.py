@@ -54,7 +54,7 @@ def test_refinement_recovers_an_offset_depth_on_a_textured_slanted_plane():
     err_before = ((start - gt) / interval)[inner & accepted].abs()
     err_after = ((depth - gt) / interval)[inner & accepted].abs()
     assert err_before.median() == pytest.approx(0.4, abs=1e-4)
-    assert err_after.median() < 0.05  # a tenth of the 0.25-interval sample spacing and better
+    assert err_after.median() < 0.05  # a fifth of the 0.25-interval sample spacing and better
     assert score[inner].median() > 0.95
     # pixels not accepted are left exactly as they were
     torch.testing.assert_close(depth[~accepted], start[~accepted], rtol=0, atol=0)
@@ -121,9 +121,9 @@ def test_predict_depth_refines_and_keeps_the_network_depth():
     took = refined["photo_refined"]
     assert took.dtype == bool and took.shape == (H, W)
     np.testing.assert_array_equal(refined["depth"][~took], plain["depth"][~took])
-    # the search spans +-1 interval of the 16 planes: accepted pixels moved at most that far
-    step = (hi - lo) / 15
-    assert np.abs(refined["depth"] - plain["depth"])[took].max() <= step * (1 + 1e-4)
+    # the search spans +-half_range intervals of the 16 planes: accepted pixels moved at most so far
+    reach = RefineOptions().half_range * (hi - lo) / 15
+    assert np.abs(refined["depth"] - plain["depth"])[took].max() <= reach * (1 + 1e-4)
     assert refined["photo_score"].shape == (H, W)
 
 
@@ -137,6 +137,8 @@ def test_box_mean_matches_brute_force_at_borders(radius, size):
     want = torch.zeros_like(x)
     for i in range(H):
         for j in range(W):
-            window = x[..., max(0, i - radius) : i + radius + 1, max(0, j - radius) : j + radius + 1]
+            window = x[
+                ..., max(0, i - radius) : i + radius + 1, max(0, j - radius) : j + radius + 1
+            ]
             want[..., i, j] = window.mean((-1, -2))
     torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
