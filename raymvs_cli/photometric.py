@@ -28,6 +28,8 @@ from dataclasses import asdict, dataclass
 import torch
 import torch.nn.functional as F
 
+from .geometry import pixel_grid, relative_projection
+
 _LUMA = (0.299, 0.587, 0.114)
 
 
@@ -139,17 +141,12 @@ def refine_depth(
     mean_r = _box(ref, r, count)
     std_r = (_box(ref * ref, r, count) - mean_r.square()).clamp(min=0).sqrt()
 
-    # source pixel ~ A [u, v, 1] d + b (A = K_s R K_r^-1, b = K_s t), composed in float64
+    # source pixel ~ A [u, v, 1] d + b, composed in float64
     Kd, Td = K.double().to(dev), cam_from_world.double().to(dev)
-    rel = Td[1:] @ torch.linalg.inv(Td[0])  # (S, 4, 4) reference camera -> source camera
-    A = (Kd[1:] @ rel[:, :3, :3] @ torch.linalg.inv(Kd[0])).float()
-    b = (Kd[1:] @ rel[:, :3, 3:]).float()  # (S, 3, 1)
-    v, u = torch.meshgrid(
-        torch.arange(H, device=dev, dtype=torch.float32),
-        torch.arange(W, device=dev, dtype=torch.float32),
-        indexing="ij",
-    )
-    pix = torch.stack([u, v, torch.ones_like(u)]).reshape(3, H * W)
+    A, b = relative_projection(Kd[:1].expand(S, 3, 3), Td[:1].expand(S, 4, 4), Kd[1:], Td[1:])
+    A, b = A.float(), b.float().unsqueeze(-1)  # (S, 3, 3), (S, 3, 1)
+    uv = pixel_grid(H, W, dev).reshape(H * W, 2).T
+    pix = torch.cat([uv, torch.ones_like(uv[:1])])  # (3, H*W)
     rays = A @ pix  # (S, 3, H*W)
     scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], device=dev).view(1, 2, 1)
 
