@@ -24,6 +24,11 @@ metadata), photo textures held out from training, cached under ``benchmarks/_dat
     clouds are scored against the scene's GT points inside its bbox, DTU-style
     (``evaluate_cloud``: downsample 0.2 mm, max_dist 20 mm, thresholds 1, 2, 4 mm): accuracy,
     completeness, overall (mm), and the SfM / GT-cameras ratio of accuracy and completeness.
+    A second score, "objects", follows DTU's protocol more closely: its completeness counts the
+    GT points above the table only (DTU's ground-plane mask; the table top is the plane z = 0
+    of a synthetic scene, and points within ``TABLE_MARGIN`` GT voxels of it are dropped), its
+    accuracy is the same. A generated table is often textureless (about a quarter of a scene's
+    GT points lie on it), which no photo-consistency can reconstruct; DTU does not score it.
     Target: SfM no more than 25 % worse, i.e. both ratios <= 1.25. ``--cameras gt`` runs the
     GT-cameras reconstruction only (half the time; enough to compare weights or filters).
 
@@ -67,6 +72,7 @@ from bench_pipeline import (
 ABS_THRESHOLDS = (1.0, 2.0, 4.0)  # mm, depth maps and clouds
 CLOUD = {"thresholds": ABS_THRESHOLDS, "max_dist": 20.0, "downsample": 0.2}  # DTU, mm
 RATIO_TARGET = 1.25
+TABLE_MARGIN = 4.0  # "objects" score: GT points higher than this many GT voxels above the table
 MODES = ("gt_cameras", "sfm")  # the two reconstructions of part (b)
 DEPTH_KEYS = {"coarse": "coarse_depth", "final": "depth", "sdf": "depth_sdf"}
 
@@ -218,7 +224,13 @@ def evaluate_clouds(
     from raymvs_cli.io.ply import read_ply
 
     gt_xyz = read_ply(scene_dir / "gt" / "points.ply")["xyz"]
-    bbox = np.asarray(json.loads((scene_dir / "gt" / "meta.json").read_text())["bbox"])
+    meta = json.loads((scene_dir / "gt" / "meta.json").read_text())
+    bbox = np.asarray(meta["bbox"])
+    table_z = TABLE_MARGIN * float(meta["gt_voxel"])  # the table top is z = 0
+
+    def above_table(xyz: np.ndarray) -> np.ndarray:
+        return xyz[:, 2] > table_z
+
     predictor = make_predictor(model, config)
     out: dict[str, Any] = {"scene": scene_dir.name, "gt_points": len(gt_xyz)}
     for mode in modes:
@@ -246,6 +258,7 @@ def evaluate_clouds(
                 continue
             xyz = apply_similarity(xyz, T)
         entry["cloud"] = evaluate_cloud(xyz, gt_xyz, bbox, **CLOUD)
+        entry["cloud_objects"] = evaluate_cloud(xyz, gt_xyz, bbox, gt_mask_fn=above_table, **CLOUD)
         out[mode] = entry
     gt_c, sfm_c = (out.get(m, {}).get("cloud") for m in MODES)
     if gt_c and sfm_c:
@@ -299,15 +312,19 @@ def cloud_table(scenes: list[dict], mean: dict):
     from rich.table import Table
 
     table = Table(title="fused cloud vs GT points (mm; DTU-style, 0.2 mm downsample, 20 mm cut)")
-    for col in ("scene", "cameras", "accuracy", "completeness", "overall", "F@2mm", "points"):
+    columns = ("scene", "cameras", "accuracy", "completeness", "overall", "F@2mm", "points")
+    for col in columns:
         table.add_column(col, justify="right")
+    table.add_column("obj. comp.", justify="right")
+    table.add_column("obj. overall", justify="right")
     table.add_column("SfM/GT acc.", justify="right")
     table.add_column("SfM/GT comp.", justify="right")
-    table.add_column("SfM registered, align rms", justify="right")
+    table.add_column("SfM reg., rms", justify="right")
     for s in [*scenes, mean]:
         for mode in [m for m in MODES if m in s]:
             e = s[mode]
             c = e.get("cloud", {})
+            o = e.get("cloud_objects", {})
             r = s.get("ratio", {}) if mode == "sfm" else {}
             extra = ""
             if mode == "sfm" and "alignment" in e:
@@ -320,6 +337,8 @@ def cloud_table(scenes: list[dict], mean: dict):
                 *(fmt(c.get(k)) for k in ("accuracy", "completeness", "overall")),
                 fmt(c.get("fscore_2"), 1),
                 f"{e['points']:,}" if "points" in e else e.get("error", "-")[:40],
+                fmt(o.get("completeness")),
+                fmt(o.get("overall")),
                 fmt(r.get("accuracy"), 2),
                 fmt(r.get("completeness"), 2),
                 extra,
@@ -335,9 +354,12 @@ def mean_clouds(scenes: list[dict], modes: tuple[str, ...] = MODES) -> dict[str,
     out: dict[str, Any] = {"scene": f"mean ({len(ok)})", "scenes_scored": len(ok)}
     for mode in modes:
         out[mode] = {
-            "cloud": {k: float(np.mean([s[mode]["cloud"][k] for s in ok])) for k in keys}
-            if ok
-            else {},
+            **{
+                part: {k: float(np.mean([s[mode][part][k] for s in ok])) for k in keys}
+                if ok
+                else {}
+                for part in ("cloud", "cloud_objects")
+            },
             "points": int(np.mean([s[mode]["points"] for s in ok])) if ok else 0,
         }
     if ok and len(modes) == 2:
@@ -397,6 +419,11 @@ def main() -> None:
         highlight=False,
     )
     console.print(cloud_table(clouds, mean))
+    console.print(
+        "obj.: completeness over the GT points above the table only (DTU's ground-plane mask), "
+        "accuracy as in the whole-scene score",
+        highlight=False,
+    )
     if "ratio" in mean:
         verdict = "[green]met[/green]" if mean["within_target"] else "[red]not met[/red]"
         console.print(f"target SfM/GT <= {RATIO_TARGET} for accuracy and completeness: {verdict}")
@@ -423,6 +450,7 @@ def main() -> None:
             "cloud_eval": CLOUD,
             "depth_abs_thresholds_mm": ABS_THRESHOLDS,
             "ratio_target": RATIO_TARGET,
+            "objects_table_margin_gt_voxels": TABLE_MARGIN,
         },
         "weights": weights_info,
         "machine": machine_info(args.threads),

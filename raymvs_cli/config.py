@@ -13,11 +13,12 @@ Presets (:func:`preset`):
              of its geometry (foreground objects in front of the near end).
     default  1600 px long side, 4 sources, the ray stage on every 3rd pixel and row (its
              correction interpolated in between), photometric refinement of its depth (13
-             depths within 1.5 coarse intervals, 7x7 NCC, best 2 sources), 1 px / 0.01
-             relative depth, 3 of 8 checking views agreeing. All presets refine
-             photometrically (``photo_refine``).
-    strict   the ray stage on every pixel, 0.3 px / 0.001 relative depth, 3 agreeing views,
-             higher confidence threshold, statistical outlier removal.
+             depths within 1.5 coarse intervals, 7x7 NCC, best 2 sources), 1 px / 0.005
+             relative depth with 3 of 8 checking views agreeing, or 0.5 px / 0.0025 with 2.
+             All presets refine photometrically (``photo_refine``).
+    strict   the ray stage on every pixel, 0.3 px / 0.001 relative depth, 3 agreeing views
+             (no tighter 2-view level), higher confidence threshold, statistical outlier
+             removal.
 """
 
 from __future__ import annotations
@@ -258,10 +259,19 @@ class FilterConfig(_Overridable):
     """Photometric filter: keep pixels whose network confidence is at least this."""
     max_reproj_error: float = 1.0
     """Geometric filter: max reprojection error ref -> src -> ref, in pixels."""
-    max_rel_depth_diff: float = 0.01
+    max_rel_depth_diff: float = 0.005
     """Geometric filter: max |d_reprojected - d_ref| / d_ref."""
     min_consistent: int = 3
     """Keep a pixel when at least this many sources agree (min(this, number of sources))."""
+    tight_consistent: int = 2
+    """...or when at least this many agree within ``tight_factor`` times both thresholds (0 =
+    off): a pixel that two views confirm closely is as trustworthy as one that three confirm
+    loosely (dynamic consistency checking, as in D2HC-RMVSNet, Yan et al. 2020). Measured on
+    three held-out 49-view scenes with GT cameras (benchmarks/RESULTS.md, session 10), against
+    the previous 1 px / 0.01 / 3 views: overall 1.177 / 1.148 / 1.352 -> 1.098 / 1.179 / 1.091
+    mm, the same with 0.005 but no tight level 1.074 / 1.144 / 1.413."""
+    tight_factor: float = 0.5
+    """Thresholds of the ``tight_consistent`` test, as a fraction of the two above."""
     check_sources: int = 8
     """Neighbour views whose depth maps check a pixel: the best ``check_sources`` by the view
     selection score (never fewer than the depth sources; an MVSNet pair.txt lists 10). More
@@ -283,6 +293,12 @@ class FilterConfig(_Overridable):
             raise ValueError("FilterConfig.check_sources must be >= 1")
         if self.max_reproj_error <= 0 or self.max_rel_depth_diff <= 0:
             raise ValueError("FilterConfig: thresholds must be positive")
+        if self.tight_consistent < 0:
+            raise ValueError("FilterConfig.tight_consistent must be >= 0 (0 = off)")
+        if not 0 < self.tight_factor <= 1:
+            raise ValueError(
+                f"FilterConfig.tight_factor must be in (0, 1], got {self.tight_factor}"
+            )
 
 
 @dataclass(frozen=True)
@@ -405,14 +421,20 @@ PRESETS: dict[str, ReconstructConfig] = {
         view_selection=ViewSelectionConfig(num_src=3),
         depth=DepthConfig(max_size=800),
         filter=FilterConfig(
-            conf_threshold=0.3, min_consistent=2, check_sources=4, sample_mode="nearest"
+            conf_threshold=0.3,
+            max_rel_depth_diff=0.01,
+            min_consistent=2,
+            check_sources=4,
+            sample_mode="nearest",
         ),
         fusion=FusionConfig(voxel_size=1.0),
     ),
     "default": ReconstructConfig(),
     "strict": ReconstructConfig(
         depth=DepthConfig(ray_stride=1),
-        filter=FilterConfig(conf_threshold=0.7, max_reproj_error=0.3, max_rel_depth_diff=0.001),
+        filter=FilterConfig(
+            conf_threshold=0.7, max_reproj_error=0.3, max_rel_depth_diff=0.001, tight_consistent=0
+        ),
         fusion=FusionConfig(outlier_neighbors=16, outlier_std_ratio=2.0),
     ),
 }

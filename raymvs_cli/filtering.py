@@ -10,11 +10,13 @@ Steps for one reference view with depth ``d_ref`` (H, W):
    d. s agrees with p when |p' - p| < ``max_reproj_error`` px and
       |d'(p) - d_ref(p)| / d_ref(p) < ``max_rel_depth_diff``.
 3. Keep p when it passes 1 and at least ``min(min_consistent, S)`` sources agree (at least
-   one: without sources nothing is kept). The pipeline checks with more views than the depth
-   sources and asks ``min(min_consistent, number of depth sources)``: on a sparse ring, where a
-   view has two real neighbours, a third checking view that barely overlaps does not make
-   three agreeing views necessary.
-4. Averaged depth: the mean of d_ref(p) and the d'(p) of the agreeing sources.
+   one: without sources nothing is kept), or at least ``min(tight_consistent, that number)``
+   agree within ``tight_factor`` times both thresholds (dynamic consistency: fewer views
+   suffice when they agree more closely; ``tight_consistent = 0`` turns it off). The
+   pipeline checks with more views than the depth sources and asks ``min(min_consistent,
+   number of depth sources)``: on a sparse ring, where a view has two real neighbours, a third
+   checking view that barely overlaps does not make three agreeing views necessary.
+4. Averaged depth: the mean of d_ref(p) and the d'(p) of the sources agreeing under 2d.
 
 The math works in the reference camera frame (relative transforms composed in float64, points
 in float32), so large world coordinates lose no precision. Source depth maps may have other
@@ -148,6 +150,7 @@ def filter_depth(
         ``mask``: (H, W) bool, pixels kept;
         ``depth``: (H, W) averaged depth where kept, 0 elsewhere;
         ``num_consistent``: (H, W) int64, agreeing sources per pixel;
+        ``num_tight``: (H, W) int64, sources agreeing within the tight thresholds;
         ``photometric``: (H, W) bool; ``geometric``: (H, W) bool.
     """
     if ref_depth.dim() != 2:
@@ -168,26 +171,34 @@ def filter_depth(
 
     T_ref_inv = torch.linalg.inv(ref_cam_from_world.double())
     count = torch.zeros(H, W, dtype=torch.int64)
+    count_tight = torch.zeros(H, W, dtype=torch.int64)
     depth_sum = d_ref.clone()
     tol = d_ref * config.max_rel_depth_diff  # (H, W) depth tolerance
+    tight = config.tight_factor
     for src_depth, K_s, T_s in zip(src_depths, src_Ks, src_cam_from_worlds, strict=True):
         src_from_ref = T_s.double() @ T_ref_inv
         err, reproj_depth, _ = reproject_source(
             d_ref, ref_K.double(), src_depth, K_s.double(), src_from_ref, config.sample_mode
         )
         # invalid pixels have err = inf and fail the first test
-        ok = (err < config.max_reproj_error).logical_and_((reproj_depth - d_ref).abs_() < tol)
+        diff = (reproj_depth - d_ref).abs_()
+        ok = (err < config.max_reproj_error).logical_and_(diff < tol)
         count += ok
+        if config.tight_consistent:
+            count_tight += (err < tight * config.max_reproj_error).logical_and_(diff < tight * tol)
         depth_sum += reproj_depth.masked_fill_(~ok, 0.0)
     need = min(config.min_consistent, S) if required is None else required
     need = max(1, need)  # no source: nothing is verified
     geometric = count >= need
+    if config.tight_consistent:
+        geometric |= count_tight >= min(config.tight_consistent, need)
     mask = photometric & geometric
     depth = torch.where(mask, depth_sum / (1 + count), torch.zeros_like(d_ref))
     return {
         "mask": mask,
         "depth": depth,
         "num_consistent": count,
+        "num_tight": count_tight,
         "photometric": photometric,
         "geometric": geometric,
     }

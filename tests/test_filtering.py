@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -35,7 +37,9 @@ def test_identical_cameras_hand_computed():
     ref = np.array([[1.0, 2.0, 3.0, 4.0], [1.0, 1.0, 1.0, 1.0], [0.0, 2.0, 2.0, 2.0]])
     src = ref * 1.005  # 0.5 % deeper: within the 1 % tolerance
     src[1, 3] = 1.02  # 2 % deeper: inconsistent
-    cfg = FilterConfig(conf_threshold=0.0, min_consistent=1, sample_mode="nearest")
+    cfg = FilterConfig(
+        conf_threshold=0.0, max_rel_depth_diff=0.01, min_consistent=1, sample_mode="nearest"
+    )
     out = run(ref, [src], [np.eye(4), np.eye(4)], cfg, K_list=[Ki, Ki])
     expected = ref > 0
     expected[1, 3] = False
@@ -43,6 +47,40 @@ def test_identical_cameras_hand_computed():
     np.testing.assert_array_equal(out["num_consistent"].numpy(), expected.astype(int))
     avg = np.where(expected, (ref + src) / 2, 0.0)
     np.testing.assert_allclose(out["depth"].numpy(), avg, rtol=1e-6)
+
+
+def test_tight_level_two_close_views_suffice():
+    # identity cameras, ref depth 2 at 4 pixels; three sources deeper by these fractions:
+    Ki = np.eye(3)
+    ref = np.full((1, 4), 2.0)
+    rel = np.array(
+        [
+            [0.001, 0.002, 0.020],  # two within the tight 0.25 %, one off: kept by the tight level
+            [0.001, 0.004, 0.020],  # one tight, one loose, one off: 1 tight, 2 loose: dropped
+            [0.004, 0.004, 0.004],  # three within the loose 0.5 %: kept by the base level
+            [0.001, 0.020, 0.020],  # one tight only: dropped
+        ]
+    )
+    srcs = [ref * (1 + rel[:, k][None, :]) for k in range(3)]
+    Ts = [np.eye(4)] * 4
+    cfg = FilterConfig(
+        conf_threshold=0.0,
+        max_rel_depth_diff=0.005,
+        min_consistent=3,
+        tight_consistent=2,
+        tight_factor=0.5,
+        sample_mode="nearest",
+    )
+    out = run(ref, srcs, Ts, cfg, K_list=[Ki] * 4)
+    np.testing.assert_array_equal(out["mask"].numpy()[0], [True, False, True, False])
+    np.testing.assert_array_equal(out["num_consistent"].numpy()[0], [2, 2, 3, 1])
+    np.testing.assert_array_equal(out["num_tight"].numpy()[0], [2, 1, 0, 1])
+    # the kept depth averages the reference with every source within the loose thresholds
+    ok = rel < 0.005
+    avg = 2.0 * (1 + (ok * (1 + rel)).sum(1)) / (1 + ok.sum(1))
+    np.testing.assert_allclose(out["depth"].numpy()[0, [0, 2]], avg[[0, 2]], rtol=1e-6)
+    off = run(ref, srcs, Ts, replace(cfg, tight_consistent=0), K_list=[Ki] * 4)
+    np.testing.assert_array_equal(off["mask"].numpy()[0], [False, False, True, False])
 
 
 def test_photometric_threshold():
@@ -127,13 +165,19 @@ def test_plane_perturbed_fails():
 def test_min_consistent_clamped_to_number_of_sources():
     ref = np.full((3, 4), 2.0)
     eye = [np.eye(4)] * 3
-    cfg = FilterConfig(conf_threshold=0.0, min_consistent=3, sample_mode="nearest")
+    cfg = FilterConfig(
+        conf_threshold=0.0, min_consistent=3, tight_consistent=0, sample_mode="nearest"
+    )
     out = run(ref, [ref, ref], eye, cfg, K_list=[np.eye(3)] * 3)  # 2 sources: need 2
     assert out["mask"].all()
     out = run(ref, [ref, ref * 1.5], eye, cfg, K_list=[np.eye(3)] * 3)  # only 1 agrees
     assert not out["mask"].any()
     three = run(ref, [ref, ref, ref * 1.5], [np.eye(4)] * 4, cfg, K_list=[np.eye(3)] * 4)
     assert not three["mask"].any()  # 3 sources, 2 agree < 3
+    tight = run(ref, [ref, ref, ref * 1.5], [np.eye(4)] * 4, replace(cfg, tight_consistent=2))
+    assert tight["mask"].all()  # ... unless 2 closely agreeing views suffice
+    one = run(ref, [ref, ref * 1.5], eye, replace(cfg, tight_consistent=2), K_list=[np.eye(3)] * 3)
+    assert not one["mask"].any()  # 2 sources: need min(2, 2) tight ones, only 1 agrees
 
 
 def test_invalid_depths_never_kept():
@@ -174,8 +218,12 @@ def test_filter_view_with_different_source_size():
 
 def test_presets_thresholds():
     assert preset("default").filter.max_reproj_error == 1.0
-    assert preset("default").filter.max_rel_depth_diff == 0.01
+    assert preset("default").filter.max_rel_depth_diff == 0.005
     assert preset("default").filter.min_consistent == 3
+    assert preset("default").filter.tight_consistent == 2
+    assert preset("default").filter.tight_factor == 0.5
+    assert preset("fast").filter.max_rel_depth_diff == 0.01
+    assert preset("strict").filter.tight_consistent == 0
     assert preset("strict").filter.max_reproj_error == 0.3
     assert preset("strict").filter.max_rel_depth_diff == 0.001
 
