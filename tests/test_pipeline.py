@@ -47,18 +47,23 @@ class _OneViewWrong(PlanePredictor):
 
 
 @pytest.mark.parametrize(
-    "wrong_view, min_consistent, check_sources, view0_kept",
+    "wrong_view, min_consistent, check_sources, tight, view0_kept",
     [
-        (1, 3, 3, False),  # depth sources 1, 2, 3 with 1 wrong: only 2 agree
-        (1, 3, 4, True),  # view 4 checks too and confirms: 2, 3, 4 agree
-        (4, 4, 4, True),  # an extra checking view never raises the bar: 3 sources are enough
+        (1, 3, 3, 0, False),  # depth sources 1, 2, 3 with 1 wrong: only 2 agree
+        (1, 3, 4, 0, True),  # view 4 checks too and confirms: 2, 3, 4 agree
+        (4, 4, 4, 0, True),  # an extra checking view never raises the bar: 3 sources are enough
+        (1, 3, 3, 2, True),  # the 2 that agree do so exactly: the tight level keeps the pixels
     ],
 )
 def test_filter_checks_with_more_views_than_the_depth_sources(
-    scene, tmp_path, wrong_view, min_consistent, check_sources, view0_kept
+    scene, tmp_path, wrong_view, min_consistent, check_sources, tight, view0_kept
 ):
     config = preset("default").with_overrides(
-        num_src=3, max_size=48, min_consistent=min_consistent, check_sources=check_sources
+        num_src=3,
+        max_size=48,
+        min_consistent=min_consistent,
+        check_sources=check_sources,
+        tight_consistent=tight,
     )
     pred = _OneViewWrong(scene["normal"], scene["offset"], wrong=wrong_view + 1)
     summary = _run(scene, tmp_path, pred, config)
