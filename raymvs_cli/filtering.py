@@ -174,7 +174,8 @@ def filter_depth(
     count_tight = torch.zeros(H, W, dtype=torch.int64)
     depth_sum = d_ref.clone()
     tol = d_ref * config.max_rel_depth_diff  # (H, W) depth tolerance
-    tight = config.tight_factor
+    tight_err = config.tight_factor * config.max_reproj_error
+    tight_tol = tol * config.tight_factor
     for src_depth, K_s, T_s in zip(src_depths, src_Ks, src_cam_from_worlds, strict=True):
         src_from_ref = T_s.double() @ T_ref_inv
         err, reproj_depth, _ = reproject_source(
@@ -185,7 +186,7 @@ def filter_depth(
         ok = (err < config.max_reproj_error).logical_and_(diff < tol)
         count += ok
         if config.tight_consistent:
-            count_tight += (err < tight * config.max_reproj_error).logical_and_(diff < tight * tol)
+            count_tight += (err < tight_err).logical_and_(diff < tight_tol)
         depth_sum += reproj_depth.masked_fill_(~ok, 0.0)
     need = min(config.min_consistent, S) if required is None else required
     need = max(1, need)  # no source: nothing is verified
