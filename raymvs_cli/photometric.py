@@ -39,8 +39,10 @@ class RefineOptions:
 
     half_range: float = 1.5
     """Search depth d +- half_range coarse intervals."""
-    samples: int = 13
-    """Depths tried per pixel (odd: the network's depth is one of them)."""
+    samples: int = 19
+    """Depths tried per pixel (odd: the network's depth is one of them). 19 rather than 13
+    (session 10, benchmarks/RESULTS.md): held-out 49-view clouds 1.179 -> 1.154 and 1.091 ->
+    1.052 mm overall (seeds 103, 104, GT cameras), 25 no better, for ~0.25 s more per view."""
     radius: int = 3
     """NCC window radius in pixels (7x7 at 3)."""
     top: int = 2
