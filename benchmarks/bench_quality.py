@@ -42,7 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -220,7 +220,7 @@ def evaluate_clouds(
     scores (see the module docstring)."""
     from raymvs_cli.errors import RaymvsError
     from raymvs_cli.evaluation.align import apply_similarity
-    from raymvs_cli.evaluation.cloud import evaluate_cloud
+    from raymvs_cli.evaluation.cloud import evaluate_cloud, summarize_distances
     from raymvs_cli.io.ply import read_ply
 
     gt_xyz = read_ply(scene_dir / "gt" / "points.ply")["xyz"]
@@ -257,8 +257,13 @@ def evaluate_clouds(
                 out[mode] = {**entry, "error": f"alignment failed: {exc}"}
                 continue
             xyz = apply_similarity(xyz, T)
-        entry["cloud"] = evaluate_cloud(xyz, gt_xyz, bbox, **CLOUD)
-        entry["cloud_objects"] = evaluate_cloud(xyz, gt_xyz, bbox, gt_mask_fn=above_table, **CLOUD)
+        entry["cloud"], dist = evaluate_cloud(xyz, gt_xyz, bbox, return_distances=True, **CLOUD)
+        # the same distances, completeness over the GT points above the table only
+        objects = replace(dist, gt_used=dist.gt_used & above_table(dist.gt_xyz))
+        entry["cloud_objects"] = {
+            **summarize_distances(objects, CLOUD["thresholds"], CLOUD["max_dist"]),
+            "downsample": CLOUD["downsample"],
+        }
         out[mode] = entry
     gt_c, sfm_c = (out.get(m, {}).get("cloud") for m in MODES)
     if gt_c and sfm_c:
