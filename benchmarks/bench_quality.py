@@ -132,10 +132,11 @@ def evaluate_depth(
     ray_stride: int = 1,
     num_depth: int | None = None,
     photo_refine: dict[str, Any] | None = None,
+    depth_spacing: str | None = None,
 ):
     """Per reference view: depth_metrics of the coarse / final / SDF depth (and of the
     photometrically refined one with ``photo_refine``), and the time (every pixel refined;
-    ``ray_stride`` > 1 as the presets; ``num_depth`` coarse planes)."""
+    ``ray_stride`` > 1 as the presets; ``num_depth`` coarse planes with ``depth_spacing``)."""
     from raymvs_cli.depth import load_image, network_size
     from raymvs_cli.inference import predict_depth
     from raymvs_cli.io.pfm import read_pfm
@@ -164,6 +165,7 @@ def evaluate_depth(
             ray_stride=ray_stride,
             num_depth=num_depth,
             photo_refine=photo_refine,
+            depth_spacing=depth_spacing,
         )
         seconds = time.perf_counter() - t0
         gt = read_pfm(scene.gt_depth_paths[ref]).astype(np.float64)
@@ -406,6 +408,7 @@ def main() -> None:
                 args.max_size,
                 config.depth.ray_stride,
                 photo_refine=predictor_options(config).get("photo_refine"),
+                depth_spacing=config.depth.depth_spacing,
             )
             clouds.append({"seed": seed, **evaluate_clouds(model, scene_dir, config, modes)})
     depth = {

@@ -6,12 +6,14 @@ Usage::
                                        [--ref-views 3] [--depth-views 5]
                                        [--real ../shared/data/templeSR ...] [--real-refs 4]
                                        [--ray-strides 1 2] [--num-depth 48 96] [--photo]
+                                       [--spacing trained|depth|inverse|log]
                                        [--threads 2] [--out JSON]
 
 For each weights file (default: the shipped weights), each ray stride (default 1: every pixel
 refined; 2: the presets' stride-2 ray stage) and each number of coarse depth planes (default: as
-trained), at the full image size (``predict_depth``; with ``--photo`` also the photometrically
-refined depth, ``DepthConfig``'s default refinement, as the "photo" row):
+trained; ``--spacing`` sets their spacing, default as trained), at the full image size
+(``predict_depth``; with ``--photo`` also the photometrically refined depth, ``DepthConfig``'s
+default refinement, as the "photo" row):
 
 (a) held-out synthetic scenes (``bench_quality``'s scenes: test textures, millimetres): coarse,
     final and SDF depth against the exact GT depth, pixel-weighted over ``--ref-views`` reference
@@ -71,6 +73,7 @@ def evaluate_real(
     ray_stride: int = 1,
     num_depth: int | None = None,
     photo_refine: dict[str, Any] | None = None,
+    depth_spacing: str | None = None,
 ) -> list[dict[str, Any]]:
     """Per reference view: relative depth error at the view's sparse points."""
     from raymvs_cli.config import ViewSelectionConfig
@@ -102,6 +105,7 @@ def evaluate_real(
             ray_stride=ray_stride,
             num_depth=num_depth,
             photo_refine=photo_refine,
+            depth_spacing=depth_spacing,
         )
         seconds = time.perf_counter() - t0
         uv, z = sparse_points_in_view(xyz, visibility[ref], v)
@@ -152,6 +156,12 @@ def parse_args() -> argparse.Namespace:
         help="coarse depth planes at inference (0: as trained)",
     )
     ap.add_argument(
+        "--spacing",
+        choices=("trained", "depth", "inverse", "log"),
+        default="trained",
+        help="spacing of the coarse depth planes (trained: as the weights were trained)",
+    )
+    ap.add_argument(
         "--photo", action="store_true", help="also the photometrically refined depth ('photo')"
     )
     ap.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads (2)")
@@ -174,6 +184,7 @@ def main() -> None:
 
     photo = DepthConfig().refine_options() if args.photo else None
     photo = photo.to_dict() if photo else None
+    spacing = None if args.spacing == "trained" else args.spacing
     keys = {**DEPTH_KEYS, "photo": "depth"} if photo else DEPTH_KEYS
 
     runs = [(w, s, d) for w in args.weights for s in args.ray_strides for d in args.num_depth]
@@ -185,11 +196,19 @@ def main() -> None:
         for seed in args.seeds:
             scene_dir = cached_scene(seed, synth_config(args.views, 640, 512))
             synth += evaluate_depth(
-                model, scene_dir, args.ref_views, args.depth_views, None, stride, num_depth, photo
+                model,
+                scene_dir,
+                args.ref_views,
+                args.depth_views,
+                None,
+                stride,
+                num_depth,
+                photo,
+                spacing,
             )
         real = {
             str(p): evaluate_real(
-                model, p, args.real_refs, args.depth_views, stride, num_depth, photo
+                model, p, args.real_refs, args.depth_views, stride, num_depth, photo, spacing
             )
             for p in args.real
         }
@@ -199,6 +218,7 @@ def main() -> None:
                 "ray_stride": stride,
                 "num_depth": num_depth or model.config.num_depth,
                 "photo_refine": photo,
+                "depth_spacing": spacing or model.config.depth_spacing,
                 "synthetic": {
                     k: merge_depth_metrics([v["metrics"][k] for v in synth]) for k in keys
                 }

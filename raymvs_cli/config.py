@@ -26,6 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+from .models.config import DEPTH_SPACINGS
 from .photometric import RefineOptions
 
 _CAMERA_MODES = ("auto", "per_image", "per_folder", "single")
@@ -197,6 +198,13 @@ class DepthConfig(_Overridable):
     cameras) while the depth stage took 30 % longer, so it is off by default."""
     max_num_depth: int = 96
     """Upper bound of the planes chosen by ``max_rel_interval``."""
+    depth_spacing: str | None = "inverse"
+    """Spacing of the coarse depth planes over a view's range: "log" (each interval the same
+    fraction of its depth: scale-free), "inverse" (uniform in 1/depth), "depth" (uniform), or
+    None: as the weights were trained (the shipped ones: "depth"). The photometric refinement
+    searches a fixed number of intervals, so near surfaces in a wide range (a table top in
+    front, a floor far behind) get a search as fine, relative to their depth, as far ones.
+    SPACING_MEASURED"""
     photo_refine: bool = True
     """Refine the network's depth by a normalised cross-correlation search along each ray
     (raymvs_cli/photometric.py): where the photos show texture and agree, the depth moves to
@@ -226,6 +234,11 @@ class DepthConfig(_Overridable):
             raise ValueError(
                 f"DepthConfig.max_num_depth must be a positive multiple of 4, got "
                 f"{self.max_num_depth}"
+            )
+        if self.depth_spacing is not None and self.depth_spacing not in DEPTH_SPACINGS:
+            raise ValueError(
+                f"DepthConfig.depth_spacing must be one of {', '.join(DEPTH_SPACINGS)} (or none), "
+                f"got {self.depth_spacing!r}"
             )
         if self.max_size < 16:
             raise ValueError(f"DepthConfig.max_size must be >= 16, got {self.max_size}")

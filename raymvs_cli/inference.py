@@ -60,6 +60,7 @@ def predict_depth(
     max_num_depth: int = 96,
     feature_cache: FeatureCache | None = None,
     photo_refine: RefineOptions | dict[str, Any] | None = None,
+    depth_spacing: str | None = None,
 ) -> dict[str, np.ndarray]:
     """Depth of the reference view (index 0).
 
@@ -84,6 +85,8 @@ def predict_depth(
         photo_refine: refine the network's depth by an NCC search along each ray
             (:mod:`raymvs_cli.photometric`; a :class:`RefineOptions` or its fields as a dict);
             None: the network's depth as it is.
+        depth_spacing: spacing of the coarse depth planes, "depth" or "inverse" (None: as
+            the weights were trained; see RayMVSNet.forward).
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
     "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W); with ``photo_refine``
     also "depth_network" (the depth before refinement), "photo_score" (best NCC) and
@@ -113,13 +116,15 @@ def predict_depth(
             ray_stride=ray_stride,
             num_depth=num_depth,
             feature_cache=feature_cache,
+            depth_spacing=depth_spacing,
         )
     if photo_refine is not None:  # float32, outside autocast
         if not isinstance(photo_refine, RefineOptions):
             photo_refine = RefineOptions(**photo_refine)
         planes = num_depth or model.config.num_depth
         depth = out["depth"].float()
-        interval = hypothesis_interval(depth, dmin, dmax, planes, model.config.depth_spacing)
+        spacing = model.spacing(depth_spacing)
+        interval = hypothesis_interval(depth, dmin, dmax, planes, spacing)
         with torch.inference_mode():
             refined, accepted, score = refine_depth(
                 imgs[0], Kt[0], Tt[0], depth[0], interval[0], photo_refine

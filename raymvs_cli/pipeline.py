@@ -158,8 +158,8 @@ def refine_gate(config: ReconstructConfig) -> float:
 
 def predictor_options(config: ReconstructConfig) -> dict[str, Any]:
     """The ``predict_depth`` keywords a reconstruction uses: the coarse-confidence gate, the
-    ray-stage stride, the depth planes (fixed, or the per-view rule) and the photometric
-    refinement of the preset."""
+    ray-stage stride, the depth planes (fixed, or the per-view rule, and their spacing) and
+    the photometric refinement of the preset."""
     options: dict[str, Any] = {
         "min_confidence": refine_gate(config),
         "ray_stride": config.depth.ray_stride,
@@ -169,6 +169,8 @@ def predictor_options(config: ReconstructConfig) -> dict[str, Any]:
         options["num_depth"] = depth.num_depth
     elif depth.max_rel_interval is not None:
         options.update(max_rel_interval=depth.max_rel_interval, max_num_depth=depth.max_num_depth)
+    if depth.depth_spacing is not None:
+        options["depth_spacing"] = depth.depth_spacing
     refine = depth.refine_options()
     if refine is not None:
         options["photo_refine"] = refine.to_dict()

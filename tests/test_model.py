@@ -306,6 +306,70 @@ def test_num_depth_at_inference_equals_a_model_built_with_it():
         model(images, K, T, dmin, dmax, num_depth=50)
 
 
+@pytest.mark.parametrize("spacing", ["depth", "inverse", "log"])
+def test_depth_spacings_hypotheses_indices_and_intervals_agree(spacing):
+    from raymvs_cli.models.cost_volume import (
+        depth_hypotheses,
+        depth_to_index,
+        hypothesis_interval,
+    )
+
+    dmin, dmax = torch.tensor([100.0], dtype=torch.float64), torch.tensor([1500.0]).double()
+    hyp = depth_hypotheses(dmin, dmax, 48, spacing)
+    assert hyp.shape == (1, 48) and bool((hyp.diff() > 0).all())
+    torch.testing.assert_close(hyp[:, [0, -1]], torch.tensor([[100.0, 1500.0]]).double())
+    torch.testing.assert_close(
+        depth_to_index(hyp, dmin, dmax, 48, spacing)[0], torch.arange(48.0).double()
+    )
+    # the interval is the local plane spacing (the derivative of depth by plane index):
+    # central differences of 100x finer planes, scaled back, at the 46 inner planes
+    fine = depth_hypotheses(dmin, dmax, 47 * 100 + 1, spacing)[0]
+    at = torch.arange(1, 47) * 100
+    central = (fine[at + 1] - fine[at - 1]) / 2 * 100
+    interval = hypothesis_interval(hyp[:, 1:-1], dmin, dmax, 48, spacing)[0]
+    torch.testing.assert_close(interval, central, rtol=1e-4, atol=0)
+    # scale-free: the same planes in other units
+    torch.testing.assert_close(depth_hypotheses(dmin / 1000, dmax / 1000, 48, spacing), hyp / 1000)
+    if spacing == "log":  # every interval the same fraction of its depth
+        ratio = hyp[:, 1:] / hyp[:, :-1]
+        torch.testing.assert_close(ratio, ratio[:, :1].expand_as(ratio))
+
+
+def test_depth_spacing_is_an_inference_time_choice():
+    torch.manual_seed(0)
+    model = RayMVSNet().eval()  # trained ("depth") spacing in its config
+    as_log = RayMVSNet(ModelConfig().with_overrides(depth_spacing="log")).eval()
+    as_log.load_state_dict(model.state_dict())
+    images, K, T, dmin, dmax = toy_batch(H=32, W=48)
+    with torch.inference_mode():
+        override = model(images, K, T, dmin, dmax, ray_stride=2, depth_spacing="log")
+        configured = as_log(images, K, T, dmin, dmax, ray_stride=2)
+        trained = model(images, K, T, dmin, dmax, ray_stride=2)
+    for key in ("depth", "coarse_depth", "ray_start", "ray_end", "confidence"):
+        torch.testing.assert_close(override[key], configured[key], equal_nan=True)
+    assert not torch.allclose(override["coarse_depth"], trained["coarse_depth"])
+    with pytest.raises(ValueError, match="depth_spacing"):
+        model(images, K, T, dmin, dmax, depth_spacing="linear")
+
+
+def test_predict_depth_refines_in_intervals_of_the_chosen_spacing():
+    from raymvs_cli.inference import predict_depth
+
+    torch.manual_seed(0)
+    model = RayMVSNet().eval()
+    images, K, T, _, _ = toy_batch(H=32, W=48)
+    args = (model, images[0], K[0], T[0], 3.0, 7.0)
+    uniform = predict_depth(*args, ray_stride=2)
+    log = predict_depth(*args, ray_stride=2, depth_spacing="log")
+    # the ray stage samples +- a fixed number of local intervals: d ln(7/3) / 47 vs 4 / 47
+    for out, interval in ((uniform, lambda d: 4 / 47), (log, lambda d: d * np.log(7 / 3) / 47)):
+        span = out["ray_end"] - out["ray_start"]
+        centre = (out["ray_end"] + out["ray_start"]) / 2
+        ok = np.isfinite(span) & (out["ray_start"] > 3 * 1e-3 + 1e-6)
+        expected = 2 * model.config.sample_half_range * interval(centre[ok])
+        np.testing.assert_allclose(span[ok], expected, rtol=0.02)
+
+
 def test_planes_for_range_is_scale_free_and_clamped():
     from raymvs_cli.inference import planes_for_range
 

@@ -46,12 +46,15 @@ def test_settings_from_text_take_each_fields_type():
             "save_png=off",
             "sample_mode=nearest",
             "max_rel_interval=0.01",
+            "depth_spacing=inverse",
         ]
     )
     assert cfg.filter.max_reproj_error == 2.0 and isinstance(cfg.filter.max_reproj_error, float)
     assert cfg.filter.min_consistent == 2 and isinstance(cfg.filter.min_consistent, int)
     assert cfg.sfm.guided_matching is None and cfg.depth.save_png is False
     assert cfg.filter.sample_mode == "nearest" and cfg.depth.max_rel_interval == 0.01
+    assert cfg.depth.depth_spacing == "inverse"
+    assert preset("default").with_settings(["depth_spacing=none"]).depth.depth_spacing is None
     assert preset("default").with_settings([]) == preset("default")
 
 
@@ -68,6 +71,7 @@ def test_settings_from_text_take_each_fields_type():
         ("save_png=maybe", "save_png must be true or false"),
         ("max_reproj_error=-1", "thresholds must be positive"),
         ("sample_mode=cubic", "sample_mode must be one of"),
+        ("depth_spacing=linear", "depth_spacing must be one of depth, inverse, log"),
         ("camera_mode=", "camera_mode must not be empty"),
     ],
 )
@@ -75,3 +79,13 @@ def test_bad_settings_are_one_line_errors(text, message):
     with pytest.raises(ValueError, match=message) as info:
         preset("default").with_settings([text])
     assert "\n" not in str(info.value)
+
+
+def test_predictor_options_carry_the_depth_spacing():
+    from raymvs_cli.pipeline import predictor_options
+
+    default = preset("default")
+    assert predictor_options(default)["depth_spacing"] == default.depth.depth_spacing
+    assert "depth_spacing" not in predictor_options(
+        default.with_settings(["depth_spacing=none"])  # as the weights were trained
+    )

@@ -183,9 +183,10 @@ def command(
         max_size=max_size, num_src=num_src, photo_refine=photo_refine
     )
     refine = config.depth.refine_options()
-    predictor = default_predictor(
-        weights, dev, **({"photo_refine": refine.to_dict()} if refine else {})
-    )
+    options: dict = {"depth_spacing": config.depth.depth_spacing}
+    if refine is not None:
+        options["photo_refine"] = refine.to_dict()
+    predictor = default_predictor(weights, dev, **options)
 
     kind = kind_of_source(source)
     if kind == "work":

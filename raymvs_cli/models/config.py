@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 RAY_MODELS = ("lstm", "transformer", "avgpool", "maxpool")
-DEPTH_SPACINGS = ("depth", "inverse")
+DEPTH_SPACINGS = ("depth", "inverse", "log")
 
 
 @dataclass(frozen=True)

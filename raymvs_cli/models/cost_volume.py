@@ -29,6 +29,8 @@ def depth_hypotheses(
     dmin, dmax = depth_min[:, None], depth_max[:, None]
     if spacing == "inverse":
         return 1.0 / (1.0 / dmin + t * (1.0 / dmax - 1.0 / dmin))
+    if spacing == "log":
+        return dmin * (dmax / dmin) ** t
     return dmin + t * (dmax - dmin)
 
 
@@ -40,6 +42,8 @@ def depth_to_index(
     dmin, dmax = depth_min.reshape(shape), depth_max.reshape(shape)
     if spacing == "inverse":
         t = (1.0 / depth.clamp(min=1e-12) - 1.0 / dmin) / (1.0 / dmax - 1.0 / dmin)
+    elif spacing == "log":
+        t = torch.log(depth.clamp(min=1e-12) / dmin) / torch.log(dmax / dmin)
     else:
         t = (depth - dmin) / (dmax - dmin)
     return t * (num - 1)
@@ -53,6 +57,8 @@ def hypothesis_interval(
     dmin, dmax = depth_min.reshape(shape), depth_max.reshape(shape)
     if spacing == "inverse":
         return depth.square() * (1.0 / dmin - 1.0 / dmax) / (num - 1)
+    if spacing == "log":
+        return depth * torch.log(dmax / dmin) / (num - 1)
     return ((dmax - dmin) / (num - 1)).expand_as(depth)
 
 

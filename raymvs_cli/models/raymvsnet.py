@@ -25,7 +25,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..geometry import fetch_point_features, pixel_grid
-from .config import ModelConfig
+from .config import DEPTH_SPACINGS, ModelConfig
 from .cost_volume import (
     CostVolume,
     UNet3D,
@@ -124,6 +124,18 @@ class RayMVSNet(nn.Module):
         out = self.feature_net(images.flatten(0, 1))
         return {k: v.unflatten(0, (B, V)) for k, v in out.items()}
 
+    def spacing(self, depth_spacing: str | None = None) -> str:
+        """The depth planes' spacing: ``depth_spacing`` ("depth" or "inverse", an inference-time
+        override: the cost volume and the ray stage work in units of the local plane interval,
+        whatever the spacing) or, None, the config's (as trained)."""
+        if depth_spacing is None:
+            return self.config.depth_spacing
+        if depth_spacing not in DEPTH_SPACINGS:
+            raise ValueError(
+                f"depth_spacing must be one of {DEPTH_SPACINGS}, got {depth_spacing!r}"
+            )
+        return depth_spacing
+
     def coarse_stage(
         self,
         quarter: torch.Tensor,
@@ -132,16 +144,18 @@ class RayMVSNet(nn.Module):
         depth_min: torch.Tensor,
         depth_max: torch.Tensor,
         num_depth: int | None = None,
+        depth_spacing: str | None = None,
     ) -> dict[str, torch.Tensor]:
         """quarter (B, V, C, h, w); K (B, V, 3, 3) full-res; -> coarse maps (B, h, w), "prob"
         (B, D, h, w), "volume" = F^V (B, C_v, D, h, w), "hypotheses" (B, D). ``num_depth``
         overrides the config's number of depth planes D (inference only: the 3D U-Net is
-        convolutional in depth, and the ray stage reads D from "hypotheses")."""
+        convolutional in depth, and the ray stage reads D from "hypotheses"); likewise
+        ``depth_spacing`` the planes' spacing (see :meth:`spacing`)."""
         cfg = self.config
         D = cfg.num_depth if num_depth is None else int(num_depth)
         if D < 4 or D % 4:
             raise ValueError(f"num_depth must be a positive multiple of 4, got {D}")
-        hyp = depth_hypotheses(depth_min, depth_max, D, cfg.depth_spacing)
+        hyp = depth_hypotheses(depth_min, depth_max, D, self.spacing(depth_spacing))
         with self._geometry(quarter):
             q = self._geo(quarter)
             cost = self.cost_volume(q, quarter_intrinsics(K), cam_from_world, hyp.to(q.dtype))
@@ -162,6 +176,7 @@ class RayMVSNet(nn.Module):
         uv: torch.Tensor,
         coarse_noise: float = 0.0,
         center: torch.Tensor | None = None,
+        depth_spacing: str | None = None,
     ) -> dict[str, torch.Tensor]:
         """Ray-based 1D implicit field for the reference rays through pixels ``uv``.
 
@@ -175,6 +190,7 @@ class RayMVSNet(nn.Module):
             center: optional (B, R) sampling centres replacing the coarse depth where finite
                 (training curriculum: centres near the GT depth, so the ray stage learns while
                 the coarse stage is still poor).
+            depth_spacing: the spacing ``coarse`` was computed with (see :meth:`spacing`).
         Returns (each (B, R) unless noted): "depth" (from l), "depth_sdf" (zero crossing of the
         SDF), "l", "sdf" (B, R, K) or absent, "ray_start", "ray_end", "coarse_depth",
         "coarse_confidence", "interval", "confidence".
@@ -188,7 +204,8 @@ class RayMVSNet(nn.Module):
         d_c = d_c.detach()
         d_coarse = d_c
         D = coarse["hypotheses"].shape[1]
-        interval = hypothesis_interval(d_c, depth_min, depth_max, D, cfg.depth_spacing)
+        spacing = self.spacing(depth_spacing)
+        interval = hypothesis_interval(d_c, depth_min, depth_max, D, spacing)
         if coarse_noise > 0:
             d_c = d_c + torch.randn_like(d_c) * coarse_noise * interval
         if center is not None:
@@ -213,7 +230,7 @@ class RayMVSNet(nn.Module):
         if cfg.use_volume_feature:
             vol = coarse["volume"]
             D, h, w = vol.shape[2:]
-            zi = depth_to_index(depths, depth_min, depth_max, D, cfg.depth_spacing)
+            zi = depth_to_index(depths, depth_min, depth_max, D, spacing)
             gx = 2 * (uv[..., 0] / QUARTER) / max(w - 1, 1) - 1
             gy = 2 * (uv[..., 1] / QUARTER) / max(h - 1, 1) - 1
             gz = 2 * zi / max(D - 1, 1) - 1
@@ -308,6 +325,7 @@ class RayMVSNet(nn.Module):
         ray_stride: int = 1,
         num_depth: int | None = None,
         feature_cache: FeatureCache | None = None,
+        depth_spacing: str | None = None,
     ) -> dict[str, torch.Tensor]:
         """Depth of the reference view (index 0).
 
@@ -333,6 +351,8 @@ class RayMVSNet(nn.Module):
                 finer.
             feature_cache: reuse the 2D U-Net features of images seen in earlier calls (a
                 reconstruction passes each image ~5 times, as reference and as source).
+            depth_spacing: spacing of the depth planes, "depth" (uniform) or "inverse" (None:
+                the config's, as trained); an inference-time choice like ``num_depth``.
         Returns:
             coarse maps at 1/4 resolution: "coarse_depth", "coarse_confidence", "coarse_std"
             (B, ceil(H/4), ceil(W/4)); and per ray (B, R) or per pixel (B, H, W): "depth",
@@ -351,8 +371,9 @@ class RayMVSNet(nn.Module):
             feats = self.extract_features(images)
         else:
             feats = feature_cache.features(self, images)
+        spacing = self.spacing(depth_spacing)
         coarse = self.coarse_stage(
-            feats["quarter"], K, cam_from_world, depth_min, depth_max, num_depth
+            feats["quarter"], K, cam_from_world, depth_min, depth_max, num_depth, spacing
         )
         hq, wq = -(-H // QUARTER), -(-W // QUARTER)
         out = {
@@ -364,7 +385,15 @@ class RayMVSNet(nn.Module):
         if rays is not None:
             uv = torch.stack([rays % W, torch.div(rays, W, rounding_mode="floor")], -1)
             ray_out = self.ray_stage(
-                full, K, cam_from_world, coarse, depth_min, depth_max, uv.to(K.dtype), coarse_noise
+                full,
+                K,
+                cam_from_world,
+                coarse,
+                depth_min,
+                depth_max,
+                uv.to(K.dtype),
+                coarse_noise,
+                depth_spacing=spacing,
             )
             ray_out["coarse_depth_full"] = ray_out.pop("coarse_depth")
             ray_out["coarse_confidence_full"] = ray_out.pop("coarse_confidence")
@@ -396,13 +425,16 @@ class RayMVSNet(nn.Module):
                 depth_max,
                 uv_all[:, s : s + ray_chunk],
                 coarse_noise,
+                depth_spacing=spacing,
             )
             for k, v in part.items():
                 chunks.setdefault(k, []).append(v)
         results = {k: torch.cat(v, 1) for k, v in chunks.items()} if chunks else {}
         if todo is not None:
             D = coarse["hypotheses"].shape[1]
-            results = self._scatter_refined(results, todo, coarse_full, depth_min, depth_max, D)
+            results = self._scatter_refined(
+                results, todo, coarse_full, depth_min, depth_max, D, spacing
+            )
             if ray_stride > 1:
                 results = self._interpolate_refined(results, keep, gate, ray_stride, H, W)
         for k, t in results.items():
@@ -465,10 +497,12 @@ class RayMVSNet(nn.Module):
         depth_min: torch.Tensor,
         depth_max: torch.Tensor,
         num_depth: int,
+        spacing: str,
     ) -> dict[str, torch.Tensor]:
         """Full-image ray-stage outputs (B, H*W[, K]) from the refined pixels ``todo``: the
         others keep the coarse depth and confidence ``coarse_full`` (B, 2, H*W) (see
-        ``min_confidence`` in forward); ``num_depth`` planes set their interval."""
+        ``min_confidence`` in forward); ``num_depth`` planes with ``spacing`` set their
+        interval."""
         cfg = self.config
         B, _, HW = coarse_full.shape
         d_c, conf_c = coarse_full.unbind(1)
@@ -479,7 +513,7 @@ class RayMVSNet(nn.Module):
             "coarse_confidence": conf_c,
             "confidence": conf_c.clamp(0, 1),
             "interval": hypothesis_interval(
-                d_c, depth_min.float(), depth_max.float(), num_depth, cfg.depth_spacing
+                d_c, depth_min.float(), depth_max.float(), num_depth, spacing
             ),
         }
         nan = d_c.new_full((B, HW), float("nan"))
