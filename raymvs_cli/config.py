@@ -199,12 +199,17 @@ class DepthConfig(_Overridable):
     max_num_depth: int = 96
     """Upper bound of the planes chosen by ``max_rel_interval``."""
     depth_spacing: str | None = "inverse"
-    """Spacing of the coarse depth planes over a view's range: "log" (each interval the same
-    fraction of its depth: scale-free), "inverse" (uniform in 1/depth), "depth" (uniform), or
-    None: as the weights were trained (the shipped ones: "depth"). The photometric refinement
-    searches a fixed number of intervals, so near surfaces in a wide range (a table top in
-    front, a floor far behind) get a search as fine, relative to their depth, as far ones.
-    SPACING_MEASURED"""
+    """Spacing of the coarse depth planes over a view's range at inference: "inverse" (uniform
+    in 1/depth: intervals grow with the square of the depth), "log" (each interval the same
+    fraction of its depth), "depth" (uniform), or None: as the weights were trained (the
+    shipped ones: "depth"). The ray stage and the photometric refinement search a fixed number
+    of local intervals, so in a wide range (a table in front, a floor far behind: depth ratios
+    of 5-20 on the synthetic scenes) uniform planes leave the near surfaces a search coarser
+    than their depth can afford. At a range's geometric-mean depth, inverse and uniform planes
+    have the same interval. Measured (session 11, benchmarks/RESULTS.md; four held-out 49-view
+    scenes, GT cameras, overall mm): depth 1.098 / 1.162 / 1.046 / 0.806, inverse 1.082 / 1.124
+    / 0.846 / 0.805, log 1.128 / 1.137 / 0.827 / 0.806 (completeness better, accuracy a
+    little worse on the first two)."""
     photo_refine: bool = True
     """Refine the network's depth by a normalised cross-correlation search along each ray
     (raymvs_cli/photometric.py): where the photos show texture and agree, the depth moves to

@@ -85,7 +85,7 @@ def predict_depth(
         photo_refine: refine the network's depth by an NCC search along each ray
             (:mod:`raymvs_cli.photometric`; a :class:`RefineOptions` or its fields as a dict);
             None: the network's depth as it is.
-        depth_spacing: spacing of the coarse depth planes, "depth" or "inverse" (None: as
+        depth_spacing: spacing of the coarse depth planes, "depth", "inverse" or "log" (None: as
             the weights were trained; see RayMVSNet.forward).
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
     "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W); with ``photo_refine``

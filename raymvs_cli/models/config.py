@@ -22,7 +22,9 @@ class ModelConfig:
     num_depth: int = 48
     """D: fronto-parallel depth hypotheses of the coarse cost volume."""
     depth_spacing: str = "depth"
-    """'depth' = uniform in depth (DTU-like bounded scenes); 'inverse' = uniform in 1/depth."""
+    """Training-time spacing of the planes: 'depth' = uniform in depth (DTU-like bounded
+    scenes); 'inverse' = uniform in 1/depth; 'log' = uniform in log depth. Inference may choose
+    another (RayMVSNet.forward's ``depth_spacing``, DepthConfig.depth_spacing)."""
     volume_channels: int = 8
     """Channels of the regularised volume feature F^V (output of the 3D U-Net)."""
     num_samples: int = 16

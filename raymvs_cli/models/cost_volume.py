@@ -1,8 +1,8 @@
 """Coarse stage: variance cost volume, UNet3D regularisation, soft-argmax depth (paper section 3.1).
 
 Steps:
-1. Depth hypotheses: D fronto-parallel planes over [depth_min, depth_max], uniform in depth (or in
-   inverse depth for unbounded scenes).
+1. Depth hypotheses: D fronto-parallel planes over [depth_min, depth_max], uniform in depth, in
+   inverse depth or in log depth (``spacing``; reconstruct uses inverse depth at inference).
 2. CostVolume: warp every view's 1/4-resolution features onto the planes of the reference
    (homography warp, geometry.homography_warp) and take their variance across views, counting only
    views whose warp lands inside the image.

@@ -125,7 +125,7 @@ class RayMVSNet(nn.Module):
         return {k: v.unflatten(0, (B, V)) for k, v in out.items()}
 
     def spacing(self, depth_spacing: str | None = None) -> str:
-        """The depth planes' spacing: ``depth_spacing`` ("depth" or "inverse", an inference-time
+        """The depth planes' spacing: ``depth_spacing`` (one of DEPTH_SPACINGS, an inference-time
         override: the cost volume and the ray stage work in units of the local plane interval,
         whatever the spacing) or, None, the config's (as trained)."""
         if depth_spacing is None:
@@ -351,8 +351,8 @@ class RayMVSNet(nn.Module):
                 finer.
             feature_cache: reuse the 2D U-Net features of images seen in earlier calls (a
                 reconstruction passes each image ~5 times, as reference and as source).
-            depth_spacing: spacing of the depth planes, "depth" (uniform) or "inverse" (None:
-                the config's, as trained); an inference-time choice like ``num_depth``.
+            depth_spacing: spacing of the depth planes, "depth" (uniform), "inverse" or "log"
+                (None: the config's, as trained); an inference-time choice like ``num_depth``.
         Returns:
             coarse maps at 1/4 resolution: "coarse_depth", "coarse_confidence", "coarse_std"
             (B, ceil(H/4), ceil(W/4)); and per ray (B, R) or per pixel (B, H, W): "depth",
