@@ -12,8 +12,8 @@ Presets (:func:`preset`):
              held-out 49-view scene had 2,989 sparse points and depth ranges that missed 28.8 %
              of its geometry (foreground objects in front of the near end).
     default  1600 px long side, 4 sources, the ray stage on every 3rd pixel and row (its
-             correction interpolated in between), photometric refinement of its depth (19
-             depths within 1.5 coarse intervals, 7x7 NCC, best 2 sources), 1 px / 0.005
+             correction interpolated in between), photometric refinement of its depth (25
+             depths within 2 coarse intervals, 7x7 NCC, best 2 sources), 1 px / 0.005
              relative depth with 3 of 8 checking views agreeing, or 0.5 px / 0.0025 with 2.
              All presets refine photometrically (``photo_refine``).
     strict   the ray stage on every pixel, 0.3 px / 0.001 relative depth, 3 agreeing views
@@ -216,7 +216,7 @@ class DepthConfig(_Overridable):
     the best-matching offset; elsewhere it stays the network's. Measured (benchmarks/RESULTS.md,
     session 9): two held-out 49-view DTU-like scenes' fused clouds (GT cameras) went from
     1.839 to 1.177 and from 1.453 to 1.148 mm overall, for ~0.8 s per 640x512 view (13 depths;
-    19 since session 10, ~1 s)."""
+    25 within 2 intervals since session 11, ~1 s)."""
     photo_range: float = RefineOptions.half_range
     """Photometric refinement: search the network's depth +- this many coarse intervals."""
     photo_samples: int = RefineOptions.samples

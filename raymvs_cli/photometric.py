@@ -37,12 +37,14 @@ _LUMA = (0.299, 0.587, 0.114)
 class RefineOptions:
     """Parameters of :func:`refine_depth` (see the module docstring)."""
 
-    half_range: float = 1.5
-    """Search depth d +- half_range coarse intervals."""
-    samples: int = 19
-    """Depths tried per pixel (odd: the network's depth is one of them). 19 rather than 13
-    (session 10, benchmarks/RESULTS.md): held-out 49-view clouds 1.179 -> 1.154 and 1.091 ->
-    1.052 mm overall (seeds 103, 104, GT cameras), 25 no better, for ~0.25 s more per view."""
+    half_range: float = 2.0
+    """Search depth d +- half_range coarse intervals. 2 rather than 1.5 since the planes are
+    uniform in inverse depth (session 11, benchmarks/RESULTS.md: four held-out 49-view clouds,
+    GT cameras, 1.082 / 1.124 / 0.846 / 0.805 -> 1.028 / 1.086 / 0.853 / 0.797 mm overall
+    with 25 depths; with uniform planes, session 10, +-2 had been worse)."""
+    samples: int = 25
+    """Depths tried per pixel (odd: the network's depth is one of them): 25 over +-2 intervals,
+    a step of 1/6 interval (session 10's 19 over +-1.5: the same step; 13 had been coarser)."""
     radius: int = 3
     """NCC window radius in pixels (7x7 at 3)."""
     top: int = 2
