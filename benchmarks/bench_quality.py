@@ -397,6 +397,7 @@ def main() -> None:
     modes = MODES if args.cameras == "both" else ("gt_cameras",)
 
     depth_views, clouds = [], []
+    options = predictor_options(config)  # the reconstruction's refinement and plane spacing
     for seed in args.seeds:
         with console.status(f"seed {seed}: scene, depth maps, two reconstructions"):
             scene_dir = cached_scene(seed, cfg)
@@ -407,8 +408,8 @@ def main() -> None:
                 args.depth_views,
                 args.max_size,
                 config.depth.ray_stride,
-                photo_refine=predictor_options(config).get("photo_refine"),
-                depth_spacing=config.depth.depth_spacing,
+                photo_refine=options.get("photo_refine"),
+                depth_spacing=options.get("depth_spacing"),
             )
             clouds.append({"seed": seed, **evaluate_clouds(model, scene_dir, config, modes)})
     depth = {
