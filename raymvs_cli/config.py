@@ -12,9 +12,10 @@ Presets (:func:`preset`):
              held-out 49-view scene had 2,989 sparse points and depth ranges that missed 28.8 %
              of its geometry (foreground objects in front of the near end).
     default  1600 px long side, 4 sources, the ray stage on every 3rd pixel and row (its
-             correction interpolated in between), photometric refinement of its depth (25
-             depths within 2 coarse intervals, 7x7 NCC, best 2 sources), 1 px / 0.005
-             relative depth with 3 of 8 checking views agreeing, or 0.5 px / 0.0025 with 2.
+             correction interpolated in between), photometric refinement of its depth (33
+             depths over +-32 px of epipolar shift, 2-6 coarse intervals, 7x7 NCC, best 2
+             sources), 1 px / 0.005 relative depth with 3 of 8 checking views agreeing, or
+             0.5 px / 0.0025 with 2.
              All presets refine photometrically (``photo_refine``).
     strict   the ray stage on every pixel, 0.3 px / 0.001 relative depth, 3 agreeing views
              (no tighter 2-view level), higher confidence threshold, statistical outlier
@@ -216,9 +217,10 @@ class DepthConfig(_Overridable):
     the best-matching offset; elsewhere it stays the network's. Measured (benchmarks/RESULTS.md,
     session 9): two held-out 49-view DTU-like scenes' fused clouds (GT cameras) went from
     1.839 to 1.177 and from 1.453 to 1.148 mm overall, for ~0.8 s per 640x512 view (13 depths;
-    25 within 2 intervals since session 11, ~1 s)."""
+    33 over +-32 px since session 12, ~1.5 s)."""
     photo_range: float = RefineOptions.half_range
-    """Photometric refinement: search the network's depth +- this many coarse intervals."""
+    """Photometric refinement: search the network's depth +- at most this many coarse
+    intervals (exactly so many with ``photo_range_px = 0``)."""
     photo_samples: int = RefineOptions.samples
     """Photometric refinement: depths tried per pixel (odd)."""
     photo_radius: int = RefineOptions.radius
@@ -227,6 +229,16 @@ class DepthConfig(_Overridable):
     """Photometric refinement: a depth's score is the mean NCC of this many best sources."""
     photo_min_ncc: float = RefineOptions.min_ncc
     """Photometric refinement: peaks scoring lower keep the network's depth."""
+    photo_range_px: float = RefineOptions.range_px
+    """Photometric refinement: search +- this many pixels of epipolar shift (each pixel's range
+    in intervals clamped to [``photo_min_range``, ``photo_range``]); 0: +- ``photo_range``
+    intervals everywhere (``--set photo_range_px=0 --set photo_range=2 --set photo_samples=25``
+    is session 11's search)."""
+    photo_min_range: float = RefineOptions.min_range
+    """Photometric refinement: smallest half-range (coarse intervals) with ``photo_range_px``."""
+    photo_prior: float = RefineOptions.prior
+    """Photometric refinement: of the score's peaks, take the one highest after subtracting
+    this times its squared offset (intervals) from the network's depth."""
 
     def __post_init__(self) -> None:
         if self.num_depth is not None and (self.num_depth < 4 or self.num_depth % 4):
@@ -267,6 +279,9 @@ class DepthConfig(_Overridable):
             radius=self.photo_radius,
             top=self.photo_top,
             min_ncc=self.photo_min_ncc,
+            range_px=self.photo_range_px,
+            min_range=self.photo_min_range,
+            prior=self.photo_prior,
         )
 
 

@@ -2,14 +2,19 @@
 
 The network's final depth is precise to a fraction of a coarse interval; on textured surfaces the
 photos themselves pin it down further. For every reference pixel p with depth d(p), ``samples``
-depths d(p) + o * interval(p) are tried, o evenly spaced in [-half_range, +half_range] (coarse
-intervals: scale-free). At each offset o the whole source image is warped into the reference
-through the per-pixel depths d + o * interval, so a window follows the surface the network
-predicted (shifted by o) rather than a fronto-parallel plane; the score of a source is the
-normalised cross-correlation (NCC, invariant to gain and bias) of the grey-level windows of
-radius ``radius`` around p, and the score of the offset the mean of the ``top`` best sources
-(occlusion-robust, as in COLMAP's and Gipuma's photo-consistency). A parabola through the best
-offset and its two neighbours gives the sub-sample peak.
+depths d(p) + o * interval(p) are tried, o evenly spaced in [-h(p), +h(p)] coarse intervals
+(scale-free). The half-range h(p) is set in pixels: ``range_px`` over the distance one interval
+moves p's projection in its most sensitive source, clamped to [``min_range``, ``half_range``]
+(``range_px = 0``: h = ``half_range`` everywhere), so every pixel searches about the same stretch
+of its epipolar lines in the same pixel steps, however wide its view's depth range. At each
+offset the whole source image is warped into the reference through the per-pixel depths
+d + o * interval, so a window follows the surface the network predicted (shifted by o) rather
+than a fronto-parallel plane; the score of a source is the normalised cross-correlation (NCC,
+invariant to gain and bias) of the grey-level windows of radius ``radius`` around p, and the
+score of the offset the mean of the ``top`` best sources (occlusion-robust, as in COLMAP's and
+Gipuma's photo-consistency). A parabola through the best offset and its two neighbours gives the
+sub-sample peak. With ``prior`` > 0 the best offset is the local maximum of the scores whose
+score minus ``prior * o**2`` is highest (off by default: it traded accuracy for completeness).
 
 A pixel takes the refined depth only when the peak is inside the searched range (not at its
 ends), its score is at least ``min_ncc`` and its reference window has texture (standard
@@ -37,14 +42,14 @@ _LUMA = (0.299, 0.587, 0.114)
 class RefineOptions:
     """Parameters of :func:`refine_depth` (see the module docstring)."""
 
-    half_range: float = 2.0
-    """Search depth d +- half_range coarse intervals. 2 rather than 1.5 since the planes are
-    uniform in inverse depth (session 11, benchmarks/RESULTS.md: four held-out 49-view clouds,
-    GT cameras, 1.082 / 1.124 / 0.846 / 0.805 -> 1.028 / 1.086 / 0.853 / 0.797 mm overall
-    with 25 depths; with uniform planes, session 10, +-2 had been worse)."""
-    samples: int = 25
-    """Depths tried per pixel (odd: the network's depth is one of them): 25 over +-2 intervals,
-    a step of 1/6 interval (session 10's 19 over +-1.5: the same step; 13 had been coarser)."""
+    half_range: float = 6.0
+    """Search depth d +- half_range coarse intervals (with ``range_px``: at most so many)."""
+    samples: int = 33
+    """Depths tried per pixel (odd: the network's depth is one of them): 33 over +-32 px, a
+    step of 2 px in the most sensitive source. 49 (4/3 px) measured 0.971 / 0.935 / 0.851 /
+    0.786 mm on the four scenes of ``range_px`` for twice the refinement time (2.7-3.2 against
+    1.4-1.8 s per 640x512 view on 2 cores); a coarse-to-fine search (every other of 49 depths,
+    then the two around the best) lost more (seed 102: 1.007) and saved less."""
     radius: int = 3
     """NCC window radius in pixels (7x7 at 3)."""
     top: int = 2
@@ -53,6 +58,24 @@ class RefineOptions:
     """A peak scoring lower keeps the network's depth."""
     min_std: float = 0.01
     """Reference windows flatter than this (grey levels in [0, 1]) keep the network's depth."""
+    range_px: float = 32.0
+    """When > 0, each pixel searches +- this many pixels of epipolar shift in its most sensitive
+    source: its half-range, in coarse intervals, is ``range_px`` over the pixels one interval
+    moves the projection there, clamped to [``min_range``, ``half_range``] (0: a fixed
+    +- ``half_range`` intervals). One interval moves a projection by 2-14 px between the views of
+    one held-out scene (median per view; depth ranges of ratio 2.5-31), so a fixed number of
+    intervals searched too little of some views and too coarsely in others. Measured (session
+    12, benchmarks/RESULTS.md; four held-out 49-view scenes, GT cameras, overall mm): fixed
+    +-2 intervals with 25 depths 1.028 / 1.086 / 0.853 / 0.797, +-4 with 49 0.966 / 0.978 /
+    0.874 / 0.790, +-32 px in [2, 6] intervals with 33 depths 0.987 / 0.940 / 0.856 / 0.793."""
+    min_range: float = 2.0
+    """Smallest half-range (coarse intervals) with ``range_px``: the network's own error is in
+    intervals, so at high resolution (many pixels per interval) the search still covers it."""
+    prior: float = 0.0
+    """The best depth is chosen by its score minus ``prior * o**2`` (o: its offset from the
+    network's depth in coarse intervals), so that of two similar peaks (a repetitive texture)
+    the one nearer the network's depth wins; the sub-sample peak is then fitted to the
+    unpenalised scores."""
 
     def __post_init__(self) -> None:
         if self.samples < 3 or self.samples % 2 == 0:
@@ -63,6 +86,14 @@ class RefineOptions:
             raise ValueError(f"RefineOptions.radius must be >= 1, got {self.radius}")
         if self.top < 1:
             raise ValueError(f"RefineOptions.top must be >= 1, got {self.top}")
+        if self.range_px < 0:
+            raise ValueError(f"RefineOptions.range_px must be >= 0, got {self.range_px}")
+        if self.range_px > 0 and not 0 < self.min_range <= self.half_range:
+            raise ValueError(
+                f"RefineOptions.min_range must be in (0, half_range], got {self.min_range}"
+            )
+        if self.prior < 0:
+            raise ValueError(f"RefineOptions.prior must be >= 0, got {self.prior}")
         if not -1.0 <= self.min_ncc < 1.0:
             raise ValueError(f"RefineOptions.min_ncc must be in [-1, 1), got {self.min_ncc}")
 
@@ -100,6 +131,24 @@ def _window_count(H: int, W: int, radius: int, device: torch.device) -> torch.Te
     ny = (ys + radius).clamp(max=H - 1) - (ys - radius).clamp(min=0) + 1
     nx = (xs + radius).clamp(max=W - 1) - (xs - radius).clamp(min=0) + 1
     return (ny[:, None] * nx[None, :]).float()
+
+
+def _choose_peak(
+    scores: torch.Tensor, offsets: torch.Tensor, prior: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Index (H, W) and score (H, W) of the chosen sample of ``scores`` (n, H, W) at
+    ``offsets`` (intervals, broadcastable to scores): the best score without a prior; with
+    one, the local maximum (interior samples only) whose score minus ``prior * offset**2`` is
+    highest, its score unpenalised, so the prior picks a peak but never moves one. Where no
+    interior sample is a local maximum, index 0 (the caller rejects range ends)."""
+    if not prior:
+        best, kb = scores.max(0)
+        return kb, best
+    peak = torch.zeros_like(scores, dtype=torch.bool)
+    peak[1:-1] = (scores[1:-1] >= scores[:-2]) & (scores[1:-1] >= scores[2:])
+    ranked = torch.where(peak, scores - prior * offsets.square(), torch.full_like(scores, -3.0))
+    kb = ranked.argmax(0)
+    return kb, scores.gather(0, kb[None])[0]
 
 
 def refine_depth(
@@ -155,11 +204,21 @@ def refine_depth(
     scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], device=dev).view(1, 2, 1)
 
     n = options.samples
-    offsets = torch.linspace(-options.half_range, options.half_range, n, device=dev)
+    half = torch.full((H, W), float(options.half_range), device=dev)
+    if options.range_px > 0:
+        # pixels one coarse interval moves the projection, in the most sensitive source
+        q0 = rays * d_safe.reshape(1, 1, H * W) + b
+        z0 = q0[:, 2:].clamp(min=1e-6)
+        duv = (rays[:, :2] * z0 - q0[:, :2] * rays[:, 2:]) / z0.square()
+        ppi = duv.norm(dim=1).amax(0).reshape(H, W) * step_map
+        half = (options.range_px / ppi.clamp(min=1e-6)).clamp(options.min_range, options.half_range)
+    unit = torch.linspace(-1.0, 1.0, n, device=dev)
+    span = half * step_map  # depth change from offset -1 to 0 (or 0 to +1)
     top = min(options.top, S)
-    scores = torch.empty(n, H, W, device=dev)
-    for k in range(n):
-        d = (d_safe + offsets[k] * step_map).reshape(1, 1, H * W)
+
+    def score(t: float) -> torch.Tensor:
+        """(H, W) aggregated NCC at depth d + t * span."""
+        d = (d_safe + t * span).reshape(1, 1, H * W)
         q = rays * d + b  # (S, 3, H*W)
         z = q[:, 2:]
         uv = q[:, :2] / z.clamp(min=1e-6)
@@ -172,9 +231,12 @@ def refine_depth(
         cov = stats[:, 2] - mean_w * mean_r[:, 0]
         ncc = cov / (std_r[:, 0] * var_w.sqrt()).clamp(min=1e-6)
         ncc = torch.where(inside & (var_w > 0.25 * options.min_std**2), ncc, -1.0)
-        scores[k] = ncc.topk(top, 0).values.mean(0) if top < S else ncc.mean(0)
+        return ncc.topk(top, 0).values.mean(0) if top < S else ncc.mean(0)
 
-    best, kb = scores.max(0)
+    scores = torch.empty(n, H, W, device=dev)
+    for k in range(n):
+        scores[k] = score(float(unit[k]))
+    kb, best = _choose_peak(scores, unit.view(n, 1, 1) * half, options.prior)
     kc = kb.clamp(1, n - 2)
     c0 = scores.gather(0, (kc - 1)[None])[0]
     c1 = scores.gather(0, kc[None])[0]
@@ -183,8 +245,7 @@ def refine_depth(
     frac = torch.where(
         curvature < -1e-6, 0.5 * (c0 - c2) / curvature.clamp(max=-1e-6), torch.zeros_like(c1)
     ).clamp(-0.5, 0.5)
-    spacing = 2 * options.half_range / (n - 1)
-    offset = offsets[0] + (kc.float() + frac) * spacing
+    offset = (-1.0 + (kc.float() + frac) * (2.0 / (n - 1))) * half
     accepted = (
         valid
         & (kb > 0)

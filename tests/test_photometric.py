@@ -45,7 +45,7 @@ def scene(flat: bool = False):
 
 def test_refinement_recovers_an_offset_depth_on_a_textured_slanted_plane():
     images, Ks, T, gt = scene()
-    interval = 0.01 * gt  # 1 % of the depth per coarse interval: 3-4 px of disparity per interval
+    interval = 0.01 * gt  # 1 % of the depth per coarse interval (about 0.1 px of disparity)
     start = gt + 0.4 * interval
     depth, accepted, score = refine_depth(images, Ks, T, start, interval, RefineOptions())
     inner = torch.zeros(H, W, dtype=torch.bool)
@@ -85,20 +85,80 @@ def test_refinement_leaves_textureless_masked_and_invalid_pixels_alone():
 def test_a_peak_outside_the_searched_range_is_not_taken():
     images, Ks, T, gt = scene()
     interval = 0.01 * gt
-    start = gt + 2.5 * interval  # the true depth lies beyond the +-1 interval search
-    depth, accepted, _ = refine_depth(images, Ks, T, start, interval, RefineOptions())
+    start = gt + 2.5 * interval  # the true depth lies beyond a fixed +-2 interval search
+    fixed = RefineOptions(half_range=2.0, samples=25, range_px=0.0)
+    depth, accepted, _ = refine_depth(images, Ks, T, start, interval, fixed)
     inner = torch.zeros(H, W, dtype=torch.bool)
     inner[8:-8, 8:-8] = True
     assert accepted[inner].float().mean() < 0.05  # the best score sits at the range's end
-    wider = RefineOptions(half_range=3.0, samples=25)
+    wider = RefineOptions(half_range=3.0, samples=25, range_px=0.0)
     depth, accepted, _ = refine_depth(images, Ks, T, start, interval, wider)
     assert accepted[inner].float().mean() > 0.9
     assert ((depth - gt) / interval)[inner & accepted].abs().median() < 0.05
 
 
+def test_range_in_pixels_sets_each_pixels_half_range():
+    images, Ks, T, gt = scene()
+    interval = 0.01 * gt  # here one interval moves the projection by about 0.1 px
+    start = gt + 2.5 * interval
+    inner = torch.zeros(H, W, dtype=torch.bool)
+    inner[8:-8, 8:-8] = True
+
+    def took(**kw):
+        options = RefineOptions(**{"half_range": 6.0, "samples": 49, **kw})
+        depth, accepted, _ = refine_depth(images, Ks, T, start, interval, options)
+        return accepted[inner].float().mean(), depth
+
+    # +-0.15 px is under 2 intervals: the true depth, 2.5 intervals off, is out of reach
+    assert took(range_px=0.15)[0] < 0.05
+    # +-0.5 px is over 4 intervals: found, as precisely as by a fixed search
+    share, depth = took(range_px=0.5)
+    assert share > 0.9
+    assert ((depth - gt) / interval)[inner].abs().median() < 0.05
+    # the half-range is clamped to [min_range, half_range] intervals
+    assert took(range_px=0.5, half_range=2.0)[0] < 0.05
+    assert took(range_px=0.01, min_range=3.0)[0] > 0.9
+
+
+def test_prior_chooses_between_peaks_without_moving_them():
+    from raymvs_cli.photometric import _choose_peak
+
+    k = torch.arange(21, dtype=torch.float32)
+    offsets = ((k - 10) * 0.5).view(21, 1, 1)  # intervals: the network's depth at sample 10
+    # a peak 4 intervals off (sample 2, 0.92) and a slightly lower one 1 off (sample 12, 0.90)
+    curve = 0.92 - 0.02 * (k - 2).abs()
+    curve = torch.maximum(curve, 0.90 - 0.02 * (k - 12).abs()).view(21, 1, 1)
+    kb, best = _choose_peak(curve, offsets, 0.0)
+    assert int(kb) == 2 and float(best) == pytest.approx(0.92)
+    kb, best = _choose_peak(curve, offsets, 0.01)  # 0.92 - 0.16 < 0.90 - 0.01
+    assert int(kb) == 12 and float(best) == pytest.approx(0.90)  # the score is not penalised
+    # a monotonic curve has no interior peak: index 0, which refine_depth rejects
+    kb, _ = _choose_peak(k.view(21, 1, 1), offsets, 0.01)
+    assert int(kb) == 0
+    # with one peak the prior changes nothing, even a strong one (away from the image borders,
+    # where windows leave the sources and the scores are noisy)
+    images, Ks, T, gt = scene()
+    interval = 0.01 * gt
+    start = gt + 0.4 * interval
+    plain = refine_depth(images, Ks, T, start, interval, RefineOptions())
+    pulled = refine_depth(images, Ks, T, start, interval, RefineOptions(prior=5.0))
+    inner = (slice(8, -8), slice(8, -8))
+    assert plain[1][inner].all()
+    torch.testing.assert_close(pulled[0][inner], plain[0][inner])
+
+
 @pytest.mark.parametrize(
     "bad",
-    [dict(samples=4), dict(samples=1), dict(half_range=0.0), dict(radius=0), dict(top=0)],
+    [
+        dict(samples=4),
+        dict(samples=1),
+        dict(half_range=0.0),
+        dict(radius=0),
+        dict(top=0),
+        dict(prior=-0.1),
+        dict(range_px=-1.0),
+        dict(range_px=4.0, min_range=0.0),
+    ],
 )
 def test_options_are_checked(bad):
     with pytest.raises(ValueError):

@@ -72,6 +72,9 @@ def test_settings_from_text_take_each_fields_type():
         ("max_reproj_error=-1", "thresholds must be positive"),
         ("sample_mode=cubic", "sample_mode must be one of"),
         ("depth_spacing=linear", "depth_spacing must be one of depth, inverse, log"),
+        ("photo_range_px=-1", "range_px must be >= 0"),
+        ("photo_prior=-0.5", "prior must be >= 0"),
+        ("photo_min_range=9", "min_range must be in"),
         ("camera_mode=", "camera_mode must not be empty"),
     ],
 )
@@ -89,3 +92,14 @@ def test_predictor_options_carry_the_depth_spacing():
     assert "depth_spacing" not in predictor_options(
         default.with_settings(["depth_spacing=none"])  # as the weights were trained
     )
+
+
+def test_photometric_search_settings_reach_the_predictor():
+    from raymvs_cli.pipeline import predictor_options
+
+    refine = predictor_options(preset("default"))["photo_refine"]
+    assert refine["range_px"] > 0 and refine["min_range"] <= refine["half_range"]
+    fixed = ["photo_range_px=0", "photo_range=2", "photo_samples=25", "photo_prior=0.01"]
+    refine = predictor_options(preset("default").with_settings(fixed))["photo_refine"]
+    assert refine["range_px"] == 0 and refine["half_range"] == 2.0 and refine["samples"] == 25
+    assert refine["prior"] == 0.01
