@@ -81,7 +81,10 @@ class SfMConfig(_Overridable):
     num_threads: int = -1
     """Threads for COLMAP (-1 = all cores)."""
     seed: int = 0
-    """Random seed for COLMAP's RANSAC and mapper (reproducible runs); -1 = random."""
+    """Random seed for COLMAP's RANSAC and mapper: with a seed (>= 0) the same photos give the
+    same cameras on every run on a machine (images numbered in name order, each pair's RANSAC
+    seeded, the mapper on one thread; without that, runs on one 49-view scene gave cameras
+    0.56 to 1.11 px (median) off the truth). -1: random, and the mapper uses ``num_threads``."""
 
     def __post_init__(self) -> None:
         if self.camera_mode not in _CAMERA_MODES:

@@ -9,6 +9,8 @@ The only module that imports pycolmap. Steps of :func:`run_sfm` (each cached in 
    guided matching on, off, or auto (``guided_matching``; ``matches.done`` records which ran).
 4. Incremental mapping; the model with the most registered images is kept (``sparse/``). In
    auto mode, when images stay unregistered, steps 3-4 run again with guided matching.
+   With ``seed >= 0`` steps 2-4 are reproducible: images are numbered in name order, every
+   pair's RANSAC is seeded and the mapper runs on one thread.
 5. Undistortion to PINHOLE cameras (``dense/images``, ``dense/sparse``), so depth inference
    runs on undistorted photos.
 6. Conversion, once, to :class:`~raymvs_cli.types.View` (COLMAP's principal point is shifted by
@@ -476,6 +478,16 @@ def _extract(database: Path, images_dir: Path, names: list[str], config: SfMConf
     extraction.num_threads = config.num_threads
     extraction.use_gpu = dev == pycolmap.Device.cuda
     extraction.sift.max_num_features = config.max_num_features
+    # images enter the database in name order first: the extractor's threads would otherwise
+    # number them as they finish, and the mapper's choices depend on the image ids
+    pycolmap.Database.open(str(database)).close()
+    pycolmap.import_images(
+        str(database),
+        str(images_dir),
+        _CAMERA_MODES[config.camera_mode],
+        image_names=names,
+        options=reader,
+    )
     pycolmap.extract_features(
         str(database),
         str(images_dir),
@@ -516,14 +528,26 @@ def _match(database: Path, num_images: int, config: SfMConfig, dev, guided: bool
     matching.num_threads = config.num_threads
     matching.use_gpu = dev == pycolmap.Device.cuda
     matching.guided_matching = guided
+    verification = pycolmap.TwoViewGeometryOptions()
+    if config.seed >= 0:  # each pair's RANSAC seeded: the same matches whatever the threads
+        verification.ransac.random_seed = config.seed
     if num_images <= config.exhaustive_max_images:
-        pycolmap.match_exhaustive(str(database), matching_options=matching, device=dev)
+        pycolmap.match_exhaustive(
+            str(database),
+            matching_options=matching,
+            verification_options=verification,
+            device=dev,
+        )
     else:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = config.sequential_overlap
         pairing.quadratic_overlap = True
         pycolmap.match_sequential(
-            str(database), matching_options=matching, pairing_options=pairing, device=dev
+            str(database),
+            matching_options=matching,
+            pairing_options=pairing,
+            verification_options=verification,
+            device=dev,
         )
 
 
@@ -547,6 +571,9 @@ def _map(
     options.num_threads = config.num_threads
     if config.seed >= 0:
         options.random_seed = config.seed
+        # multi-threaded bundle adjustment sums in a varying order, and one flipped decision
+        # (a point kept or not) changes the whole model; on 49 views one thread maps as fast
+        options.num_threads = 1
     registered = [0]
     task = "SfM: registering images"
     progress(task, 0, num_images)

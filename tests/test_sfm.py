@@ -253,3 +253,26 @@ def test_other_sfm_options_rerun_sfm(photos, sfm_run, tmp_path, monkeypatch):
     again = sfm.run_sfm(images, tmp_path, SfMConfig(num_threads=1, max_num_features=2048))
     assert calls == [1] and len(again.views) == 8
     assert '"max_num_features": 2048' in (tmp_path / "sfm" / "options.json").read_text()
+
+
+def test_seeded_sfm_is_reproducible_with_threads(photos, sfm_run, tmp_path):
+    """With a seed, two multi-threaded runs give bit-identical cameras and points: images are
+    numbered in name order (not in the order the extractor's threads finish), each pair's RANSAC
+    is seeded and the mapper runs on one thread."""
+    images, gt_views = photos
+    config = SfMConfig(num_threads=2)
+    a = sfm.run_sfm(images, tmp_path / "a", config)
+    b = sfm.run_sfm(images, tmp_path / "b", config)
+    db = pycolmap.Database.open(str(tmp_path / "a" / "sfm" / "database.db"))
+    try:
+        ids = {img.name: img.image_id for img in db.read_all_images()}
+    finally:
+        db.close()
+    names = sorted(ids)
+    assert [ids[n] for n in names] == sorted(ids.values())
+    assert len(names) == len(gt_views)
+    for va, vb in zip(a.views, b.views, strict=True):
+        assert va.name == vb.name
+        np.testing.assert_array_equal(va.cam_from_world, vb.cam_from_world)
+        np.testing.assert_array_equal(va.K, vb.K)
+    np.testing.assert_array_equal(a.points.xyz, b.points.xyz)
