@@ -276,3 +276,15 @@ def test_seeded_sfm_is_reproducible_with_threads(photos, sfm_run, tmp_path):
         np.testing.assert_array_equal(va.cam_from_world, vb.cam_from_world)
         np.testing.assert_array_equal(va.K, vb.K)
     np.testing.assert_array_equal(a.points.xyz, b.points.xyz)
+
+
+def test_sequential_matching_beyond_exhaustive_max_images(photos, tmp_path, monkeypatch):
+    images, gt_views = photos
+
+    def boom(*args, **kwargs):
+        raise AssertionError("exhaustive matching must not run")
+
+    monkeypatch.setattr(pycolmap, "match_exhaustive", boom)
+    config = CFG.with_overrides(exhaustive_max_images=4, sequential_overlap=3)
+    result = sfm.run_sfm(images, tmp_path / "work", config)
+    assert len(result.views) == len(gt_views) and result.unregistered == []
