@@ -134,10 +134,11 @@ def _window_count(H: int, W: int, radius: int, device: torch.device) -> torch.Te
 
 
 def _choose_peak(
-    scores: torch.Tensor, offsets: torch.Tensor, prior: float
+    scores: torch.Tensor, offsets: torch.Tensor | None, prior: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Index (H, W) and score (H, W) of the chosen sample of ``scores`` (n, H, W) at
-    ``offsets`` (intervals, broadcastable to scores): the best score without a prior; with
+    ``offsets`` (intervals, broadcastable to scores; unused, may be None, without a prior):
+    the best score without a prior; with
     one, the local maximum (interior samples only) whose score minus ``prior * offset**2`` is
     highest, its score unpenalised, so the prior picks a peak but never moves one. Where no
     interior sample is a local maximum, index 0 (the caller rejects range ends)."""
@@ -236,7 +237,9 @@ def refine_depth(
     scores = torch.empty(n, H, W, device=dev)
     for k in range(n):
         scores[k] = score(float(unit[k]))
-    kb, best = _choose_peak(scores, unit.view(n, 1, 1) * half, options.prior)
+    # the (n, H, W) offsets only matter to a prior
+    offsets = unit.view(n, 1, 1) * half if options.prior else None
+    kb, best = _choose_peak(scores, offsets, options.prior)
     kc = kb.clamp(1, n - 2)
     c0 = scores.gather(0, (kc - 1)[None])[0]
     c1 = scores.gather(0, kc[None])[0]

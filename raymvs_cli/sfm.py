@@ -568,12 +568,12 @@ def _map(
     models_dir.mkdir(parents=True)
     options = pycolmap.IncrementalPipelineOptions()
     options.min_model_size = MIN_IMAGES
-    options.num_threads = config.num_threads
+    # with a seed, one thread: multi-threaded bundle adjustment sums in a varying order, and
+    # one flipped decision (a point kept or not) changes the whole model; on 49 views one
+    # thread maps as fast
+    options.num_threads = 1 if config.seed >= 0 else config.num_threads
     if config.seed >= 0:
         options.random_seed = config.seed
-        # multi-threaded bundle adjustment sums in a varying order, and one flipped decision
-        # (a point kept or not) changes the whole model; on 49 views one thread maps as fast
-        options.num_threads = 1
     registered = [0]
     task = "SfM: registering images"
     progress(task, 0, num_images)
