@@ -10,16 +10,15 @@ For each image size a fresh subprocess of this script builds a RayMVSNet (the sh
 or a randomly initialised one when they do not exist yet: speed does not depend on the
 weights), renders ``--views`` photos of a random-texture tilted plane at depth 500-900 (mm)
 seen by a small-baseline rig (reference + sources on a 60 mm circle, all looking at the plane
-centre), runs one warm-up forward pass and then ``--repeat`` timed passes. A timed pass calls
-the model's stages the way ``RayMVSNet.forward`` does:
+centre), runs one warm-up pass and then ``--repeat`` timed passes of
+``models.sparse_rays.predict_full_image`` (every pixel, no gate), split by stage:
 
-1. ``extract_features`` (with the padding to a multiple of 16): the feature net;
+1. ``extract_features``: the feature net;
 2. ``coarse_stage``: cost volume, UNet3D, soft-argmax depth;
 3. ``ray_stage`` over chunks of ``--ray-chunk`` rays plus the assembly of the maps: the ray stage.
 
 Reported per size: parameter count, median seconds per reference view and per stage, peak RSS
-of the subprocess (``ru_maxrss``, so sizes do not pollute each other) and the largest depth
-difference between the staged pass and ``model.forward`` (0 when the staging is faithful).
+of the subprocess (``ru_maxrss``, so sizes do not pollute each other).
 ``--bf16`` times under bfloat16 autocast and also reports the depth difference to an fp32 pass,
 in units of the coarse depth interval. The table goes to stdout, the numbers to ``--out``
 (default ``benchmarks/results/bench_depth.json``, ``bench_depth_quick.json`` with ``--quick``).
@@ -127,49 +126,39 @@ def plane_rig(
 
 # ---- one size, in its own process ------------------------------------------------------------
 def staged_forward(model, images, K, cam_from_world, depth_min, depth_max, ray_chunk: int):
-    """``RayMVSNet.forward`` for all pixels, split into its stages.
+    """``predict_full_image`` for all pixels (no gate, stride 1), timed by stage: the model's
+    ``extract_features`` and ``coarse_stage`` calls are timed where they run, the ray stage is
+    the rest (its chunks and the assembly of the maps).
 
     Args: as ``RayMVSNet.forward`` (images (B, V, 3, H, W), K (B, V, 3, 3), cam_from_world
     (B, V, 4, 4), depth_min / depth_max (B,)).
     Returns: (depth (B, H, W), {"features", "coarse", "ray"} seconds).
     """
-    import torch
-    import torch.nn.functional as F
+    from raymvs_cli.models.sparse_rays import predict_full_image
 
-    from raymvs_cli.geometry import pixel_grid
-    from raymvs_cli.models.raymvsnet import PAD_MULTIPLE
+    spent = {"features": 0.0, "coarse": 0.0}
 
-    B, V, _, H, W = images.shape
-    t0 = time.perf_counter()
-    Hp = -(-H // PAD_MULTIPLE) * PAD_MULTIPLE
-    Wp = -(-W // PAD_MULTIPLE) * PAD_MULTIPLE
-    if (Hp, Wp) != (H, W):
-        padded = F.pad(images.flatten(0, 1), (0, Wp - W, 0, Hp - H), mode="replicate")
-        images = padded.unflatten(0, (B, V))
-    feats = model.extract_features(images)
-    t1 = time.perf_counter()
-    coarse = model.coarse_stage(feats["quarter"], K, cam_from_world, depth_min, depth_max)
-    t2 = time.perf_counter()
-    uv_all = pixel_grid(H, W, images.device, K.dtype).reshape(1, H * W, 2).expand(B, -1, -1)
-    chunks: dict[str, list[torch.Tensor]] = {}
-    for s in range(0, H * W, ray_chunk):
-        part = model.ray_stage(
-            feats["full"],
-            K,
-            cam_from_world,
-            coarse,
-            depth_min,
-            depth_max,
-            uv_all[:, s : s + ray_chunk],
+    def timed(stage, method):
+        def run(*args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                spent[stage] += time.perf_counter() - t
+
+        return run
+
+    model.extract_features = timed("features", model.extract_features)
+    model.coarse_stage = timed("coarse", model.coarse_stage)
+    try:
+        t0 = time.perf_counter()
+        maps = predict_full_image(
+            model, images, K, cam_from_world, depth_min, depth_max, ray_chunk=ray_chunk
         )
-        for k, v in part.items():
-            chunks.setdefault(k, []).append(v)
-    maps = {}
-    for k, v in chunks.items():
-        t = torch.cat(v, 1)
-        maps[k] = t.reshape(B, H, W, -1).permute(0, 3, 1, 2) if k == "sdf" else t.reshape(B, H, W)
-    t3 = time.perf_counter()
-    return maps["depth"], {"features": t1 - t0, "coarse": t2 - t1, "ray": t3 - t2}
+        total = time.perf_counter() - t0
+    finally:
+        del model.extract_features, model.coarse_stage  # back to the class's methods
+    return maps["depth"], {**spent, "ray": total - sum(spent.values())}
 
 
 def max_rss_mib() -> float:
@@ -192,6 +181,7 @@ def measure_size(
     import torch
 
     from raymvs_cli.models.cost_volume import hypothesis_interval
+    from raymvs_cli.models.sparse_rays import predict_full_image
 
     set_threads(threads)
     model, weights_info = load_model(weights)
@@ -209,7 +199,7 @@ def measure_size(
     with torch.inference_mode():
         t0 = time.perf_counter()
         with autocast():
-            ref = model(images, K, T, dmin, dmax, ray_chunk=ray_chunk)["depth"]
+            predict_full_image(model, images, K, T, dmin, dmax, ray_chunk=ray_chunk)
         warmup = time.perf_counter() - t0
         runs, depth = [], None
         for _ in range(repeat):
@@ -217,7 +207,6 @@ def measure_size(
                 depth, stages = staged_forward(model, images, K, T, dmin, dmax, ray_chunk)
             runs.append({**stages, "total": sum(stages.values())})
         rss_peak = max_rss_mib()
-        staging_diff = float((depth.float() - ref.float()).abs().max())
         bf16_diff = None
         if bf16:
             fp32, _ = staged_forward(model, images, K, T, dmin, dmax, ray_chunk)
@@ -242,7 +231,6 @@ def measure_size(
         "median_s": median,
         "rss_after_setup_mib": rss_setup,
         "rss_peak_mib": rss_peak,
-        "staged_vs_forward_max_abs_depth": staging_diff,
         "bf16_vs_fp32": bf16_diff,
     }
 
@@ -339,12 +327,6 @@ def main() -> None:
         f"ray chunk {args.ray_chunk}; weights: {weights_info.get('description', '?')}",
         highlight=False,
     )
-    for r in ok:
-        if r["staged_vs_forward_max_abs_depth"] > 1e-3:
-            console.print(
-                f"[yellow]warning: {r['size']}: staged pass differs from model.forward by "
-                f"{r['staged_vs_forward_max_abs_depth']:.3g} mm[/yellow]"
-            )
     if args.quick:
         console.print("[yellow]--quick: smoke-test sizes, not a measurement[/yellow]")
 

@@ -78,7 +78,7 @@ DEPTH_KEYS = {"coarse": "coarse_depth", "final": "depth", "sdf": "depth_sdf"}
 
 
 def depth_keys(maps: dict[str, Any]) -> dict[str, str]:
-    """Metric name -> map key of ``predict_depth``'s output: DEPTH_KEYS, and with photometric
+    """Metric name -> map key of ``predict_depth``'s output: DEPTH_KEYS, and with the NCC
     refinement "final" = the network's depth and "photo" = the refined one."""
     if "depth_network" not in maps:
         return DEPTH_KEYS
@@ -130,13 +130,13 @@ def evaluate_depth(
     views: int,
     max_size: int | None,
     ray_stride: int = 1,
-    num_depth: int | None = None,
-    photo_refine: dict[str, Any] | None = None,
+    ncc: dict[str, Any] | None = None,
     depth_spacing: str | None = None,
 ):
     """Per reference view: depth_metrics of the coarse / final / SDF depth (and of the
-    photometrically refined one with ``photo_refine``), and the time (every pixel refined;
-    ``ray_stride`` > 1 as the presets; ``num_depth`` coarse planes with ``depth_spacing``)."""
+    NCC-refined one with ``ncc``, :class:`~raymvs_cli.ncc_refine.NccOptions` fields), and the
+    time (every pixel refined; ``ray_stride`` > 1 as the presets; planes with
+    ``depth_spacing``)."""
     from raymvs_cli.depth import load_image, network_size
     from raymvs_cli.inference import predict_depth
     from raymvs_cli.io.pfm import read_pfm
@@ -163,8 +163,7 @@ def evaluate_depth(
             v.depth_min,
             v.depth_max,
             ray_stride=ray_stride,
-            num_depth=num_depth,
-            photo_refine=photo_refine,
+            ncc=ncc,
             depth_spacing=depth_spacing,
         )
         seconds = time.perf_counter() - t0
@@ -408,7 +407,7 @@ def main() -> None:
                 args.depth_views,
                 args.max_size,
                 config.depth.ray_stride,
-                photo_refine=options.get("photo_refine"),
+                ncc=options.get("ncc"),
                 depth_spacing=options.get("depth_spacing"),
             )
             clouds.append({"seed": seed, **evaluate_clouds(model, scene_dir, config, modes)})

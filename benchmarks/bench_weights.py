@@ -5,15 +5,14 @@ Usage::
     python benchmarks/bench_weights.py [--weights A.pt B.pt ...] [--seeds 102 103] [--views 10]
                                        [--ref-views 3] [--depth-views 5]
                                        [--real ../shared/data/templeSR ...] [--real-refs 4]
-                                       [--ray-strides 1 2] [--num-depth 48 96] [--photo]
-                                       [--spacing trained|depth|inverse|log]
+                                       [--ray-strides 1 2] [--photo]
+                                       [--spacing trained|depth|inverse]
                                        [--threads 2] [--out JSON]
 
-For each weights file (default: the shipped weights), each ray stride (default 1: every pixel
-refined; 2: the presets' stride-2 ray stage) and each number of coarse depth planes (default: as
-trained; ``--spacing`` sets their spacing, default as trained), at the full image size
-(``predict_depth``; with ``--photo`` also the photometrically refined depth, ``DepthConfig``'s
-default refinement, as the "photo" row):
+For each weights file (default: the shipped weights) and each ray stride (default 1: every pixel
+refined; 3: the default preset's), with the coarse planes' ``--spacing`` (default as trained), at
+the full image size (``predict_depth``; with ``--photo`` also the NCC-refined depth,
+``DepthConfig``'s default refinement, as the "photo" row):
 
 (a) held-out synthetic scenes (``bench_quality``'s scenes: test textures, millimetres): coarse,
     final and SDF depth against the exact GT depth, pixel-weighted over ``--ref-views`` reference
@@ -71,8 +70,7 @@ def evaluate_real(
     refs: int,
     views: int,
     ray_stride: int = 1,
-    num_depth: int | None = None,
-    photo_refine: dict[str, Any] | None = None,
+    ncc: dict[str, Any] | None = None,
     depth_spacing: str | None = None,
 ) -> list[dict[str, Any]]:
     """Per reference view: relative depth error at the view's sparse points."""
@@ -103,8 +101,7 @@ def evaluate_real(
             v.depth_min,
             v.depth_max,
             ray_stride=ray_stride,
-            num_depth=num_depth,
-            photo_refine=photo_refine,
+            ncc=ncc,
             depth_spacing=depth_spacing,
         )
         seconds = time.perf_counter() - t0
@@ -135,7 +132,7 @@ def merge_real(per_view: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 
 
 def run_label(r: dict[str, Any]) -> str:
-    return f"{Path(r['weights']['description']).name} /{r['ray_stride']} /{r['num_depth']}"
+    return f"{Path(r['weights']['description']).name} /{r['ray_stride']}"
 
 
 def parse_args() -> argparse.Namespace:
@@ -149,21 +146,12 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--real-refs", type=int, default=4, help="reference views per real scene")
     ap.add_argument("--ray-strides", type=int, nargs="+", default=[1], help="ray strides (1)")
     ap.add_argument(
-        "--num-depth",
-        type=int,
-        nargs="+",
-        default=[0],
-        help="coarse depth planes at inference (0: as trained)",
-    )
-    ap.add_argument(
         "--spacing",
-        choices=("trained", "depth", "inverse", "log"),
+        choices=("trained", "depth", "inverse"),
         default="trained",
         help="spacing of the coarse depth planes (trained: as the weights were trained)",
     )
-    ap.add_argument(
-        "--photo", action="store_true", help="also the photometrically refined depth ('photo')"
-    )
+    ap.add_argument("--photo", action="store_true", help="also the NCC-refined depth ('photo')")
     ap.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads (2)")
     ap.add_argument("--out", type=Path, help="JSON output (benchmarks/results/bench_weights.json)")
     return ap.parse_args()
@@ -182,14 +170,13 @@ def main() -> None:
     from raymvs_cli.config import DepthConfig
     from raymvs_cli.metrics import merge_depth_metrics
 
-    photo = DepthConfig().refine_options() if args.photo else None
+    photo = DepthConfig().ncc_options() if args.photo else None
     photo = photo.to_dict() if photo else None
     spacing = None if args.spacing == "trained" else args.spacing
     keys = {**DEPTH_KEYS, "photo": "depth"} if photo else DEPTH_KEYS
 
-    runs = [(w, s, d) for w in args.weights for s in args.ray_strides for d in args.num_depth]
-    for weights, stride, planes in runs:
-        num_depth = planes or None
+    runs = [(w, s) for w in args.weights for s in args.ray_strides]
+    for weights, stride in runs:
         model, info = load_model(weights)
         held_out_check(args.seeds, info)
         synth = []
@@ -202,13 +189,12 @@ def main() -> None:
                 args.depth_views,
                 None,
                 stride,
-                num_depth,
                 photo,
                 spacing,
             )
         real = {
             str(p): evaluate_real(
-                model, p, args.real_refs, args.depth_views, stride, num_depth, photo, spacing
+                model, p, args.real_refs, args.depth_views, stride, photo, spacing
             )
             for p in args.real
         }
@@ -216,8 +202,8 @@ def main() -> None:
             {
                 "weights": info,
                 "ray_stride": stride,
-                "num_depth": num_depth or model.config.num_depth,
-                "photo_refine": photo,
+                "num_depth": model.config.num_depth,
+                "ncc": photo,
                 "depth_spacing": spacing or model.config.depth_spacing,
                 "synthetic": {
                     k: merge_depth_metrics([v["metrics"][k] for v in synth]) for k in keys
@@ -234,15 +220,12 @@ def main() -> None:
                 },
             }
         )
-        console.print(
-            f"done: {info['description']}, ray stride {stride}, "
-            f"{num_depth or model.config.num_depth} planes"
-        )
+        console.print(f"done: {info['description']}, ray stride {stride}")
 
     if args.seeds:
         t = Table(title=f"held-out synthetic scenes {args.seeds}, {args.views} views, 640x512")
         for c in (
-            "weights / stride / planes",
+            "weights / stride",
             "depth",
             "median (mm)",
             "<1 mm",
@@ -266,7 +249,7 @@ def main() -> None:
     for p in args.real:
         t = Table(title=f"{p}: depth at the sparse SIFT points ({args.real_refs} reference views)")
         for c in (
-            "weights / stride / planes",
+            "weights / stride",
             "depth",
             "points",
             "median rel. error",

@@ -3,11 +3,14 @@
 Each command lives in ``raymvs_cli/commands/<name>.py`` and exposes a click command named
 ``command``; they are imported lazily so that ``raymvs --help`` stays fast (torch is heavy).
 Errors: a :class:`RaymvsError` (or any other exception) becomes one line on stderr and exit
-status 1; Ctrl-C exits with 130. ``--debug`` shows the traceback instead.
+status 1; a full disk too. Ctrl-C, SIGTERM and SIGHUP end a command with one line and exit
+status 128 + the signal number, the work kept resumable (:mod:`raymvs_cli.signals`).
+``--debug`` shows the traceback instead.
 """
 
 from __future__ import annotations
 
+import errno
 import importlib
 import sys
 
@@ -16,6 +19,7 @@ import click
 from . import __version__
 from .console import console, setup_logging
 from .errors import RaymvsError
+from .signals import Interrupted, handle_stop_signals, stop_message
 
 # command name -> one-line help shown by `raymvs --help` (module raymvs_cli.commands.<name>)
 COMMANDS: dict[str, str] = {
@@ -87,45 +91,64 @@ def cli(debug: bool, quiet: bool) -> None:
     setup_logging(verbose=debug, quiet=quiet)
 
 
+def _interrupted(exc: BaseException) -> None:
+    """One line for a stop (Ctrl-C or a stop signal), then exit with 128 + its number."""
+    signum = exc.signum if isinstance(exc, Interrupted) else 2
+    console.print(f"[yellow]{stop_message(signum)}[/]", highlight=False, soft_wrap=True)
+    sys.exit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console-script entry point: run the group and turn errors into one-line messages."""
     if "--debug" in (argv if argv is not None else sys.argv[1:]):
         _state["debug"] = True
     try:
-        cli.main(args=argv, prog_name="raymvs", standalone_mode=False)
+        with handle_stop_signals():
+            cli.main(args=argv, prog_name="raymvs", standalone_mode=False)
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
     except click.ClickException as exc:
         exc.show()
         sys.exit(exc.exit_code)
     except click.exceptions.Abort as exc:
-        # click turns Ctrl-C into Abort; keep the resumable-work message for it
+        # click turns Ctrl-C (and our stop signals) into Abort; keep the resumable-work message
         if isinstance(exc.__context__, KeyboardInterrupt):
-            console.print(
-                "[yellow]interrupted[/]: finished work is kept; rerun the command to resume"
-            )
-        else:
-            console.print("[red]error:[/] aborted")
+            _interrupted(exc.__context__)
+        console.print("[red]error:[/] aborted")
         sys.exit(130)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         if _state["debug"]:
             raise
-        console.print("[yellow]interrupted[/]: finished work is kept; rerun the command to resume")
-        sys.exit(130)
+        _interrupted(exc)
     except RaymvsError as exc:
         if _state["debug"]:
             raise
         console.print(f"[red]error:[/] {exc}", markup=True, highlight=False, soft_wrap=True)
         sys.exit(1)
-    except Exception as exc:  # noqa: BLE001 - the CLI's last line of defence
-        if _state["debug"]:
-            raise
+    except OSError as exc:
+        if _state["debug"] or exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            _unexpected(exc)
+        where = f"{exc.filename}: " if exc.filename else ""
         console.print(
-            f"[red]error:[/] {type(exc).__name__}: {exc} (rerun with --debug for the traceback)",
+            f"[red]error:[/] {where}no space left on the device ({exc.strerror}); finished work "
+            "is kept: free some space and rerun the command to resume",
             highlight=False,
             soft_wrap=True,
         )
         sys.exit(1)
+    except Exception as exc:  # noqa: BLE001 - the CLI's last line of defence
+        _unexpected(exc)
+
+
+def _unexpected(exc: Exception) -> None:
+    if _state["debug"]:
+        raise exc
+    console.print(
+        f"[red]error:[/] {type(exc).__name__}: {exc} (rerun with --debug for the traceback)",
+        highlight=False,
+        soft_wrap=True,
+    )
+    sys.exit(1)
 
 
 if __name__ == "__main__":

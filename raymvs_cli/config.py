@@ -1,22 +1,20 @@
 """Configuration of the reconstruction pipeline: one frozen dataclass per stage, named presets.
 
-Every field has a docstring-style comment and the default used by the paper / MVSNet where one
-exists. Configs are immutable; derive variants with ``with_overrides``, which fails loudly on a
-typo (``ValueError`` listing the valid fields)::
+Every field says what it does and its unit; why a default is what it is, with the measurements,
+is in benchmarks/RESULTS.md. Configs are immutable; derive variants with ``with_overrides`` or
+``with_settings`` (:mod:`raymvs_cli.settings`), which fail loudly on a typo::
 
     config = preset("default").with_overrides(max_size=1200, num_src=3)
+    config = preset("default").with_settings(["max_reproj_error=2"])  # reconstruct --set
 
 Presets (:func:`preset`):
     fast     smaller images, fewer SIFT features and sources, a looser filter (2 of 4 checking
-             views agreeing), voxel downsampling. SfM keeps guided matching: without it a
-             held-out 49-view scene had 2,989 sparse points and depth ranges that missed 28.8 %
-             of its geometry (foreground objects in front of the near end).
+             views agreeing), voxel downsampling.
     default  1600 px long side, 4 sources, the ray stage on every 3rd pixel and row (its
-             correction interpolated in between), photometric refinement of its depth (33
-             depths over +-32 px of epipolar shift, 2-6 coarse intervals, 7x7 NCC, best 2
-             sources), 1 px / 0.005 relative depth with 3 of 8 checking views agreeing, or
-             0.5 px / 0.0025 with 2.
-             All presets refine photometrically (``photo_refine``).
+             correction interpolated in between), NCC refinement of its depth (33 depths over
+             +-32 px of epipolar shift, 2-6 coarse intervals, 7x7 windows, best 2 sources),
+             1 px / 0.005 relative depth with 3 of 8 checking views agreeing, or 0.5 px /
+             0.0025 with 2.
     strict   the ray stage on every pixel, 0.3 px / 0.001 relative depth, 3 agreeing views
              (no tighter 2-view level), higher confidence threshold, statistical outlier
              removal.
@@ -28,28 +26,15 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from .models.config import DEPTH_SPACINGS
-from .photometric import RefineOptions
+from .ncc_refine import NccOptions
+from .settings import Settings, parse_setting, parse_value
 
 _CAMERA_MODES = ("auto", "per_image", "per_folder", "single")
 _SAMPLE_MODES = ("nearest", "bilinear")
 
 
-class _Overridable:
-    """Mixin: ``with_overrides(**kw)`` that rejects unknown field names."""
-
-    def with_overrides(self, **overrides: Any):
-        valid = [f.name for f in fields(self)]  # type: ignore[arg-type]
-        unknown = sorted(set(overrides) - set(valid))
-        if unknown:
-            raise ValueError(
-                f"{type(self).__name__}: unknown option(s) {', '.join(unknown)}; "
-                f"valid options: {', '.join(valid)}"
-            )
-        return replace(self, **overrides)  # type: ignore[type-var]
-
-
 @dataclass(frozen=True)
-class SfMConfig(_Overridable):
+class SfMConfig(Settings):
     """Structure from motion (pycolmap SIFT + incremental mapping)."""
 
     max_image_size: int = 1600
@@ -60,14 +45,10 @@ class SfMConfig(_Overridable):
     """Exhaustive matching up to this many images, sequential matching beyond."""
     guided_matching: bool | None = True
     """Re-match each verified pair guided by its epipolar geometry (COLMAP's guided matching):
-    more matches on wide baselines and dark, low-contrast photos (all 16 views of Middlebury's
-    templeSparseRing register with it, 13 without), for up to twice the matching time. True:
-    always; False: never; None (auto): match without it first and, only when mapping leaves
-    images unregistered, match again with it and map again (the model registering more images
-    is kept). On a held-out 49-view scene auto (all registered unguided) took 44.2 s of SfM
-    against 80.8 s for True, but its fewer sparse points made depth ranges that missed 28 % of
-    the geometry and the SfM cloud's completeness fell from 2.12 to 3.39 mm
-    (benchmarks/RESULTS.md, session 5), so the default stays True."""
+    more matches on wide baselines and dark, low-contrast photos, for up to twice the matching
+    time. True: always; False: never; None (auto): match without it first and, only when
+    mapping leaves images unregistered, match again with it and map again (the model
+    registering more images is kept)."""
     sequential_overlap: int = 20
     """Sequential matching: match each image with this many following images (plus quadratic)."""
     camera_mode: str = "auto"
@@ -83,8 +64,7 @@ class SfMConfig(_Overridable):
     seed: int = 0
     """Random seed for COLMAP's RANSAC and mapper: with a seed (>= 0) the same photos give the
     same cameras on every run on a machine (images numbered in name order, each pair's RANSAC
-    seeded, the mapper on one thread; without that, runs on one 49-view scene gave cameras
-    0.56 to 1.11 px (median) off the truth). -1: random, and the mapper uses ``num_threads``."""
+    seeded, the mapper on one thread). -1: random, and the mapper uses ``num_threads``."""
 
     def __post_init__(self) -> None:
         if self.camera_mode not in _CAMERA_MODES:
@@ -99,7 +79,7 @@ class SfMConfig(_Overridable):
 
 
 @dataclass(frozen=True)
-class ViewSelectionConfig(_Overridable):
+class ViewSelectionConfig(Settings):
     """MVSNet view selection from shared sparse points (Yao et al. 2018, Sec. 4.1)."""
 
     num_src: int = 4
@@ -112,9 +92,8 @@ class ViewSelectionConfig(_Overridable):
     """Gaussian width (degrees) for angles > theta0."""
     min_relative_score: float = 0.02
     """Sources scoring below this fraction of the reference's best source are dropped (the best
-    one is always kept). On sparse rings such as Middlebury's, only the two ring neighbours
-    overlap a view; a third and fourth source that share almost nothing add noise to the cost
-    volume and make the "at least 3 sources agree" filter unreachable. 0 keeps all num_src."""
+    one is always kept), so that on a sparse ring a view keeps only the neighbours it overlaps.
+    0 keeps all ``num_src``."""
 
     def __post_init__(self) -> None:
         if self.num_src < 1:
@@ -129,7 +108,7 @@ class ViewSelectionConfig(_Overridable):
 
 
 @dataclass(frozen=True)
-class DepthRangeConfig(_Overridable):
+class DepthRangeConfig(Settings):
     """Per-view depth range from the depths of the sparse points the view observes."""
 
     low_percentile: float = 1.0
@@ -146,10 +125,7 @@ class DepthRangeConfig(_Overridable):
     """...but never tighter than [median / this, median * this]."""
     min_ratio: float = 1.0
     """A range with depth_max / depth_min below this is widened to it (about its centre); 1 =
-    off. Helps when SfM found very few points (a held-out 8-view synthetic scene with 48
-    sparse points), but a compact object's tight range is what makes its depth precise: at 2,
-    Middlebury's templeSR ranges grew from a ratio of 1.22 to 2.33 and its cloud from 102,583
-    to 12,543 points."""
+    off (a compact object's tight range is what makes its depth precise)."""
     near_from_projected: bool = True
     """The near end also takes the low percentile of all sparse points projecting into the
     image (foreground objects with few features of their own stay inside the range)."""
@@ -166,98 +142,52 @@ class DepthRangeConfig(_Overridable):
 
 
 @dataclass(frozen=True)
-class DepthConfig(_Overridable):
-    """Per-view depth inference with RayMVSNet."""
+class DepthConfig(Settings):
+    """Per-view depth inference: RayMVSNet, then the NCC refinement of its depth."""
 
     max_size: int = 1600
-    """Long side of the images fed to the network (the image size if smaller)."""
+    """Long side of the images fed to the network, in pixels (the image size if smaller)."""
     save_png: bool = True
     """Also write colourised PNGs of depth and confidence (for inspection)."""
-    refine_min_confidence: float | None = None
+    ray_min_confidence: float | None = None
     """Pixels whose coarse confidence is below this keep the coarse depth and skip the ray stage
-    (most of the inference time). The final confidence never exceeds the coarse one, so at the
-    photometric filter threshold (None, the default) no pixel that could pass the filter is
-    skipped; 0 refines every pixel."""
+    (most of the network's time). The final confidence never exceeds the coarse one, so at the
+    confidence filter's threshold (None, the default) no pixel that could pass the filter is
+    skipped; 0 runs the ray stage on every pixel."""
     ray_stride: int = 3
     """Run the ray stage on every n-th pixel of every n-th row only (1/n^2 of its cost) and
-    interpolate its correction of the coarse depth in between; 1 refines every pixel (the
-    ``strict`` preset). Measured (benchmarks/RESULTS.md): at 2 the depth errors on held-out
-    synthetic scenes and on real photos' sparse points equal those at 1 to within 0.3
-    percentage points; at 3 those at 2 to within 0.1 points (templeSR, fountain11), and a
-    held-out 49-view scene's fused cloud scored 1.991 mm overall against 1.981 at 2, with the
-    reconstruction 19 % faster. Depth edges are refined at a third of the resolution."""
-
-    num_depth: int | None = None
-    """Depth planes of the coarse cost volume, the same for every view (None: chosen per view by
-    ``max_rel_interval``). More planes make the coarse intervals, and with them the ray stage's
-    sampling range, finer, at the cost of a proportionally slower (but small) coarse stage."""
-    max_rel_interval: float | None = None
-    """Without ``num_depth``: per view, enough planes that one coarse interval is at most this
-    fraction of the view's (geometric-mean) depth, between the trained 48 and ``max_num_depth``;
-    None (the default) keeps 48. Measured (session 4, benchmarks/RESULTS.md): 96 instead of 48
-    planes improved the depth maps of wide ranges (held-out synthetic scenes: median error 47.6
-    -> 35.5 mm; fountain11, range ratio 2.1: < 1 % relative error 77.5 -> 83.0 %) and hurt tight
-    ones (templeSR, ratio 1.2: < 1 % 88.5 -> 80.8 %); at 0.01 the fused clouds of two held-out
-    49-view scenes did not improve (overall 1.981 -> 2.057 and 1.592 -> 1.515 mm with GT
-    cameras) while the depth stage took 30 % longer, so it is off by default."""
-    max_num_depth: int = 96
-    """Upper bound of the planes chosen by ``max_rel_interval``."""
-    depth_spacing: str | None = "inverse"
-    """Spacing of the coarse depth planes over a view's range at inference: "inverse" (uniform
-    in 1/depth: intervals grow with the square of the depth), "log" (each interval the same
-    fraction of its depth), "depth" (uniform), or None: as the weights were trained (the
-    shipped ones: "depth"). The ray stage and the photometric refinement search a fixed number
-    of local intervals, so in a wide range (a table in front, a floor far behind: depth ratios
-    of 5-20 on the synthetic scenes) uniform planes leave the near surfaces a search coarser
-    than their depth can afford. At a range's geometric-mean depth, inverse and uniform planes
-    have the same interval. Measured (session 11, benchmarks/RESULTS.md; four held-out 49-view
-    scenes, GT cameras, overall mm): depth 1.098 / 1.162 / 1.046 / 0.806, inverse 1.082 / 1.124
-    / 0.846 / 0.805, log 1.128 / 1.137 / 0.827 / 0.806 (completeness better, accuracy a
-    little worse on the first two)."""
-    photo_refine: bool = True
+    interpolate its correction of the coarse depth in between; 1: every pixel (the ``strict``
+    preset). Depth edges are then refined at 1/n of the resolution."""
+    depth_spacing: str = "inverse"
+    """Spacing of the coarse depth planes over a view's depth range at inference: "inverse"
+    (uniform in 1/depth: near surfaces get finer intervals) or "depth" (uniform, as the shipped
+    weights were trained)."""
+    ncc_refine: bool = True
     """Refine the network's depth by a normalised cross-correlation search along each ray
-    (raymvs_cli/photometric.py): where the photos show texture and agree, the depth moves to
-    the best-matching offset; elsewhere it stays the network's. Measured (benchmarks/RESULTS.md,
-    session 9): two held-out 49-view DTU-like scenes' fused clouds (GT cameras) went from
-    1.839 to 1.177 and from 1.453 to 1.148 mm overall, for ~0.8 s per 640x512 view (13 depths;
-    33 over +-32 px since session 12, ~1.5 s)."""
-    photo_range: float = RefineOptions.half_range
-    """Photometric refinement: search the network's depth +- at most this many coarse
-    intervals (exactly so many with ``photo_range_px = 0``)."""
-    photo_samples: int = RefineOptions.samples
-    """Photometric refinement: depths tried per pixel (odd)."""
-    photo_radius: int = RefineOptions.radius
-    """Photometric refinement: NCC window radius in pixels of the network input."""
-    photo_top: int = RefineOptions.top
-    """Photometric refinement: a depth's score is the mean NCC of this many best sources."""
-    photo_min_ncc: float = RefineOptions.min_ncc
-    """Photometric refinement: peaks scoring lower keep the network's depth."""
-    photo_range_px: float = RefineOptions.range_px
-    """Photometric refinement: search +- this many pixels of epipolar shift (each pixel's range
-    in intervals clamped to [``photo_min_range``, ``photo_range``]); 0: +- ``photo_range``
-    intervals everywhere (``--set photo_range_px=0 --set photo_range=2 --set photo_samples=25``
-    is session 11's search)."""
-    photo_min_range: float = RefineOptions.min_range
-    """Photometric refinement: smallest half-range (coarse intervals) with ``photo_range_px``."""
-    photo_prior: float = RefineOptions.prior
-    """Photometric refinement: of the score's peaks, take the one highest after subtracting
-    this times its squared offset (intervals) from the network's depth."""
+    (raymvs_cli/ncc_refine.py): where the photos show texture and agree, the depth moves to the
+    best-matching offset; elsewhere it stays the network's."""
+    ncc_range: float = NccOptions.half_range
+    """NCC refinement: search the network's depth +- at most this many coarse intervals
+    (exactly so many with ``ncc_range_px = 0``)."""
+    ncc_samples: int = NccOptions.samples
+    """NCC refinement: depths tried per pixel (odd)."""
+    ncc_radius: int = NccOptions.radius
+    """NCC refinement: window radius, in pixels of the network input (7x7 at 3)."""
+    ncc_top: int = NccOptions.top
+    """NCC refinement: a depth's score is the mean NCC of this many best sources."""
+    ncc_min_score: float = NccOptions.min_score
+    """NCC refinement: peaks scoring lower (NCC in [-1, 1]) keep the network's depth."""
+    ncc_range_px: float = NccOptions.range_px
+    """NCC refinement: search +- this many pixels of epipolar shift in the most sensitive
+    source (each pixel's range in intervals clamped to [``ncc_min_range``, ``ncc_range``]);
+    0: +- ``ncc_range`` intervals everywhere."""
+    ncc_min_range: float = NccOptions.min_range
+    """NCC refinement: smallest half-range, in coarse intervals, with ``ncc_range_px``."""
 
     def __post_init__(self) -> None:
-        if self.num_depth is not None and (self.num_depth < 4 or self.num_depth % 4):
+        if self.depth_spacing not in DEPTH_SPACINGS:
             raise ValueError(
-                f"DepthConfig.num_depth must be a positive multiple of 4, got {self.num_depth}"
-            )
-        if self.max_rel_interval is not None and self.max_rel_interval <= 0:
-            raise ValueError("DepthConfig.max_rel_interval must be positive (or None)")
-        if self.max_num_depth < 4 or self.max_num_depth % 4:
-            raise ValueError(
-                f"DepthConfig.max_num_depth must be a positive multiple of 4, got "
-                f"{self.max_num_depth}"
-            )
-        if self.depth_spacing is not None and self.depth_spacing not in DEPTH_SPACINGS:
-            raise ValueError(
-                f"DepthConfig.depth_spacing must be one of {', '.join(DEPTH_SPACINGS)} (or none), "
+                f"DepthConfig.depth_spacing must be one of {', '.join(DEPTH_SPACINGS)}, "
                 f"got {self.depth_spacing!r}"
             )
         if self.max_size < 16:
@@ -265,35 +195,35 @@ class DepthConfig(_Overridable):
         if self.ray_stride < 1:
             raise ValueError(f"DepthConfig.ray_stride must be >= 1, got {self.ray_stride}")
         try:
-            self.refine_options()
+            self.ncc_options()
         except ValueError as exc:
             raise ValueError(f"DepthConfig: {exc}") from None
-        gate = self.refine_min_confidence
+        gate = self.ray_min_confidence
         if gate is not None and not 0 <= gate <= 1:
-            raise ValueError(f"DepthConfig.refine_min_confidence must be in [0, 1], got {gate}")
+            raise ValueError(f"DepthConfig.ray_min_confidence must be in [0, 1], got {gate}")
 
-    def refine_options(self) -> RefineOptions | None:
-        """The photometric refinement's parameters (None when ``photo_refine`` is off)."""
-        if not self.photo_refine:
+    def ncc_options(self) -> NccOptions | None:
+        """The NCC refinement's parameters (None when ``ncc_refine`` is off)."""
+        if not self.ncc_refine:
             return None
-        return RefineOptions(
-            half_range=self.photo_range,
-            samples=self.photo_samples,
-            radius=self.photo_radius,
-            top=self.photo_top,
-            min_ncc=self.photo_min_ncc,
-            range_px=self.photo_range_px,
-            min_range=self.photo_min_range,
-            prior=self.photo_prior,
+        return NccOptions(
+            half_range=self.ncc_range,
+            samples=self.ncc_samples,
+            radius=self.ncc_radius,
+            top=self.ncc_top,
+            min_score=self.ncc_min_score,
+            range_px=self.ncc_range_px,
+            min_range=self.ncc_min_range,
         )
 
 
 @dataclass(frozen=True)
-class FilterConfig(_Overridable):
-    """Photometric + geometric consistency filtering of depth maps (MVSNet Sec. 4.2)."""
+class FilterConfig(Settings):
+    """Confidence + geometric consistency filtering of depth maps (MVSNet Sec. 4.2, where the
+    confidence test is called the photometric filter)."""
 
     conf_threshold: float = 0.5
-    """Photometric filter: keep pixels whose network confidence is at least this."""
+    """Confidence filter: keep pixels whose network confidence (in [0, 1]) is at least this."""
     max_reproj_error: float = 1.0
     """Geometric filter: max reprojection error ref -> src -> ref, in pixels."""
     max_rel_depth_diff: float = 0.005
@@ -303,18 +233,12 @@ class FilterConfig(_Overridable):
     tight_consistent: int = 2
     """...or when at least this many agree within ``tight_factor`` times both thresholds (0 =
     off): a pixel that two views confirm closely is as trustworthy as one that three confirm
-    loosely (dynamic consistency checking, as in D2HC-RMVSNet, Yan et al. 2020). Measured on
-    three held-out 49-view scenes with GT cameras (benchmarks/RESULTS.md, session 10), against
-    the previous 1 px / 0.01 / 3 views: overall 1.177 / 1.148 / 1.352 -> 1.098 / 1.179 / 1.091
-    mm, the same with 0.005 but no tight level 1.074 / 1.144 / 1.413."""
+    loosely (dynamic consistency checking, as in D2HC-RMVSNet, Yan et al. 2020)."""
     tight_factor: float = 0.5
     """Thresholds of the ``tight_consistent`` test, as a fraction of the two above."""
     check_sources: int = 8
     """Neighbour views whose depth maps check a pixel: the best ``check_sources`` by the view
-    selection score (never fewer than the depth sources; an MVSNet pair.txt lists 10). More
-    views to agree with keep more correct pixels at the same thresholds: on a held-out 49-view
-    synthetic scene 4 -> 10 checking views moved the fused cloud's completeness from 2.73 to
-    1.82 mm and the overall score from 2.18 to 1.97 mm (benchmarks/RESULTS.md, session 4)."""
+    selection score (never fewer than the depth sources; an MVSNet pair.txt lists 10)."""
     sample_mode: str = "bilinear"
     """How the source depth is read at the projected pixel: ``bilinear`` or ``nearest``."""
 
@@ -339,7 +263,7 @@ class FilterConfig(_Overridable):
 
 
 @dataclass(frozen=True)
-class FusionConfig(_Overridable):
+class FusionConfig(Settings):
     """Fusion of filtered depth maps into one coloured point cloud."""
 
     normals: bool = True
@@ -359,35 +283,6 @@ class FusionConfig(_Overridable):
 
 
 _SECTIONS = ("sfm", "view_selection", "depth_range", "depth", "filter", "fusion")
-_TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
-
-
-def _parse_value(key: str, raw: str, annotation: str) -> Any:
-    """``raw`` as a value of a field annotated ``annotation`` (e.g. ``'float | None'``)."""
-    kinds = [k.strip() for k in annotation.split("|")]
-    if "None" in kinds and raw.lower() in ("none", "null"):
-        return None
-    kind = next(k for k in kinds if k != "None")
-    word = raw.lower()
-    try:
-        if kind == "bool":
-            if word not in _TRUE + _FALSE:
-                raise ValueError
-            return word in _TRUE
-        if kind == "int":
-            return int(raw)
-        if kind == "float":
-            value = float(raw)
-            if value != value or value in (float("inf"), float("-inf")):
-                raise ValueError
-            return value
-    except ValueError:
-        allowed = {"bool": "true or false", "int": "an integer", "float": "a finite number"}[kind]
-        none = " or none" if "None" in kinds else ""
-        raise ValueError(f"{key} must be {allowed}{none}, got {raw!r}") from None
-    if not raw:
-        raise ValueError(f"{key} must not be empty")
-    return raw
 
 
 @dataclass(frozen=True)
@@ -433,23 +328,17 @@ class ReconstructConfig:
         by_field = {f.name: f for s in _SECTIONS for f in fields(getattr(self, s))}
         overrides: dict[str, Any] = {}
         for text in settings:
-            key, sep, raw = text.partition("=")
-            key, raw = key.strip().replace("-", "_"), raw.strip()
-            if not sep or not key:
-                raise ValueError(f"expected KEY=VALUE, got {text!r}")
+            key, raw = parse_setting(text)
             if key not in by_field:
                 raise ValueError(
                     f"unknown setting {key!r}; valid settings: {', '.join(sorted(by_field))}"
                 )
-            overrides[key] = _parse_value(key, raw, str(by_field[key].type))
+            overrides[key] = parse_value(key, raw, by_field[key].type)
         return self.with_overrides(**overrides)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested dict (for ``summary.json``)."""
-        return {
-            s: {f.name: getattr(getattr(self, s), f.name) for f in fields(getattr(self, s))}
-            for s in _SECTIONS
-        }
+        return {s: getattr(self, s).to_dict() for s in _SECTIONS}
 
 
 PRESETS: dict[str, ReconstructConfig] = {

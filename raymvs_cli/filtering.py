@@ -1,8 +1,9 @@
-"""Depth-map filtering: photometric + geometric consistency (MVSNet, Yao et al. 2018, Sec. 4.2).
+"""Depth-map filtering: confidence + geometric consistency (MVSNet, Yao et al. 2018, Sec. 4.2).
 
 Steps for one reference view with depth ``d_ref`` (H, W):
 
-1. Photometric: keep pixels whose network confidence >= ``conf_threshold``.
+1. Confidence: keep pixels whose network confidence >= ``conf_threshold`` (MVSNet calls this the
+   photometric filter).
 2. Geometric, per source s (all pixels at once):
    a. lift each reference pixel p at d_ref(p) to 3D and project it into s -> q, z_s;
    b. read the source depth d_s(q) (bilinear or nearest);
@@ -137,7 +138,7 @@ def filter_depth(
 
     Args:
         ref_depth: (H, W) reference depth.
-        ref_conf: (H, W) confidence in [0, 1], or None to skip the photometric test.
+        ref_conf: (H, W) confidence in [0, 1], or None to skip the confidence test.
         ref_K: (3, 3); ref_cam_from_world: (4, 4).
         src_depths: S tensors (Hs, Ws), one per source (sizes may differ).
         src_Ks: S tensors (3, 3); src_cam_from_worlds: S tensors (4, 4).
@@ -151,7 +152,7 @@ def filter_depth(
         ``depth``: (H, W) averaged depth where kept, 0 elsewhere;
         ``num_consistent``: (H, W) int64, agreeing sources per pixel;
         ``num_tight``: (H, W) int64, sources agreeing within the tight thresholds;
-        ``photometric``: (H, W) bool; ``geometric``: (H, W) bool.
+        ``confident``: (H, W) bool; ``geometric``: (H, W) bool.
     """
     if ref_depth.dim() != 2:
         raise ValueError(f"ref_depth: expected (H, W), got {tuple(ref_depth.shape)}")
@@ -161,13 +162,13 @@ def filter_depth(
     ref_depth = ref_depth.float()
     H, W = ref_depth.shape
     d_ref = torch.nan_to_num(ref_depth, nan=0.0, posinf=0.0, neginf=0.0)
-    photometric = d_ref > 0
+    confident = d_ref > 0
     if ref_conf is not None:
         if ref_conf.shape != ref_depth.shape:
             raise ValueError(
                 f"ref_conf: expected {tuple(ref_depth.shape)}, got {tuple(ref_conf.shape)}"
             )
-        photometric = photometric & (ref_conf >= config.conf_threshold)
+        confident = confident & (ref_conf >= config.conf_threshold)
 
     T_ref_inv = torch.linalg.inv(ref_cam_from_world.double())
     count = torch.zeros(H, W, dtype=torch.int64)
@@ -193,14 +194,14 @@ def filter_depth(
     geometric = count >= need
     if config.tight_consistent:
         geometric |= count_tight >= min(config.tight_consistent, need)
-    mask = photometric & geometric
+    mask = confident & geometric
     depth = torch.where(mask, depth_sum / (1 + count), torch.zeros_like(d_ref))
     return {
         "mask": mask,
         "depth": depth,
         "num_consistent": count,
         "num_tight": count_tight,
-        "photometric": photometric,
+        "confident": confident,
         "geometric": geometric,
     }
 

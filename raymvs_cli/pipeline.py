@@ -44,6 +44,7 @@ from .filtering import filter_view, mask_to_rgb
 from .fusion import depth_to_points, fuse_views
 from .io.atomic import atomic_write_text
 from .io.images import read_image, write_image
+from .io.lock import folder_lock
 from .io.mvsnet import write_pair
 from .progress import ProgressFn, no_progress
 from .types import View
@@ -150,30 +151,25 @@ def weights_digest(weights: str | os.PathLike | None) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
-def refine_gate(config: ReconstructConfig) -> float:
-    """Coarse confidence below which the depth stage skips the ray stage (DepthConfig)."""
-    gate = config.depth.refine_min_confidence
+def ray_gate(config: ReconstructConfig) -> float:
+    """Coarse confidence below which the depth stage skips the ray stage: ``ray_min_confidence``
+    or, unset, the confidence filter's threshold (no pixel that could pass it is skipped)."""
+    gate = config.depth.ray_min_confidence
     return config.filter.conf_threshold if gate is None else gate
 
 
 def predictor_options(config: ReconstructConfig) -> dict[str, Any]:
-    """The ``predict_depth`` keywords a reconstruction uses: the coarse-confidence gate, the
-    ray-stage stride, the depth planes (fixed, or the per-view rule, and their spacing) and
-    the photometric refinement of the preset."""
+    """The ``predict_depth`` keywords of a configuration, the one place they are made (used by
+    ``reconstruct`` and ``raymvs depth``): the coarse-confidence gate, the ray-stage stride, the
+    depth planes' spacing and the NCC refinement."""
     options: dict[str, Any] = {
-        "min_confidence": refine_gate(config),
+        "min_confidence": ray_gate(config),
         "ray_stride": config.depth.ray_stride,
+        "depth_spacing": config.depth.depth_spacing,
     }
-    depth = config.depth
-    if depth.num_depth is not None:
-        options["num_depth"] = depth.num_depth
-    elif depth.max_rel_interval is not None:
-        options.update(max_rel_interval=depth.max_rel_interval, max_num_depth=depth.max_num_depth)
-    if depth.depth_spacing is not None:
-        options["depth_spacing"] = depth.depth_spacing
-    refine = depth.refine_options()
-    if refine is not None:
-        options["photo_refine"] = refine.to_dict()
+    ncc = config.depth.ncc_options()
+    if ncc is not None:
+        options["ncc"] = ncc.to_dict()
     return options
 
 
@@ -358,6 +354,36 @@ def reconstruct(
     out_ply, work_dir = Path(out_ply), Path(work_dir)
     check_writable(out_ply, "output point cloud")
     check_writable(work_dir, "work folder", is_dir=True)
+    with folder_lock(work_dir, "work folder"):
+        return _reconstruct(
+            images_dir,
+            out_ply,
+            work_dir,
+            config,
+            weights,
+            device,
+            colmap_model,
+            mvsnet_scene,
+            overwrite,
+            predictor,
+            progress,
+        )
+
+
+def _reconstruct(
+    images_dir,
+    out_ply: Path,
+    work_dir: Path,
+    config: ReconstructConfig,
+    weights,
+    device: str,
+    colmap_model,
+    mvsnet_scene,
+    overwrite: bool,
+    predictor: Predictor | None,
+    progress: ProgressFn,
+) -> RunSummary:
+    """:func:`reconstruct` with the work folder locked."""
     timer = _Timer()
     dev = resolve_device(device)
     fingerprint: dict[str, Any] = {"predictor": "supplied by the caller"}

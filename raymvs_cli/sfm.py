@@ -39,10 +39,12 @@ from .errors import RaymvsError
 from .io.atomic import atomic_write_text
 from .io.images import IMAGE_EXTENSIONS, read_image
 from .progress import ProgressFn, no_progress
+from .signals import reclaim
 from .sparse import SparsePoints
 from .types import View
 
 log = logging.getLogger(__name__)
+reclaim()  # importing pycolmap installed glog's SIGTERM handler: a running command takes it back
 
 _PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 _CAMERA_MODES = {

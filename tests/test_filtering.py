@@ -83,12 +83,12 @@ def test_tight_level_two_close_views_suffice():
     np.testing.assert_array_equal(off["mask"].numpy()[0], [False, False, True, False])
 
 
-def test_photometric_threshold():
+def test_confidence_threshold():
     ref = np.full((3, 4), 2.0)
     conf = np.array([[0.1, 0.5, 0.9, 1.0]] * 3)
     cfg = FilterConfig(conf_threshold=0.5, min_consistent=1, sample_mode="nearest")
     out = run(ref, [ref], [np.eye(4), np.eye(4)], cfg, conf=conf, K_list=[np.eye(3)] * 2)
-    np.testing.assert_array_equal(out["photometric"].numpy(), conf >= 0.5)
+    np.testing.assert_array_equal(out["confident"].numpy(), conf >= 0.5)
     np.testing.assert_array_equal(out["mask"].numpy(), conf >= 0.5)
 
 

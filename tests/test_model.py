@@ -1,5 +1,7 @@
 """RayMVSNet: shapes, gradients, sampling geometry, chunking, determinism, ablations, overfit."""
 
+import contextlib
+
 import numpy as np
 import pytest
 import torch
@@ -11,6 +13,7 @@ from raymvs_cli.models.epipolar_transformer import EpipolarTransformer
 from raymvs_cli.models.losses import raymvsnet_loss, sdf_ground_truth
 from raymvs_cli.models.ray_field import RayField, sdf_zero_crossing
 from raymvs_cli.models.raymvsnet import RayMVSNet
+from raymvs_cli.models.sparse_rays import predict_full_image
 from raymvs_cli.synthetic.cameras import look_at as synth_look_at
 
 
@@ -75,7 +78,11 @@ def test_forward_shapes_any_size_and_padding():
     model = RayMVSNet().eval()
     images, K, T, dmin, dmax = toy_batch(H=37, W=53)  # not multiples of 16
     with torch.inference_mode():
-        out = model(images, K, T, dmin, dmax, ray_chunk=500)
+        out = predict_full_image(model, images, K, T, dmin, dmax, ray_chunk=500)
+        one_pass = model(images, K, T, dmin, dmax)
+    assert set(out) == set(one_pass)
+    for key, value in one_pass.items():
+        assert out[key].shape == value.shape, key
     assert out["depth"].shape == (1, 37, 53)
     assert out["sdf"].shape == (1, 16, 37, 53)
     assert out["coarse_depth"].shape == (1, 10, 14)
@@ -102,14 +109,14 @@ def test_every_parameter_gets_a_gradient():
     assert missing == []
 
 
-def test_chunked_equals_unchunked_and_eval_is_deterministic():
+def test_chunked_equals_the_one_pass_forward_and_eval_is_deterministic():
     torch.manual_seed(0)
     model = RayMVSNet().eval()
     images, K, T, dmin, dmax = toy_batch(H=32, W=48)
     with torch.inference_mode():
-        a = model(images, K, T, dmin, dmax, ray_chunk=32 * 48)
-        b = model(images, K, T, dmin, dmax, ray_chunk=97)
-        c = model(images, K, T, dmin, dmax, ray_chunk=97)
+        a = model(images, K, T, dmin, dmax)  # the paper's model: every ray in one pass
+        b = predict_full_image(model, images, K, T, dmin, dmax, ray_chunk=97)
+        c = predict_full_image(model, images, K, T, dmin, dmax, ray_chunk=97)
     for k in ("depth", "depth_sdf", "confidence", "sdf"):
         assert (a[k] - b[k]).abs().max() < 1e-5, k
         assert torch.equal(b[k], c[k]), k
@@ -125,7 +132,7 @@ def test_chunked_equals_unchunked_and_eval_is_deterministic():
         {"use_image_feature": False},
         {"use_volume_feature": False},
         {"use_sdf_head": False},
-        {"depth_spacing": "inverse", "uncertainty_widening": 1.0},
+        {"depth_spacing": "inverse"},
     ],
 )
 def test_ablations_forward_backward(overrides):
@@ -268,7 +275,7 @@ def test_confidence_gate_skips_only_pixels_the_filter_would_drop():
         full = model(images, K, T, dmin, dmax)
         conf_c = full["coarse_confidence_full"]
         gate = float(conf_c.median())  # half of the pixels refined, half skipped
-        gated = model(images, K, T, dmin, dmax, min_confidence=gate)
+        gated = predict_full_image(model, images, K, T, dmin, dmax, min_confidence=gate)
     kept = conf_c >= gate
     assert 0 < kept.float().mean() < 1
     assert set(gated) == set(full)
@@ -279,34 +286,12 @@ def test_confidence_gate_skips_only_pixels_the_filter_would_drop():
     skipped = ~kept
     torch.testing.assert_close(gated["depth"][skipped], full["coarse_depth_full"][skipped])
     assert torch.isnan(gated["l"][skipped]).all()
-    # the photometric filter at any threshold >= the gate keeps the same pixels
+    # the confidence filter at any threshold >= the gate keeps the same pixels
     for thr in (gate, (gate + 1) / 2):
         assert torch.equal(full["confidence"] >= thr, gated["confidence"] >= thr)
 
 
-def test_num_depth_at_inference_equals_a_model_built_with_it():
-    # the weights do not depend on the number of planes: 48-plane weights run with 96 planes
-    # equal a 96-plane model holding the same weights (the ray stage's interval follows)
-    torch.manual_seed(0)
-    model = RayMVSNet().eval()
-    wide = RayMVSNet(ModelConfig().with_overrides(num_depth=96)).eval()
-    wide.load_state_dict(model.state_dict(), strict=True)
-    images, K, T, dmin, dmax = toy_batch(H=32, W=48)
-    with torch.inference_mode():
-        a = model(images, K, T, dmin, dmax, num_depth=96, ray_stride=2)
-        b = wide(images, K, T, dmin, dmax, ray_stride=2)
-        c = model(images, K, T, dmin, dmax, ray_stride=2)
-    assert set(a) == set(b)
-    for key in a:
-        torch.testing.assert_close(a[key], b[key], equal_nan=True)
-    span_a = (a["ray_end"] - a["ray_start"]).nanmedian()
-    span_c = (c["ray_end"] - c["ray_start"]).nanmedian()
-    assert 0.4 < float(span_a / span_c) < 0.6  # half the interval: half the sampling range
-    with pytest.raises(ValueError, match="multiple of 4"):
-        model(images, K, T, dmin, dmax, num_depth=50)
-
-
-@pytest.mark.parametrize("spacing", ["depth", "inverse", "log"])
+@pytest.mark.parametrize("spacing", ["depth", "inverse"])
 def test_depth_spacings_hypotheses_indices_and_intervals_agree(spacing):
     from raymvs_cli.models.cost_volume import (
         depth_hypotheses,
@@ -330,21 +315,22 @@ def test_depth_spacings_hypotheses_indices_and_intervals_agree(spacing):
     torch.testing.assert_close(interval, central, rtol=1e-4, atol=0)
     # scale-free: the same planes in other units
     torch.testing.assert_close(depth_hypotheses(dmin / 1000, dmax / 1000, 48, spacing), hyp / 1000)
-    if spacing == "log":  # every interval the same fraction of its depth
-        ratio = hyp[:, 1:] / hyp[:, :-1]
-        torch.testing.assert_close(ratio, ratio[:, :1].expand_as(ratio))
+    if spacing == "inverse":  # uniform steps in 1 / depth
+        steps = (1 / hyp).diff()
+        torch.testing.assert_close(steps, steps[:, :1].expand_as(steps))
 
 
 def test_depth_spacing_is_an_inference_time_choice():
     torch.manual_seed(0)
     model = RayMVSNet().eval()  # trained ("depth") spacing in its config
-    as_log = RayMVSNet(ModelConfig().with_overrides(depth_spacing="log")).eval()
-    as_log.load_state_dict(model.state_dict())
+    as_inverse = RayMVSNet(ModelConfig().with_overrides(depth_spacing="inverse")).eval()
+    as_inverse.load_state_dict(model.state_dict())
     images, K, T, dmin, dmax = toy_batch(H=32, W=48)
+    args = (images, K, T, dmin, dmax)
     with torch.inference_mode():
-        override = model(images, K, T, dmin, dmax, ray_stride=2, depth_spacing="log")
-        configured = as_log(images, K, T, dmin, dmax, ray_stride=2)
-        trained = model(images, K, T, dmin, dmax, ray_stride=2)
+        override = predict_full_image(model, *args, ray_stride=2, depth_spacing="inverse")
+        configured = predict_full_image(as_inverse, *args, ray_stride=2)
+        trained = predict_full_image(model, *args, ray_stride=2)
     for key in ("depth", "coarse_depth", "ray_start", "ray_end", "confidence"):
         torch.testing.assert_close(override[key], configured[key], equal_nan=True)
     assert not torch.allclose(override["coarse_depth"], trained["coarse_depth"])
@@ -360,42 +346,17 @@ def test_predict_depth_refines_in_intervals_of_the_chosen_spacing():
     images, K, T, _, _ = toy_batch(H=32, W=48)
     args = (model, images[0], K[0], T[0], 3.0, 7.0)
     uniform = predict_depth(*args, ray_stride=2)
-    log = predict_depth(*args, ray_stride=2, depth_spacing="log")
-    # the ray stage samples +- a fixed number of local intervals: d ln(7/3) / 47 vs 4 / 47
-    for out, interval in ((uniform, lambda d: 4 / 47), (log, lambda d: d * np.log(7 / 3) / 47)):
+    inverse = predict_depth(*args, ray_stride=2, depth_spacing="inverse")
+    # the ray stage samples +- a fixed number of local intervals: d^2 (1/3 - 1/7) / 47 vs 4 / 47
+    for out, interval in (
+        (uniform, lambda d: 4 / 47),
+        (inverse, lambda d: d**2 * (1 / 3 - 1 / 7) / 47),
+    ):
         span = out["ray_end"] - out["ray_start"]
         centre = (out["ray_end"] + out["ray_start"]) / 2
         ok = np.isfinite(span) & (out["ray_start"] > 3 * 1e-3 + 1e-6)
         expected = 2 * model.config.sample_half_range * interval(centre[ok])
         np.testing.assert_allclose(span[ok], expected, rtol=0.02)
-
-
-def test_planes_for_range_is_scale_free_and_clamped():
-    from raymvs_cli.inference import planes_for_range
-
-    # a tight range keeps the trained planes; wider ones get more, up to the cap
-    assert planes_for_range(3.3, 4.0, 48, 0.01, 96) == 48  # 47 intervals of 0.4 %
-    d = planes_for_range(4.6, 9.5, 48, 0.01, 96)  # fountain-like: 1.6 % at 48 planes
-    assert d == 8 * -(-((9.5 - 4.6) / (0.01 * (4.6 * 9.5) ** 0.5) + 1) // 8) == 80
-    assert planes_for_range(4600.0, 9500.0, 48, 0.01, 96) == d  # units do not matter
-    assert planes_for_range(100.0, 1500.0, 48, 0.01, 96) == 96
-    assert planes_for_range(100.0, 1500.0, 48, None, 96) == 48
-
-
-def test_predict_depth_picks_the_planes_from_the_range():
-    from raymvs_cli.inference import predict_depth
-
-    torch.manual_seed(0)
-    model = RayMVSNet().eval()
-    images, K, T, _, _ = toy_batch(H=32, W=48)
-    args = (model, images[0], K[0], T[0], 3.0, 7.0)
-    auto = predict_depth(*args, ray_stride=2, max_rel_interval=0.01, max_num_depth=96)
-    fixed = predict_depth(*args, ray_stride=2, num_depth=96)  # (7-3)/(0.01*4.58)+1 = 88 -> 96
-    plain = predict_depth(*args, ray_stride=2)  # the trained 48
-    for key in ("depth", "coarse_depth", "ray_start", "ray_end"):
-        np.testing.assert_array_equal(auto[key], fixed[key])
-    span = np.nanmedian(auto["ray_end"] - auto["ray_start"])
-    assert 0.4 < span / np.nanmedian(plain["ray_end"] - plain["ray_start"]) < 0.6
 
 
 def test_ray_stride_refines_a_grid_and_interpolates_the_correction_between():
@@ -404,7 +365,7 @@ def test_ray_stride_refines_a_grid_and_interpolates_the_correction_between():
     images, K, T, dmin, dmax = toy_batch(H=32, W=48)
     with torch.inference_mode():
         full = model(images, K, T, dmin, dmax)
-        strided = model(images, K, T, dmin, dmax, ray_stride=2)
+        strided = predict_full_image(model, images, K, T, dmin, dmax, ray_stride=2)
     grid = torch.zeros(32, 48, dtype=torch.bool)
     grid[::2, ::2] = True
     for key in ("depth", "depth_sdf", "confidence", "l"):
@@ -426,7 +387,9 @@ def test_ray_stride_refines_a_grid_and_interpolates_the_correction_between():
     # with a gate, pixels below it keep the coarse depth
     with torch.inference_mode():
         gate = float(conf_c.median())
-        both = model(images, K, T, dmin, dmax, ray_stride=2, min_confidence=gate)
+        both = predict_full_image(
+            model, images, K, T, dmin, dmax, ray_stride=2, min_confidence=gate
+        )
     low = conf_c < gate
     torch.testing.assert_close(both["depth"][0][low], coarse[low])
     torch.testing.assert_close(both["depth"][0][grid & ~low], full["depth"][0][grid & ~low])
@@ -447,8 +410,8 @@ def test_overfit_one_small_scene_final_beats_coarse():
     """A few hundred Adam steps on one 3-view 128x160 synthetic scene: the ray-field depth ends
     below the coarse depth error and far below its starting value."""
     from raymvs_cli.synthetic.generate import SynthConfig, generate_scene
+    from raymvs_cli.train import TrainConfig, Trainer
     from raymvs_cli.train.dataset import depth_edges
-    from raymvs_cli.train.loop import TrainConfig, Trainer
 
     torch.manual_seed(0)
     scene = generate_scene(
@@ -506,10 +469,10 @@ def test_geometry_stays_float32_under_bf16_autocast():
         feats = model.extract_features(images)
     quarter, full = feats["quarter"], feats["full"]
 
-    def run(autocast: bool):
+    def run(autocast: bool, guard: bool = True):
         with torch.no_grad(), torch.autocast("cpu", torch.bfloat16, enabled=autocast):
             model.coarse_stage(quarter, K, T, dmin, dmax)
-            with model._geometry(full):
+            with model._geometry(full) if guard else contextlib.nullcontext():
                 tokens, _ = model._fetch_ray_features(full, K, T, uv, depths)
         return costs.pop(), tokens
 
@@ -517,9 +480,7 @@ def test_geometry_stays_float32_under_bf16_autocast():
     cost, tok = run(True)  # the same fp32 features in, the geometry under autocast
     assert cost.dtype == torch.float32 and torch.allclose(cost, cost32, rtol=1e-5, atol=1e-6)
     assert torch.allclose(tok, tok32, rtol=1e-5, atol=1e-6)
-    model.geometry_autocast = True  # the old behaviour: visibly off
-    cost16, tok16 = run(True)
-    assert (cost16.float() - cost32).abs().mean() > 0.02 * cost32.abs().mean()
+    _, tok16 = run(True, guard=False)  # the ray points in bf16: visibly off
     assert (tok16.float() - tok32).abs().mean() > 0.02 * tok32.abs().mean()
 
 

@@ -18,7 +18,7 @@ from _pipeline_helpers import (
 
 from raymvs_cli import pipeline
 from raymvs_cli.cli import main
-from raymvs_cli.config import DepthConfig
+from raymvs_cli.config import DepthConfig, preset
 from raymvs_cli.io.images import write_image
 from raymvs_cli.io.pfm import read_pfm
 from raymvs_cli.io.ply import read_ply
@@ -235,11 +235,11 @@ def test_depth_command_on_mvsnet_scene_with_rays(tmp_path, capsys, monkeypatch):
         options.append(kw)
         plane = PlanePredictor([0, 0, 1], 5)
 
-        def refined(*args, **kwargs):  # as predict_depth with photo_refine: both depths
+        def refined(*args, **kwargs):  # as predict_depth with the NCC refinement: both depths
             maps = plane(*args, **kwargs)
             return {**maps, "depth_network": maps["depth"] * 1.01}
 
-        return refined if "photo_refine" in kw else plane
+        return refined if "ncc" in kw else plane
 
     monkeypatch.setattr(pipeline, "default_predictor", predictor)
     out = tmp_path / "d"
@@ -261,14 +261,22 @@ def test_depth_command_on_mvsnet_scene_with_rays(tmp_path, capsys, monkeypatch):
         "00000001_network.png",
     ):
         assert expected in names
-    assert options[-1]["photo_refine"] == DepthConfig().refine_options().to_dict()
+    # the depth settings are reconstruct's: one place makes them
+    assert options[-1] == pipeline.predictor_options(preset("default"))
+    assert options[-1]["ncc"] == DepthConfig().ncc_options().to_dict()
     np.testing.assert_allclose(
         read_pfm(out / "00000001_network.pfm"), read_pfm(out / "00000001.pfm") * 1.01, rtol=1e-6
     )
-    code, _, err = run_cli(argv + ["--out", str(tmp_path / "plain"), "--no-photo-refine"], capsys)
+    code, _, err = run_cli(argv + ["--out", str(tmp_path / "plain"), "--no-ncc-refine"], capsys)
     assert code == 0, err
-    assert "photo_refine" not in options[-1]
+    assert "ncc" not in options[-1]
     assert not (tmp_path / "plain" / "00000001_network.pfm").exists()
+    strided = argv + ["--out", str(tmp_path / "s1"), "--set", "ray_stride=1"]
+    code, _, err = run_cli(strided, capsys)
+    assert code == 0, err
+    assert options[-1]["ray_stride"] == 1
+    code, _, err = run_cli(argv + ["--set", "ray_strid=1"], capsys)
+    assert code == 2 and "--set" in err and "unknown setting 'ray_strid'" in err
     code, _, err = run_cli(argv[:-4] + ["--ray", "480,2"], capsys)
     assert_one_line_error(code, err, "outside")
 

@@ -45,16 +45,19 @@ def test_settings_from_text_take_each_fields_type():
             "guided_matching=none",
             "save_png=off",
             "sample_mode=nearest",
-            "max_rel_interval=0.01",
-            "depth_spacing=inverse",
+            "ncc_samples=25",
+            "depth_spacing=depth",
         ]
     )
     assert cfg.filter.max_reproj_error == 2.0 and isinstance(cfg.filter.max_reproj_error, float)
     assert cfg.filter.min_consistent == 2 and isinstance(cfg.filter.min_consistent, int)
     assert cfg.sfm.guided_matching is None and cfg.depth.save_png is False
-    assert cfg.filter.sample_mode == "nearest" and cfg.depth.max_rel_interval == 0.01
-    assert cfg.depth.depth_spacing == "inverse"
-    assert preset("default").with_settings(["depth_spacing=none"]).depth.depth_spacing is None
+    assert cfg.filter.sample_mode == "nearest" and cfg.depth.ncc_samples == 25
+    assert cfg.depth.depth_spacing == "depth"
+    assert (
+        preset("default").with_settings(["ray_min_confidence=none"]).depth.ray_min_confidence
+        is None
+    )
     assert preset("default").with_settings([]) == preset("default")
 
 
@@ -71,10 +74,14 @@ def test_settings_from_text_take_each_fields_type():
         ("save_png=maybe", "save_png must be true or false"),
         ("max_reproj_error=-1", "thresholds must be positive"),
         ("sample_mode=cubic", "sample_mode must be one of"),
-        ("depth_spacing=linear", "depth_spacing must be one of depth, inverse, log"),
-        ("photo_range_px=-1", "range_px must be >= 0"),
-        ("photo_prior=-0.5", "prior must be >= 0"),
-        ("photo_min_range=9", "min_range must be in"),
+        ("depth_spacing=log", "depth_spacing must be one of depth, inverse, got 'log'"),
+        ("depth_spacing=none", "depth_spacing must not be empty|must be one of"),
+        ("ncc_range_px=-1", "range_px must be >= 0"),
+        ("ncc_min_range=9", "min_range must be in"),
+        ("ncc_samples=4", "samples must be odd"),
+        ("ray_min_confidence=2", "ray_min_confidence must be in"),
+        ("photo_prior=0.01", "unknown setting 'photo_prior'"),
+        ("max_rel_interval=0.01", "unknown setting 'max_rel_interval'"),
         ("camera_mode=", "camera_mode must not be empty"),
     ],
 )
@@ -88,18 +95,30 @@ def test_predictor_options_carry_the_depth_spacing():
     from raymvs_cli.pipeline import predictor_options
 
     default = preset("default")
-    assert predictor_options(default)["depth_spacing"] == default.depth.depth_spacing
-    assert "depth_spacing" not in predictor_options(
-        default.with_settings(["depth_spacing=none"])  # as the weights were trained
-    )
+    assert predictor_options(default)["depth_spacing"] == "inverse"
+    uniform = default.with_settings(["depth_spacing=depth"])  # as the shipped weights were trained
+    assert predictor_options(uniform)["depth_spacing"] == "depth"
 
 
-def test_photometric_search_settings_reach_the_predictor():
+def test_ncc_search_settings_reach_the_predictor():
     from raymvs_cli.pipeline import predictor_options
 
-    refine = predictor_options(preset("default"))["photo_refine"]
-    assert refine["range_px"] > 0 and refine["min_range"] <= refine["half_range"]
-    fixed = ["photo_range_px=0", "photo_range=2", "photo_samples=25", "photo_prior=0.01"]
-    refine = predictor_options(preset("default").with_settings(fixed))["photo_refine"]
-    assert refine["range_px"] == 0 and refine["half_range"] == 2.0 and refine["samples"] == 25
-    assert refine["prior"] == 0.01
+    ncc = predictor_options(preset("default"))["ncc"]
+    assert ncc["range_px"] > 0 and ncc["min_range"] <= ncc["half_range"]
+    fixed = ["ncc_range_px=0", "ncc_range=2", "ncc_samples=25", "ncc_min_score=0.2"]
+    ncc = predictor_options(preset("default").with_settings(fixed))["ncc"]
+    assert ncc["range_px"] == 0 and ncc["half_range"] == 2.0 and ncc["samples"] == 25
+    assert ncc["min_score"] == 0.2
+    assert "ncc" not in predictor_options(preset("default").with_settings(["ncc_refine=off"]))
+
+
+def test_predictor_options_gate_and_stride_follow_the_preset():
+    from raymvs_cli.pipeline import predictor_options
+
+    default = predictor_options(preset("default"))
+    assert default["ray_stride"] == 3
+    assert default["min_confidence"] == preset("default").filter.conf_threshold
+    strict = predictor_options(preset("strict"))
+    assert strict["ray_stride"] == 1 and strict["min_confidence"] == 0.7
+    gated = preset("default").with_settings(["ray_min_confidence=0"])
+    assert predictor_options(gated)["min_confidence"] == 0.0

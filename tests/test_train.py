@@ -9,8 +9,9 @@ from click.testing import CliRunner
 
 from raymvs_cli.io import dtu as dtu_io
 from raymvs_cli.models.config import ModelConfig
+from raymvs_cli.models.losses import LossWeights
+from raymvs_cli.train import TrainConfig, Trainer, learning_rate
 from raymvs_cli.train.dataset import MVSDataset
-from raymvs_cli.train.loop import TrainConfig, Trainer, learning_rate
 from raymvs_cli.weights import export_weights, load_weights
 
 SMALL = dict(unet_base_channels=8, volume_feature_channels=8, num_depth=16, volume_channels=4)
@@ -200,6 +201,152 @@ def test_second_phase_trains_the_ray_stage_on_a_frozen_coarse_stage_with_a_weigh
 def test_freeze_rejects_unknown_parts():
     with pytest.raises(ValueError, match="freeze"):
         TrainConfig.from_dict({"freeze": ["coarse", "transformer"]})
+    with pytest.raises(ValueError, match="features"):  # the message lists the valid parts
+        TrainConfig().with_overrides(freeze=("transformer",))
+    with pytest.raises(ValueError, match="precision"):
+        TrainConfig(precision="fp16")
+
+
+def test_train_config_round_trips_through_json():
+    cfg = TrainConfig(
+        crop=(128, 160),
+        val_crop=(512, 640),
+        freeze=("features", "coarse"),
+        val_abs_thresholds=(1.0, 2.0, 4.0),
+        steps_per_epoch=7,
+        loss=LossWeights(sdf=0.3, coarse=0.0),
+    )
+    saved = json.loads(json.dumps(cfg.to_dict()))
+    assert saved["loss"] == {"sdf": 0.3, "position": 0.8, "relational": 0.1, "coarse": 0.0}
+    assert saved["crop"] == [128, 160]
+    again = TrainConfig.from_dict(saved)
+    assert again == cfg
+    assert isinstance(again.loss, LossWeights) and isinstance(again.val_crop, tuple)
+    assert TrainConfig.from_dict(TrainConfig().to_dict()) == TrainConfig()
+    assert TrainConfig.from_dict({"loss": {"position": 1.0}}).loss == LossWeights(position=1.0)
+
+
+def test_train_config_unknown_options_list_the_valid_ones():
+    with pytest.raises(ValueError) as exc:
+        TrainConfig.from_dict({"epochz": 3})
+    msg = str(exc.value)
+    assert "\n" not in msg and "epochz" in msg
+    assert "valid options" in msg and "rays_per_sample" in msg and "teacher_fraction" in msg
+    with pytest.raises(ValueError, match="epochz"):
+        TrainConfig().with_overrides(epochz=3)
+    with pytest.raises(ValueError, match="LossWeights.*positon.*position"):
+        TrainConfig.from_dict({"loss": {"positon": 1.0}})
+
+
+def test_legacy_geometry_autocast_is_dropped(caplog):
+    """Old run folders' config.json and old recipes carry geometry_autocast: it loads (the
+    geometry always runs in float32 now), with a warning when it asked for bf16 geometry."""
+    with caplog.at_level("WARNING", logger="raymvs_cli.train.config"):
+        cfg = TrainConfig.from_dict({"geometry_autocast": False, "epochs": 3})
+    assert cfg == TrainConfig(epochs=3) and not caplog.records
+    with caplog.at_level("WARNING", logger="raymvs_cli.train.config"):
+        cfg = TrainConfig.from_dict({"geometry_autocast": True, "epochs": 3})
+    assert cfg == TrainConfig(epochs=3)
+    assert any("float32" in r.getMessage() for r in caplog.records)
+    assert "geometry_autocast" not in cfg.to_dict()
+    with pytest.raises(ValueError, match="geometry_autocast"):  # not an option any more
+        TrainConfig().with_overrides(geometry_autocast=False)
+
+
+def test_train_config_with_settings_parses_by_field_type():
+    cfg = TrainConfig().with_settings(
+        ["crop=128,160", "freeze=features", "steps_per_epoch=none", "lr=1e-3", "ema_decay=0.9"]
+    )
+    assert cfg.crop == (128, 160) and cfg.freeze == ("features",)
+    assert cfg.steps_per_epoch is None and cfg.lr == 1e-3 and cfg.ema_decay == 0.9
+    assert TrainConfig().with_settings(["freeze=features,coarse"]).freeze == ("features", "coarse")
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainConfig().with_settings(["batch_size=two"])
+    with pytest.raises(ValueError, match="freeze"):
+        TrainConfig().with_settings(["freeze=transformer"])
+
+
+def test_ray_pixels_match_the_row_major_pixel_grid():
+    """The trainer samples the coarse depth at every pixel (row-major, (u, v)) and turns the
+    chosen flat indices back into pixel centres: the layout of the meshgrid it used to build."""
+    from raymvs_cli.train.rays import pixel_rays, ray_pixels
+
+    H, W = 3, 5
+    grid = pixel_rays(2, H, W, torch.device("cpu"))
+    u, v = torch.meshgrid(
+        torch.arange(W, dtype=torch.float32), torch.arange(H, dtype=torch.float32), indexing="xy"
+    )
+    old = torch.stack([u, v], -1).reshape(1, -1, 2).expand(2, -1, -1)
+    assert grid.shape == (2, H * W, 2) and grid.dtype == torch.float32
+    assert torch.equal(grid, old)
+    assert grid[0, 7].tolist() == [2.0, 1.0]  # flat index 7 = row 1, column 2
+    idx = torch.tensor([[0, 4, 5, 14], [7, 7, 1, 10]])
+    uv = ray_pixels(idx, W)
+    assert uv.tolist()[0] == [[0.0, 0.0], [4.0, 0.0], [0.0, 1.0], [4.0, 2.0]]
+    assert torch.equal(uv, torch.stack([grid[b, idx[b]] for b in range(2)]))
+
+
+def test_ray_choices_on_a_hand_case():
+    from raymvs_cli.train.rays import select_rays, validation_rays
+
+    gt = torch.zeros(2, 4, 4)
+    gt[0, 1, 2] = gt[0, 3, 0] = 5.0  # sample 0: two pixels with GT (flat 6 and 12)
+    gt[1] = 5.0
+    edges = torch.zeros(2, 4, 4, dtype=torch.bool)
+    g = torch.Generator().manual_seed(0)
+    idx = select_rays(gt, edges, None, torch.ones(2), 2, g)
+    assert idx.shape == (2, 2) and sorted(idx[0].tolist()) == [6, 12]  # never a pixel without GT
+    idx = select_rays(gt, edges, None, torch.ones(2), 5, g)  # more rays than GT pixels
+    assert idx.shape == (2, 5) and set(idx[0].tolist()) <= {6, 12}
+    coarse = gt.clone()
+    coarse[1, 0, 0] = 50.0  # one hard pixel (flat 0) and one edge (flat 10): both preferred
+    edges[1, 2, 2] = True
+    picks = torch.cat(
+        [select_rays(gt, edges, coarse, torch.ones(2), 1, g, 1000.0, 1000.0) for _ in range(200)],
+        dim=1,
+    )
+    counts = torch.bincount(picks[1], minlength=16)
+    assert counts[0] > 50 and counts[10] > 50 and counts[0] + counts[10] > 190
+    a = validation_rays(2, 4, 4, 6, torch.device("cpu"))
+    assert torch.equal(a, validation_rays(2, 4, 4, 6, torch.device("cpu")))  # fixed subset
+    assert a.shape == (2, 6) and all(len(set(r.tolist())) == 6 for r in a)
+    g = torch.Generator().manual_seed(12345)
+    assert a[1].tolist() == [torch.randperm(16, generator=g)[:6] for _ in range(2)][1].tolist()
+
+
+def test_losses_without_sdf_head_take_k_from_the_data(monkeypatch):
+    """Without the SDF head nothing needs K (there is no SDF to supervise); with it, K is the
+    width of the predicted SDF, whatever num_samples the model has."""
+    from raymvs_cli.models import losses
+    from raymvs_cli.models.raymvsnet import RayMVSNet
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(**SMALL, num_samples=8, use_sdf_head=False)
+    model = RayMVSNet(cfg).train()
+    images = torch.rand(1, 3, 3, 32, 32)
+    K = torch.tensor([[30.0, 0, 16], [0, 30.0, 16], [0, 0, 1]]).expand(1, 3, 3, 3)
+    T = torch.eye(4).expand(1, 3, 4, 4).clone()
+    T[0, 1, 0, 3], T[0, 2, 0, 3] = -0.2, 0.2
+    dmin, dmax = torch.tensor([3.0]), torch.tensor([7.0])
+    out = model(images, K, T, dmin, dmax, rays=torch.randint(0, 32 * 32, (1, 64)))
+    assert "sdf" not in out
+    gt = torch.full((1, 64), 5.0)
+
+    def no_sdf_gt(*args, **kw):
+        raise AssertionError("SDF ground truth computed without an SDF head")
+
+    with monkeypatch.context() as m:
+        m.setattr(losses, "sdf_ground_truth", no_sdf_gt)
+        terms = losses.raymvsnet_loss(out, gt, torch.full((1, 8, 8), 5.0), dmax - dmin)
+    assert float(terms["sdf"]) == 0.0 and float(terms["relational"]) == 0.0
+    assert torch.isfinite(terms["total"])
+    terms["total"].backward()
+    # with an SDF of 8 samples the SDF term is computed on 8 samples
+    rays = {k: out[k].detach() for k in ("l", "ray_start", "ray_end", "coarse_depth")}
+    s_gt, _ = losses.sdf_ground_truth(gt, rays["ray_start"], rays["ray_end"], 8)
+    rays["sdf"] = s_gt + 0.25
+    terms = losses.raymvsnet_loss(rays, gt, torch.full((1, 8, 8), 5.0), dmax - dmin)
+    assert float(terms["sdf"]) == pytest.approx(8 * 0.25)
 
 
 def test_learning_rate_schedule_matches_the_paper():

@@ -1,10 +1,13 @@
 """``raymvs depth SOURCE --view NAME``: one depth map, with plots of the implicit field on rays.
 
 SOURCE is a photo folder (SfM runs, or is reused, in a work folder), a ``raymvs reconstruct``
-work folder, or an MVSNet scene. Writes depth, coarse depth and confidence (PFM + PNG), with
-the photometric refinement (on by default, as ``reconstruct``) also the network's own depth
-(``NAME_network.pfm``/``.png``), and, per ``--ray X,Y``, a plot of the K SDF samples along that
-pixel's ray.
+work folder, or an MVSNet scene. The depth settings are reconstruct's (the same preset and
+``--set`` overrides, through ``pipeline.predictor_options``), so the depth map is the one
+reconstruct computes. Writes depth, coarse depth and confidence (PFM + PNG), with the NCC
+refinement (on by default) also the network's own depth (``NAME_network.pfm``/``.png``), and,
+per ``--ray X,Y``, a plot of the K SDF samples along the ray of the nearest pixel that ran the
+ray stage (with the default ray stride every 3rd pixel and row; ``--set ray_stride=1`` for every
+pixel).
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import numpy as np
 
 from ..console import console
 from ..errors import RaymvsError
+from ._config import build_config, config_options
 from ._progress import RichProgress
 
 
@@ -51,6 +55,17 @@ def kind_of_source(source: Path) -> str:
     return "images"
 
 
+def nearest_ray_pixel(maps: dict[str, np.ndarray], u: int, v: int) -> tuple[int, int]:
+    """The pixel nearest to (u, v) on which the ray stage ran (finite "ray_start"; the others
+    were interpolated or skipped by the confidence gate), or (u, v) itself if none did."""
+    ran = np.isfinite(maps["ray_start"]) if "ray_start" in maps else None
+    if ran is None or ran[v, u] or not ran.any():
+        return u, v
+    ys, xs = np.nonzero(ran)
+    k = int(np.argmin((xs - u) ** 2 + (ys - v) ** 2))
+    return int(xs[k]), int(ys[k])
+
+
 def plot_ray(
     path: Path,
     maps: dict[str, np.ndarray],
@@ -84,7 +99,7 @@ def plot_ray(
     ax.axhline(0.0, color="grey", lw=0.8)
     lines = [
         ("depth", "tab:red", "-", "predicted depth"),
-        ("depth_network", "tab:brown", "-", "network depth (before photometric refinement)"),
+        ("depth_network", "tab:brown", "-", "network depth (before the NCC refinement)"),
         ("depth_sdf", "tab:purple", ":", "SDF zero crossing"),
         ("coarse_depth", "tab:orange", "--", "coarse depth"),
     ]
@@ -137,19 +152,20 @@ def plot_ray(
 @click.option(
     "--max-size",
     type=click.IntRange(16),
-    default=1600,
-    show_default=True,
-    help="Long side of the network input images.",
+    help="Long side of the network input images (default from the preset: 1600).",
 )
 @click.option(
-    "--num-src", type=click.IntRange(1), default=4, show_default=True, help="Source views."
+    "--num-src",
+    type=click.IntRange(1),
+    help="Source views (default from the preset: 4).",
 )
 @click.option(
-    "--photo-refine/--no-photo-refine",
+    "--ncc-refine/--no-ncc-refine",
     default=True,
     show_default=True,
-    help="Refine the network's depth photometrically (NCC along each ray), as reconstruct.",
+    help="Refine the network's depth by an NCC search along each ray, as reconstruct.",
 )
+@config_options
 def command(
     source: Path,
     view_name: str,
@@ -158,18 +174,25 @@ def command(
     work: Path | None,
     weights: Path | None,
     device: str,
-    max_size: int,
-    num_src: int,
-    photo_refine: bool,
+    max_size: int | None,
+    num_src: int | None,
+    ncc_refine: bool,
+    preset_name: str,
+    settings: tuple[str, ...],
 ) -> None:
-    """Predict the depth map of one view of SOURCE and plot the 1D implicit field on rays."""
-    from ..config import preset
+    """Predict the depth map of one view of SOURCE and plot the 1D implicit field on rays.
+
+    The depth is computed exactly as reconstruct computes it with the same preset and --set
+    overrides; ray plots show the nearest pixel on which the ray stage ran.
+    """
     from ..depth import depth_view, infer_view, write_maps
+    from ..io.lock import folder_lock
     from ..io.pfm import read_pfm
     from ..pipeline import (
         check_writable,
         default_predictor,
         load_prepared,
+        predictor_options,
         prepare_views,
         resolve_device,
     )
@@ -179,21 +202,18 @@ def command(
     out_dir = out_dir if out_dir is not None else Path(f"depth_{view_name}")
     check_writable(out_dir, "output folder", is_dir=True)
     dev = resolve_device(device)
-    config = preset("default").with_overrides(
-        max_size=max_size, num_src=num_src, photo_refine=photo_refine
+    config = build_config(
+        preset_name, settings, max_size=max_size, num_src=num_src, ncc_refine=ncc_refine
     )
-    refine = config.depth.refine_options()
-    options: dict = {"depth_spacing": config.depth.depth_spacing}
-    if refine is not None:
-        options["photo_refine"] = refine.to_dict()
-    predictor = default_predictor(weights, dev, **options)
+    max_size, num_src = config.depth.max_size, config.view_selection.num_src
+    predictor = default_predictor(weights, dev, **predictor_options(config))
 
     kind = kind_of_source(source)
     if kind == "work":
         prepared = load_prepared(source)
     else:
         work_dir = work if work is not None else source.with_name(source.name + "_work")
-        with RichProgress() as progress:
+        with folder_lock(work_dir, "work folder"), RichProgress() as progress:
             prepared = prepare_views(
                 source if kind == "images" else None,
                 work_dir,
@@ -207,10 +227,11 @@ def command(
     srcs = [prepared.views[j] for j, _ in prepared.pairs.get(i, [])[:num_src]]
     if not srcs:
         raise RaymvsError(f"view {ref.name} has no source views")
-    with console.status(f"depth of {ref.name} from {len(srcs)} source views"):
-        maps = infer_view(ref, srcs, predictor, dev, max_size)
-    dv = depth_view(ref, maps["depth"])
-    write_maps(out_dir, ref.name, dv, maps, png=True, extras=("coarse_depth", "depth_network"))
+    with folder_lock(out_dir, "output folder"):
+        with console.status(f"depth of {ref.name} from {len(srcs)} source views"):
+            maps = infer_view(ref, srcs, predictor, dev, max_size)
+        dv = depth_view(ref, maps["depth"])
+        write_maps(out_dir, ref.name, dv, maps, png=True, extras=("coarse_depth", "depth_network"))
 
     gt = None
     if i in prepared.gt_depth_paths and prepared.gt_depth_paths[i].is_file():
@@ -219,15 +240,22 @@ def command(
         if not (-0.5 <= x < ref.width - 0.5 and -0.5 <= y < ref.height - 0.5):
             raise RaymvsError(f"--ray {x:g},{y:g} is outside the {ref.width}x{ref.height} photo")
         sx, sy = dv.width / ref.width, dv.height / ref.height
-        u = int(np.clip(round((x + 0.5) * sx - 0.5), 0, dv.width - 1))
-        v = int(np.clip(round((y + 0.5) * sy - 0.5), 0, dv.height - 1))
+        u0 = int(np.clip(round((x + 0.5) * sx - 0.5), 0, dv.width - 1))
+        v0 = int(np.clip(round((y + 0.5) * sy - 0.5), 0, dv.height - 1))
+        u, v = nearest_ray_pixel(maps, u0, v0)
         gt_value = None
-        if gt is not None:
-            gy = int(np.clip(round((y + 0.5) * gt.shape[0] / ref.height - 0.5), 0, gt.shape[0] - 1))
-            gx = int(np.clip(round((x + 0.5) * gt.shape[1] / ref.width - 0.5), 0, gt.shape[1] - 1))
+        if gt is not None:  # at the plotted pixel's centre in the photo
+            px, py = (u + 0.5) / sx - 0.5, (v + 0.5) / sy - 0.5
+            gy = int(
+                np.clip(round((py + 0.5) * gt.shape[0] / ref.height - 0.5), 0, gt.shape[0] - 1)
+            )
+            gx = int(np.clip(round((px + 0.5) * gt.shape[1] / ref.width - 0.5), 0, gt.shape[1] - 1))
             gt_value = float(gt[gy, gx])
         path = out_dir / f"{ref.name}_ray_{x:g}_{y:g}.png"
-        plot_ray(path, maps, (u, v), f"{ref.name}: ray at pixel ({x:g}, {y:g})", gt_value)
+        title = f"{ref.name}: ray at pixel ({x:g}, {y:g})"
+        if (u, v) != (u0, v0):
+            title += f", nearest ray-stage pixel ({u}, {v}) of {dv.width}x{dv.height}"
+        plot_ray(path, maps, (u, v), title, gt_value)
     console.print(
         f"[bold]{ref.name}[/]: depth {dv.width}x{dv.height} from {len(srcs)} sources -> {out_dir}"
         + (f" ({len(rays)} ray plot(s))" if rays else "")

@@ -11,8 +11,8 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from ..config import PRESETS, preset
 from ..console import console
+from ._config import build_config, config_options
 from ._progress import RichProgress
 
 
@@ -51,22 +51,7 @@ def default_work_dir(out_ply: Path) -> Path:
     type=click.IntRange(1),
     help="Source views per depth map (default from the preset: 4).",
 )
-@click.option(
-    "--preset",
-    "preset_name",
-    type=click.Choice(list(PRESETS)),
-    default="default",
-    show_default=True,
-    help="Quality / speed trade-off of all stages.",
-)
-@click.option(
-    "--set",
-    "settings",
-    multiple=True,
-    metavar="KEY=VALUE",
-    help="Override one setting of the preset (repeatable), e.g. --set max_reproj_error=2: any "
-    "field of raymvs_cli/config.py (filter and fusion changes reuse the cached depth maps).",
-)
+@config_options
 @click.option("--overwrite", is_flag=True, help="Recompute cached SfM and depth maps.")
 @click.option(
     "--colmap-model",
@@ -115,12 +100,7 @@ def command(
         raise click.UsageError(f"expected IMAGES OUT.ply, got {len(paths)} paths")
     if out_ply.suffix.lower() != ".ply":
         raise click.UsageError(f"OUT must be a .ply file, got {out_ply}")
-    overrides = {k: v for k, v in (("max_size", max_size), ("num_src", num_src)) if v is not None}
-    config = preset(preset_name).with_overrides(**overrides)
-    try:
-        config = config.with_settings(settings)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc), param_hint="--set") from None
+    config = build_config(preset_name, settings, max_size=max_size, num_src=num_src)
     work_dir = work if work is not None else default_work_dir(out_ply)
 
     with RichProgress() as progress:

@@ -28,20 +28,6 @@ def parse_crop(value: str | None) -> tuple[int, int] | None:
     return h, w
 
 
-def parse_value(text: str) -> Any:
-    low = text.lower()
-    if low in ("true", "on", "yes"):
-        return True
-    if low in ("false", "off", "no"):
-        return False
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return text
-
-
 def read_config_file(path: Path) -> dict[str, Any]:
     """TOML (or YAML if PyYAML is installed) with optional [train] and [model] tables."""
     if not path.is_file():
@@ -140,7 +126,7 @@ def command(
 ) -> None:
     """Train RayMVSNet (progress, checkpoints, validation every epoch, Ctrl-C saves)."""
     from ..models.config import ModelConfig
-    from ..train.loop import TrainConfig, Trainer, build_datasets, with_overrides
+    from ..train import TrainConfig, Trainer, build_datasets
 
     flags["crop"] = parse_crop(flags.get("crop"))
     file_cfg = read_config_file(config_file) if config_file else {}
@@ -150,15 +136,18 @@ def command(
         if not (Path(resume_dir) / "last.pt").is_file() or not cfg_path.is_file():
             raise RaymvsError(f"{resume_dir}: no resumable run (last.pt / config.json missing)")
         saved = json.loads(cfg_path.read_text())
-        train_cfg = TrainConfig.from_dict(saved["train"])
-        model_cfg = ModelConfig.from_dict(saved["model"])
+        try:
+            train_cfg = TrainConfig.from_dict(saved["train"])
+            model_cfg = ModelConfig.from_dict(saved["model"])
+            if flags.get("epochs"):
+                train_cfg = train_cfg.with_overrides(epochs=flags["epochs"])
+        except ValueError as exc:
+            raise RaymvsError(f"{cfg_path}: {exc}") from None
         meta = saved.get("meta", {})
         data_root = Path(meta["data_root"])
         val_root = Path(meta["val_root"]) if meta.get("val_root") else None
         layout = meta.get("layout", "auto")
         out_dir = Path(resume_dir)
-        if flags.get("epochs"):
-            train_cfg = with_overrides(train_cfg, epochs=flags["epochs"])
     else:
         try:
             train_cfg = TrainConfig.from_dict(file_cfg.get("train", {}))
@@ -166,19 +155,17 @@ def command(
             flags["freeze"] = tuple(flags.get("freeze") or ()) or None
             if init_from is not None:
                 flags["init_from"] = str(Path(init_from).resolve())
-            train_cfg = with_overrides(train_cfg, **flags)
+            # flags not given on the command line are None: the config file's value stays
+            train_cfg = train_cfg.with_overrides(
+                **{k: v for k, v in flags.items() if v is not None}
+            )
             if train_cfg.freeze and not train_cfg.init_from:
                 raise RaymvsError("--freeze needs --init-from (it would freeze random weights)")
-            model_over = dict(file_cfg.get("model", {}))
-            for opt in model_options:
-                if "=" not in opt:
-                    raise click.BadParameter(f"{opt!r}: expected KEY=VALUE")
-                k, v = opt.split("=", 1)
-                model_over[k.strip()] = parse_value(v.strip())
             base = ModelConfig()
             if train_cfg.init_from:
                 base = _checkpoint_model_config(Path(train_cfg.init_from))
-            model_cfg = base.with_overrides(**model_over)
+            model_cfg = base.with_overrides(**file_cfg.get("model", {}))
+            model_cfg = model_cfg.with_settings(model_options)
         except ValueError as exc:
             raise RaymvsError(str(exc)) from None
         out_dir = Path(out_dir or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
@@ -197,37 +184,41 @@ def command(
         }
         if (out_dir / "last.pt").exists():
             raise RaymvsError(f"{out_dir}: already holds a run; use --resume {out_dir} or --out")
-    train_set, val_set = build_datasets(Path(data_root), layout, train_cfg, val_root)
-    trainer = Trainer(out_dir, train_set, val_set, train_cfg, model_cfg, meta)
-    if resume_dir is not None:
-        trainer.load(out_dir / "last.pt")
-        console.print(f"resuming {out_dir} at step {trainer.step}/{trainer.total_steps}")
-    console.print(
-        f"training on {len(train_set)} samples ({train_set.layout}), "
-        f"{len(val_set) if val_set else 0} validation samples, {trainer.total_steps} steps, "
-        f"device {trainer.device}, run folder {out_dir}"
+    from ..io.lock import folder_lock
+
+    with folder_lock(out_dir, "run folder"):  # one run per folder
+        train_set, val_set = build_datasets(Path(data_root), layout, train_cfg, val_root)
+        trainer = Trainer(out_dir, train_set, val_set, train_cfg, model_cfg, meta)
+        if resume_dir is not None:
+            trainer.load(out_dir / "last.pt")
+            console.print(f"resuming {out_dir} at step {trainer.step}/{trainer.total_steps}")
+        console.print(
+            f"training on {len(train_set)} samples ({train_set.layout}), "
+            f"{len(val_set) if val_set else 0} validation samples, {trainer.total_steps} steps, "
+            f"device {trainer.device}, run folder {out_dir}"
+        )
+        with make_progress() as progress:
+            task = progress.add_task("train", total=trainer.total_steps, completed=trainer.step)
+
+            def on_step(r: dict[str, Any]) -> None:
+                progress.update(task, completed=r["step"], description=_step_text(r))
+
+            result = trainer.fit(on_step)
+        last = result["history"][-1]["val"] if result["history"] else {}
+        if last:
+            from ..metrics import format_depth_table
+
+            console.print(format_depth_table(last, title="validation (last epoch)"))
+        console.print(f"done: {result['steps']} steps; checkpoints in {out_dir}")
+
+
+def _step_text(r: dict[str, Any]) -> str:
+    """The progress line of one logged training step."""
+    return (
+        f"ep {r['epoch']} loss {r['total']:.3f} (l {r['position']:.3f} s {r['sdf']:.2f}"
+        f" c {r['coarse']:.2f}) err {r['err_coarse_int']:.2f}->{r['err_final_int']:.2f}"
+        f" int  {r['it_s']:.2f} it/s"
     )
-    with make_progress() as progress:
-        task = progress.add_task("train", total=trainer.total_steps, completed=trainer.step)
-
-        def on_step(r: dict[str, Any]) -> None:
-            progress.update(
-                task,
-                completed=r["step"],
-                description=(
-                    f"ep {r['epoch']} loss {r['total']:.3f} (l {r['position']:.3f} s {r['sdf']:.2f}"
-                    f" c {r['coarse']:.2f}) err {r['err_coarse_int']:.2f}->{r['err_final_int']:.2f}"
-                    f" int  {r['it_s']:.2f} it/s"
-                ),
-            )
-
-        result = trainer.fit(on_step)
-    last = result["history"][-1]["val"] if result["history"] else {}
-    if last:
-        from ..metrics import format_depth_table
-
-        console.print(format_depth_table(last, title="validation (last epoch)"))
-    console.print(f"done: {result['steps']} steps; checkpoints in {out_dir}")
 
 
 def _checkpoint_model_config(path: Path):

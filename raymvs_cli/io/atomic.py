@@ -7,6 +7,7 @@ writers that choose the format by extension (cv2, open3d, torch) behave as for t
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 from collections.abc import Iterator
@@ -36,6 +37,8 @@ def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
             prefix=f".{path.name}.tmp-", suffix=path.suffix, dir=path.parent
         )
     except OSError as exc:
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise  # the CLI's "disk full, rerun to resume" message
         raise RaymvsError(f"{path}: cannot write ({exc.strerror or exc})") from exc
     os.close(fd)
     tmp = Path(tmp_name)

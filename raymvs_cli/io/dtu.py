@@ -166,16 +166,8 @@ def dtu_view(root: str | os.PathLike, scan: int, view: int, light: int = 3) -> V
     cam = read_dtu_cam(root, view)
     dmin, dmax = cam.depth_range(DTU_DEPTH_NUM, DTU_INTERVAL_SCALE)
     width, height = DTU_IMAGE_SIZE
-    return View(
-        name=f"scan{scan}_{view:08d}",
-        image_path=dtu_image_path(root, scan, view, light),
-        K=cam.K.copy(),
-        cam_from_world=cam.cam_from_world.copy(),
-        width=width,
-        height=height,
-        depth_min=dmin,
-        depth_max=dmax,
-    )
+    image = dtu_image_path(root, scan, view, light)
+    return cam.view(f"scan{scan}_{view:08d}", image, width, height, (dmin, dmax))
 
 
 def write_dtu_cameras(

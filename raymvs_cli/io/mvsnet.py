@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RaymvsError
+from ..types import View
 from .atomic import atomic_write_text
 
 # Rotation rows of real cam files are printed with ~6 significant digits.
@@ -89,6 +90,27 @@ class MVSNetCam:
         num = self.depth_num if self.depth_num is not None else default_num
         dmax = self.depth_min + self.depth_interval * interval_scale * (num - 1)
         return self.depth_min, dmax
+
+    def view(
+        self,
+        name: str,
+        image_path: Path,
+        width: int,
+        height: int,
+        depth_range: tuple[float, float],
+    ) -> View:
+        """The :class:`View` of this camera for the ``width`` x ``height`` image at
+        ``image_path`` (K as written), with the given (depth_min, depth_max)."""
+        return View(
+            name=name,
+            image_path=image_path,
+            K=self.K.copy(),
+            cam_from_world=self.cam_from_world.copy(),
+            width=width,
+            height=height,
+            depth_min=depth_range[0],
+            depth_max=depth_range[1],
+        )
 
 
 # ---- reading helpers -----------------------------------------------------------------------

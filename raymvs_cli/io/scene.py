@@ -115,18 +115,7 @@ def load_mvsnet_scene(
                 height,
             )
         dmin, dmax = cam.depth_range(default_depth_num, interval_scale)
-        views.append(
-            View(
-                name=image_path.stem,
-                image_path=image_path,
-                K=cam.K.copy(),
-                cam_from_world=cam.cam_from_world.copy(),
-                width=width,
-                height=height,
-                depth_min=dmin,
-                depth_max=dmax,
-            )
-        )
+        views.append(cam.view(image_path.stem, image_path, width, height, (dmin, dmax)))
 
     index_of = {view_id: i for i, view_id in enumerate(ids)}
     pairs: dict[int, list[tuple[int, float]]] = {}

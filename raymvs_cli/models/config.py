@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass
 from typing import Any
 
+from ..settings import Settings
+
 RAY_MODELS = ("lstm", "transformer", "avgpool", "maxpool")
-DEPTH_SPACINGS = ("depth", "inverse", "log")
+DEPTH_SPACINGS = ("depth", "inverse")
+RETIRED_OPTIONS = {"uncertainty_widening": 0.0}
+"""Options that older weights files still carry, each with the value that made it a no-op: a
+saved config holding that value loads (the key is dropped), any other value is an error."""
 
 
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(Settings):
     """RayMVSNet hyper-parameters (paper section 3 and 3.4 defaults unless noted)."""
 
     image_channels: int = 8
@@ -23,16 +28,14 @@ class ModelConfig:
     """D: fronto-parallel depth hypotheses of the coarse cost volume."""
     depth_spacing: str = "depth"
     """Training-time spacing of the planes: 'depth' = uniform in depth (DTU-like bounded
-    scenes); 'inverse' = uniform in 1/depth; 'log' = uniform in log depth. Inference may choose
-    another (RayMVSNet.forward's ``depth_spacing``, DepthConfig.depth_spacing)."""
+    scenes), 'inverse' = uniform in 1/depth. Inference may choose the other
+    (``depth_spacing`` of RayMVSNet.forward, DepthConfig.depth_spacing)."""
     volume_channels: int = 8
     """Channels of the regularised volume feature F^V (output of the 3D U-Net)."""
     num_samples: int = 16
     """K: points sampled on each reference ray around the coarse depth (paper: 16)."""
     sample_half_range: float = 2.0
     """delta in coarse depth intervals: samples span d_c +- delta (paper: 20 mm on DTU)."""
-    uncertainty_widening: float = 0.0
-    """If > 0, delta per ray = max(delta, this x coarse standard deviation)."""
     transformer_layers: int = 4
     """Self-attention layers of the epipolar transformer (paper: 4)."""
     transformer_dim: int = 8
@@ -68,24 +71,11 @@ class ModelConfig:
         if not (self.use_image_feature or self.use_volume_feature):
             raise ValueError("at least one of use_image_feature / use_volume_feature must be on")
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        valid = {f.name for f in fields(cls)}
-        unknown = set(data) - valid
-        if unknown:
-            raise ValueError(
-                f"unknown model option(s) {sorted(unknown)}; valid options: {sorted(valid)}"
-            )
-        return cls(**data)
-
-    def with_overrides(self, **overrides: Any) -> ModelConfig:
-        valid = {f.name for f in fields(self)}
-        unknown = set(overrides) - valid
-        if unknown:
-            raise ValueError(
-                f"unknown model option(s) {sorted(unknown)}; valid options: {sorted(valid)}"
-            )
-        return replace(self, **overrides)
+        """A saved config; retired options at their no-op value are dropped."""
+        data = dict(data)
+        for key, inert in RETIRED_OPTIONS.items():
+            if key in data and data.pop(key) != inert:
+                raise ValueError(f"model option {key} was removed (only {inert} is supported)")
+        return super().from_dict(data)

@@ -1,13 +1,15 @@
 """Coarse stage: variance cost volume, UNet3D regularisation, soft-argmax depth (paper section 3.1).
 
 Steps:
-1. Depth hypotheses: D fronto-parallel planes over [depth_min, depth_max], uniform in depth, in
-   inverse depth or in log depth (``spacing``; reconstruct uses inverse depth at inference).
+1. Depth hypotheses: D fronto-parallel planes over [depth_min, depth_max], uniform in depth or in
+   inverse depth (``spacing``; reconstruct uses inverse depth at inference).
 2. CostVolume: warp every view's 1/4-resolution features onto the planes of the reference
    (homography warp, geometry.homography_warp) and take their variance across views, counting only
    views whose warp lands inside the image.
-3. UNet3D (3 conv + 3 deconv layers) regularises the volume into F^V (kept for trilinear fetching by
-   the ray stage) and one logit per voxel; softmax over depth gives the probability volume.
+3. UNet3D (an encoder of 3 convolutions, two of them strided, a decoder of 2 transposed
+   convolutions with skip connections and a last convolution) regularises the volume into F^V
+   (kept for trilinear fetching by the ray stage) and one logit per voxel; softmax over depth
+   gives the probability volume.
 4. Coarse depth = soft-argmax; confidence = probability mass of the 4 hypotheses around it (MVSNet);
    uncertainty = standard deviation of the depth distribution.
 """
@@ -29,8 +31,6 @@ def depth_hypotheses(
     dmin, dmax = depth_min[:, None], depth_max[:, None]
     if spacing == "inverse":
         return 1.0 / (1.0 / dmin + t * (1.0 / dmax - 1.0 / dmin))
-    if spacing == "log":
-        return dmin * (dmax / dmin) ** t
     return dmin + t * (dmax - dmin)
 
 
@@ -42,8 +42,6 @@ def depth_to_index(
     dmin, dmax = depth_min.reshape(shape), depth_max.reshape(shape)
     if spacing == "inverse":
         t = (1.0 / depth.clamp(min=1e-12) - 1.0 / dmin) / (1.0 / dmax - 1.0 / dmin)
-    elif spacing == "log":
-        t = torch.log(depth.clamp(min=1e-12) / dmin) / torch.log(dmax / dmin)
     else:
         t = (depth - dmin) / (dmax - dmin)
     return t * (num - 1)
@@ -57,8 +55,6 @@ def hypothesis_interval(
     dmin, dmax = depth_min.reshape(shape), depth_max.reshape(shape)
     if spacing == "inverse":
         return depth.square() * (1.0 / dmin - 1.0 / dmax) / (num - 1)
-    if spacing == "log":
-        return depth * torch.log(dmax / dmin) / (num - 1)
     return ((dmax - dmin) / (num - 1)).expand_as(depth)
 
 
@@ -119,11 +115,15 @@ def deconv3d_bn_relu(cin: int, cout: int) -> nn.Sequential:
 
 
 class UNet3D(nn.Module):
-    """3D U-Net: 3 conv + 3 deconv layers (paper section 3.4).
+    """3D U-Net (paper section 3.4): conv0, conv1 and conv2 (strided) down, deconv2 and deconv1
+    (transposed) up with skip connections, out_conv at full resolution, then the logits.
 
     Input (B, C, D, h, w) with D, h, w divisible by 4. Output dict: "features" = F^V
     (B, C_v, D, h, w) and "logits" (B, D, h, w).
     """
+
+    RENAMED = {"deconv0.": "out_conv."}
+    """Parameter names of older weights files -> today's (loaded transparently)."""
 
     def __init__(self, in_channels: int = 16, channels: int = 8):
         super().__init__()
@@ -133,8 +133,15 @@ class UNet3D(nn.Module):
         self.conv2 = conv3d_bn_relu(2 * c, 4 * c, stride=2)
         self.deconv2 = deconv3d_bn_relu(4 * c, 2 * c)
         self.deconv1 = deconv3d_bn_relu(2 * c, c)
-        self.deconv0 = conv3d_bn_relu(c, c)
+        self.out_conv = conv3d_bn_relu(c, c)
         self.logits = nn.Conv3d(c, 1, 3, padding=1)
+        self._register_load_state_dict_pre_hook(self._rename_old_keys)
+
+    def _rename_old_keys(self, state_dict, prefix, *args) -> None:
+        for key in [k for k in state_dict if k.startswith(prefix)]:
+            for old, new in self.RENAMED.items():
+                if key[len(prefix) :].startswith(old):
+                    state_dict[prefix + new + key[len(prefix + old) :]] = state_dict.pop(key)
 
     def forward(self, volume: torch.Tensor) -> dict[str, torch.Tensor]:
         x0 = self.conv0(volume)
@@ -142,7 +149,7 @@ class UNet3D(nn.Module):
         x2 = self.conv2(x1)
         y1 = self.deconv2(x2) + x1
         y0 = self.deconv1(y1) + x0
-        feat = self.deconv0(y0)
+        feat = self.out_conv(y0)
         return {"features": feat, "logits": self.logits(feat).squeeze(1)}
 
 

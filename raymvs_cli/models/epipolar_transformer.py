@@ -81,7 +81,7 @@ class EpipolarAttentionLayer(nn.Module):
 class EpipolarTransformer(nn.Module):
     """forward(tokens (C, V, N), valid (V, N) bool, reference at view 0) -> F^A (d, V, N)."""
 
-    def __init__(self, in_channels: int = 8, dim: int = 16, ffn: int = 32, layers: int = 4):
+    def __init__(self, in_channels: int = 8, dim: int = 8, ffn: int = 16, layers: int = 4):
         super().__init__()
         self.embed = nn.Linear(in_channels, dim)
         self.ref_embedding = nn.Parameter(torch.zeros(dim))

@@ -21,11 +21,12 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ..settings import Settings
 from .ray_field import normalized_positions
 
 
 @dataclass(frozen=True)
-class LossWeights:
+class LossWeights(Settings):
     """Weights of the loss terms (paper: w_s, w_l, w_sl = 0.1, 0.8, 0.1)."""
 
     sdf: float = 0.1
@@ -38,6 +39,11 @@ class LossWeights:
     """Weight of the coarse depth loss (smooth L1 in coarse intervals); not in the paper."""
 
 
+def gt_position(gt_depth: torch.Tensor, start: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
+    """GT zero-crossing position p = (d_gt - start) / (end - start) on each ray (...,)."""
+    return (gt_depth - start) / (end - start).clamp(min=1e-12)
+
+
 def sdf_ground_truth(
     gt_depth: torch.Tensor, start: torch.Tensor, end: torch.Tensor, K: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -45,7 +51,7 @@ def sdf_ground_truth(
 
     Args: gt_depth, start, end: (...,). Returns s_gt (..., K) in [-1, 1] and p (...,).
     """
-    p = (gt_depth - start) / (end - start).clamp(min=1e-12)
+    p = gt_position(gt_depth, start, end)
     x = normalized_positions(K, p).reshape((1,) * p.dim() + (K,))
     s = x - p.unsqueeze(-1)
     s = s / s.abs().amax(-1, keepdim=True).clamp(min=1e-6)
@@ -63,7 +69,8 @@ def raymvsnet_loss(
 
     Args:
         out: model output evaluated on rays (``rays=`` given): "l", "ray_start", "ray_end",
-            optional "sdf" (B, R, K); and "coarse_depth" (B, h, w).
+            optional "sdf" (B, R, K: absent without the SDF head, then the SDF terms are 0);
+            and "coarse_depth" (B, h, w).
         gt_ray_depth: (B, R) GT depth of the rays (0 = none).
         gt_coarse_depth: (B, h, w) GT depth at the 1/4-resolution pixel centres (0 = none).
         coarse_interval: (B,) or (B, h, w) hypothesis interval for the coarse loss.
@@ -76,11 +83,12 @@ def raymvsnet_loss(
     l = out["l"]
     terms: dict[str, torch.Tensor] = {}
     sdf = out.get("sdf")
-    K = sdf.shape[-1] if sdf is not None else 16
-    s_gt, p = sdf_ground_truth(gt_ray_depth, start, end, K)
+    p = gt_position(gt_ray_depth, start, end)
     in_range = valid & (p >= 0) & (p <= 1)
     n_valid = valid.sum().clamp(min=1)
-    if sdf is not None:
+    if sdf is not None:  # K, the samples per ray, is the SDF head's output width
+        K = sdf.shape[-1]
+        s_gt, _ = sdf_ground_truth(gt_ray_depth, start, end, K)
         terms["sdf"] = ((sdf - s_gt).abs().sum(-1) * valid).sum() / n_valid
         idx = (l.detach() * K - 0.5).floor().long().clamp(0, K - 2)
         s_a = sdf.gather(-1, idx.unsqueeze(-1)).squeeze(-1)

@@ -13,7 +13,10 @@ Steps (paper section 3), reference view at index 0 of V views:
    depth = start + l (end - start).
 
 Inputs are padded internally to a multiple of 16 pixels and outputs cropped back, so any image
-size works. The ray stage runs in chunks of rays so memory stays bounded at any resolution.
+size works. :meth:`RayMVSNet.forward` is the model as the paper describes it: the coarse stage on
+the whole image and the ray stage on the rays it is given (all pixels by default). Inference
+accelerations that change which rays run (the confidence gate, the ray stride and the
+interpolation between strided rays, chunking) live in :mod:`raymvs_cli.models.sparse_rays`.
 """
 
 from __future__ import annotations
@@ -35,7 +38,6 @@ from .cost_volume import (
     regress_depth,
 )
 from .epipolar_transformer import EpipolarTransformer, view_summary
-from .feature_cache import FeatureCache
 from .feature_unet import FeatureUNet
 from .ray_field import RayField, normalized_positions, sdf_zero_crossing
 
@@ -98,23 +100,15 @@ class RayMVSNet(nn.Module):
             cfg.ray_model,
             cfg.use_sdf_head,
         )
-        self.geometry_autocast = False
-        """True: under autocast, the plane-sweep warps and variance, the ray points and their
-        projections run in the autocast dtype too. bfloat16 has 8 bits of mantissa: world points
-        and pixel coordinates lose ~0.4 % (1-2 px at 320 px, a fifth of a coarse interval), and
-        the variance E[x^2] - E[x]^2 cancels. False (default): that geometry runs in float32,
-        as it does without autocast (CPU inference), and only the networks' layers use bf16.
-        True reproduces training runs made before this switch existed (the shipped phase 1)."""
 
-    def _geometry(self, x: torch.Tensor):
-        """Context for geometric computations: float32 even under autocast (see above)."""
-        if self.geometry_autocast or not torch.is_autocast_enabled(x.device.type):
+    @staticmethod
+    def _geometry(x: torch.Tensor):
+        """Context for geometric computations (plane-sweep warps and variance, ray points and
+        their projections): float32 even under autocast, where bfloat16's 8-bit mantissa would
+        move pixel coordinates by ~0.4 % and cancel the variance E[x^2] - E[x]^2."""
+        if not torch.is_autocast_enabled(x.device.type):
             return contextlib.nullcontext()
         return torch.autocast(x.device.type, enabled=False)
-
-    def _geo(self, x: torch.Tensor) -> torch.Tensor:
-        """``x`` as the geometric computations take it (float32 unless geometry_autocast)."""
-        return x if self.geometry_autocast else x.float()
 
     # ------------------------------------------------------------------ stages
     def extract_features(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -125,8 +119,8 @@ class RayMVSNet(nn.Module):
         return {k: v.unflatten(0, (B, V)) for k, v in out.items()}
 
     def spacing(self, depth_spacing: str | None = None) -> str:
-        """The depth planes' spacing: ``depth_spacing`` (one of DEPTH_SPACINGS, an inference-time
-        override: the cost volume and the ray stage work in units of the local plane interval,
+        """The depth planes' spacing: ``depth_spacing`` ("depth" or "inverse", an inference-time
+        choice: the cost volume and the ray stage work in units of the local plane interval,
         whatever the spacing) or, None, the config's (as trained)."""
         if depth_spacing is None:
             return self.config.depth_spacing
@@ -143,21 +137,15 @@ class RayMVSNet(nn.Module):
         cam_from_world: torch.Tensor,
         depth_min: torch.Tensor,
         depth_max: torch.Tensor,
-        num_depth: int | None = None,
         depth_spacing: str | None = None,
     ) -> dict[str, torch.Tensor]:
-        """quarter (B, V, C, h, w); K (B, V, 3, 3) full-res; -> coarse maps (B, h, w), "prob"
-        (B, D, h, w), "volume" = F^V (B, C_v, D, h, w), "hypotheses" (B, D). ``num_depth``
-        overrides the config's number of depth planes D (inference only: the 3D U-Net is
-        convolutional in depth, and the ray stage reads D from "hypotheses"); likewise
-        ``depth_spacing`` the planes' spacing (see :meth:`spacing`)."""
-        cfg = self.config
-        D = cfg.num_depth if num_depth is None else int(num_depth)
-        if D < 4 or D % 4:
-            raise ValueError(f"num_depth must be a positive multiple of 4, got {D}")
+        """quarter (B, V, C, h, w); K (B, V, 3, 3) full-res; -> coarse maps "depth",
+        "confidence", "std" (B, h, w), "prob" (B, D, h, w), "volume" = F^V (B, C_v, D, h, w),
+        "hypotheses" (B, D); ``depth_spacing``: the planes' spacing (see :meth:`spacing`)."""
+        D = self.config.num_depth
         hyp = depth_hypotheses(depth_min, depth_max, D, self.spacing(depth_spacing))
         with self._geometry(quarter):
-            q = self._geo(quarter)
+            q = quarter.float()
             cost = self.cost_volume(q, quarter_intrinsics(K), cam_from_world, hyp.to(q.dtype))
         reg = self.unet3d(cost)
         out = regress_depth(reg["logits"], hyp)
@@ -199,8 +187,8 @@ class RayMVSNet(nn.Module):
         B, V, C, H, W = full.shape
         R = uv.shape[1]
         Ks = cfg.num_samples
-        maps = torch.stack([coarse["depth"], coarse["confidence"], coarse["std"]], 1)
-        d_c, conf_c, std_c = sample_map(maps.float(), uv.float()).unbind(1)  # (B, R)
+        maps = torch.stack([coarse["depth"], coarse["confidence"]], 1)
+        d_c, conf_c = sample_map(maps.float(), uv.float()).unbind(1)  # (B, R)
         d_c = d_c.detach()
         d_coarse = d_c
         D = coarse["hypotheses"].shape[1]
@@ -211,8 +199,6 @@ class RayMVSNet(nn.Module):
         if center is not None:
             d_c = torch.where(torch.isfinite(center), center.to(d_c.dtype), d_c)
         delta = cfg.sample_half_range * interval
-        if cfg.uncertainty_widening > 0:
-            delta = torch.maximum(delta, cfg.uncertainty_widening * std_c.detach())
         start = torch.maximum(d_c - delta, 1e-3 * depth_min[:, None])
         end = start + 2 * delta
         x = normalized_positions(Ks, d_c)  # (1, K)
@@ -238,7 +224,7 @@ class RayMVSNet(nn.Module):
                 [gx.unsqueeze(1).expand_as(gz), gy.unsqueeze(1).expand_as(gz), gz], -1
             )  # (B, K, R, 3)
             with self._geometry(vol):
-                vol = self._geo(vol)
+                vol = vol.float()
                 fv = F.grid_sample(
                     vol,
                     grid.unsqueeze(1).to(vol.dtype),
@@ -303,7 +289,7 @@ class RayMVSNet(nn.Module):
         feats, valid = [], []
         for v in range(V):
             f, m = fetch_point_features(
-                self._geo(full[:, v]), K[:, v], cam_from_world[:, v], pts, channels_last=False
+                full[:, v].float(), K[:, v], cam_from_world[:, v], pts, channels_last=False
             )
             feats.append(f)  # (B, C, K, R)
             valid.append(m)  # (B, K, R)
@@ -311,6 +297,24 @@ class RayMVSNet(nn.Module):
         return tokens, torch.stack(valid, 0).reshape(V, -1)
 
     # ------------------------------------------------------------------ full forward
+    @staticmethod
+    def pad_images(images: torch.Tensor) -> torch.Tensor:
+        """(B, V, 3, H, W) -> replicate-padded to multiples of 16 pixels (bottom and right)."""
+        B, V, _, H, W = images.shape
+        Hp = -(-H // PAD_MULTIPLE) * PAD_MULTIPLE
+        Wp = -(-W // PAD_MULTIPLE) * PAD_MULTIPLE
+        if (Hp, Wp) == (H, W):
+            return images
+        padded = F.pad(images.flatten(0, 1), (0, Wp - W, 0, Hp - H), mode="replicate")
+        return padded.unflatten(0, (B, V))
+
+    @staticmethod
+    def coarse_maps(coarse: dict[str, torch.Tensor], H: int, W: int) -> dict[str, torch.Tensor]:
+        """The coarse stage's maps cropped to an H x W image's 1/4-resolution grid:
+        "coarse_depth", "coarse_confidence", "coarse_std" (B, ceil(H/4), ceil(W/4))."""
+        hq, wq = -(-H // QUARTER), -(-W // QUARTER)
+        return {f"coarse_{k}": coarse[k][:, :hq, :wq] for k in ("depth", "confidence", "std")}
+
     def forward(
         self,
         images: torch.Tensor,
@@ -320,11 +324,6 @@ class RayMVSNet(nn.Module):
         depth_max: torch.Tensor,
         rays: torch.Tensor | None = None,
         coarse_noise: float = 0.0,
-        ray_chunk: int = 1024,
-        min_confidence: float = 0.0,
-        ray_stride: int = 1,
-        num_depth: int | None = None,
-        feature_cache: FeatureCache | None = None,
         depth_spacing: str | None = None,
     ) -> dict[str, torch.Tensor]:
         """Depth of the reference view (index 0).
@@ -332,196 +331,55 @@ class RayMVSNet(nn.Module):
         Args:
             images: (B, V, 3, H, W) in [0, 1]; K: (B, V, 3, 3) in pixels of these images;
             cam_from_world: (B, V, 4, 4); depth_min, depth_max: (B,).
-            rays: optional (B, R) flat pixel indices (v * W + u) to evaluate instead of every pixel.
+            rays: optional (B, R) flat pixel indices (v * W + u) to evaluate; None: every pixel
+                (in one pass: for large images use :mod:`raymvs_cli.models.sparse_rays`).
             coarse_noise: training noise on the coarse depth, in coarse intervals.
-            ray_chunk: rays per chunk of the ray stage (memory bound; ~1000 keeps the working set
-                in the CPU cache).
-            min_confidence: full-image mode only: pixels whose coarse confidence is below this skip
-                the ray stage and keep the coarse depth, with confidence = coarse confidence and
-                NaN "l", "sdf", "ray_start", "ray_end". The final confidence never exceeds the
-                coarse one, so a photometric filter at a threshold >= this value discards exactly
-                the same pixels as with the full ray stage.
-            ray_stride: full-image mode only: run the ray stage on every ``ray_stride``-th pixel
-                of every ``ray_stride``-th row (1/stride^2 of the rays) and give the other pixels
-                the coarse depth plus the bilinearly interpolated ray-stage correction of their
-                refined neighbours (and the coarse confidence times their interpolated agreement
-                factor; NaN "l", "sdf", ...). A speed / detail trade-off (reconstruct uses 2).
-            num_depth: depth planes of the coarse volume (None: the config's, as trained); more
-                planes make the coarse intervals, and the ray stage's sampling range with them,
-                finer.
-            feature_cache: reuse the 2D U-Net features of images seen in earlier calls (a
-                reconstruction passes each image ~5 times, as reference and as source).
-            depth_spacing: spacing of the depth planes, "depth" (uniform), "inverse" or "log"
-                (None: the config's, as trained); an inference-time choice like ``num_depth``.
+            depth_spacing: spacing of the depth planes, "depth" (uniform) or "inverse" (None:
+                the config's, as trained).
         Returns:
             coarse maps at 1/4 resolution: "coarse_depth", "coarse_confidence", "coarse_std"
-            (B, ceil(H/4), ceil(W/4)); and per ray (B, R) or per pixel (B, H, W): "depth",
-            "depth_sdf", "confidence", "l", "ray_start", "ray_end", "coarse_depth_full",
-            "coarse_confidence_full", and "sdf" ((B, R, K) or (B, K, H, W)).
+            (B, ceil(H/4), ceil(W/4)); and per ray (B, R) or, without ``rays``, per pixel
+            (B, H, W): "depth", "depth_sdf", "confidence", "l", "ray_start", "ray_end",
+            "interval", "coarse_depth_full", "coarse_confidence_full", and "sdf" ((B, R, K) or
+            (B, K, H, W)).
         """
         B, V, _, H, W = images.shape
         if V < 2:
             raise ValueError(f"RayMVSNet needs a reference and at least one source view, got {V}")
-        Hp = -(-H // PAD_MULTIPLE) * PAD_MULTIPLE
-        Wp = -(-W // PAD_MULTIPLE) * PAD_MULTIPLE
-        if (Hp, Wp) != (H, W):
-            images = F.pad(images.flatten(0, 1), (0, Wp - W, 0, Hp - H), mode="replicate")
-            images = images.unflatten(0, (B, V))
-        if feature_cache is None:
-            feats = self.extract_features(images)
-        else:
-            feats = feature_cache.features(self, images)
+        feats = self.extract_features(self.pad_images(images))
         spacing = self.spacing(depth_spacing)
         coarse = self.coarse_stage(
-            feats["quarter"], K, cam_from_world, depth_min, depth_max, num_depth, spacing
+            feats["quarter"], K, cam_from_world, depth_min, depth_max, spacing
         )
-        hq, wq = -(-H // QUARTER), -(-W // QUARTER)
-        out = {
-            "coarse_depth": coarse["depth"][:, :hq, :wq],
-            "coarse_confidence": coarse["confidence"][:, :hq, :wq],
-            "coarse_std": coarse["std"][:, :hq, :wq],
-        }
-        full = feats["full"]
-        if rays is not None:
-            uv = torch.stack([rays % W, torch.div(rays, W, rounding_mode="floor")], -1)
-            ray_out = self.ray_stage(
-                full,
-                K,
-                cam_from_world,
-                coarse,
-                depth_min,
-                depth_max,
-                uv.to(K.dtype),
-                coarse_noise,
-                depth_spacing=spacing,
-            )
-            ray_out["coarse_depth_full"] = ray_out.pop("coarse_depth")
-            ray_out["coarse_confidence_full"] = ray_out.pop("coarse_confidence")
-            out.update(ray_out)
-            return out
-        uv_all = pixel_grid(H, W, images.device, K.dtype).reshape(1, H * W, 2).expand(B, -1, -1)
-        if ray_stride < 1:
-            raise ValueError(f"ray_stride must be >= 1, got {ray_stride}")
-        todo = coarse_full = None
-        if min_confidence > 0 or ray_stride > 1:
-            maps = torch.stack([coarse["depth"], coarse["confidence"]], 1).float()
-            coarse_full = sample_map(maps, uv_all.float())  # (B, 2, H*W)
-            gate = (coarse_full[:, 1] >= min_confidence).any(0)  # (H*W,), union over the batch
-            keep = gate
-            if ray_stride > 1:
-                grid = torch.zeros(H, W, dtype=torch.bool, device=gate.device)
-                grid[::ray_stride, ::ray_stride] = True
-                keep = gate & grid.reshape(-1)
-            todo = keep.nonzero().squeeze(1)
-            uv_all = uv_all[:, todo]
-        chunks: dict[str, list[torch.Tensor]] = {}
-        for s in range(0, uv_all.shape[1], ray_chunk):
-            part = self.ray_stage(
-                full,
-                K,
-                cam_from_world,
-                coarse,
-                depth_min,
-                depth_max,
-                uv_all[:, s : s + ray_chunk],
-                coarse_noise,
-                depth_spacing=spacing,
-            )
-            for k, v in part.items():
-                chunks.setdefault(k, []).append(v)
-        results = {k: torch.cat(v, 1) for k, v in chunks.items()} if chunks else {}
-        if todo is not None:
-            D = coarse["hypotheses"].shape[1]
-            results = self._scatter_refined(
-                results, todo, coarse_full, depth_min, depth_max, D, spacing
-            )
-            if ray_stride > 1:
-                results = self._interpolate_refined(results, keep, gate, ray_stride, H, W)
-        for k, t in results.items():
-            if k == "sdf":
-                out[k] = t.reshape(B, H, W, -1).permute(0, 3, 1, 2)
-            else:
-                out[k if k not in ("coarse_depth", "coarse_confidence") else k + "_full"] = (
-                    t.reshape(B, H, W)
-                )
+        out = self.coarse_maps(coarse, H, W)
+        if rays is None:
+            uv = pixel_grid(H, W, images.device, K.dtype).reshape(1, H * W, 2).expand(B, -1, -1)
+        else:
+            uv = torch.stack([rays % W, torch.div(rays, W, rounding_mode="floor")], -1).to(K.dtype)
+        ray_out = self.ray_stage(
+            feats["full"],
+            K,
+            cam_from_world,
+            coarse,
+            depth_min,
+            depth_max,
+            uv,
+            coarse_noise,
+            depth_spacing=spacing,
+        )
+        ray_out["coarse_depth_full"] = ray_out.pop("coarse_depth")
+        ray_out["coarse_confidence_full"] = ray_out.pop("coarse_confidence")
+        if rays is None:
+            ray_out = ray_maps(ray_out, H, W)
+        out.update(ray_out)
         return out
 
-    @staticmethod
-    def _interpolate_refined(
-        res: dict[str, torch.Tensor],
-        refined: torch.Tensor,
-        gate: torch.Tensor,
-        stride: int,
-        H: int,
-        W: int,
-    ) -> dict[str, torch.Tensor]:
-        """Spread the ray stage's correction from the refined grid pixels (``refined``, (H*W,)
-        bool) to the other pixels that pass the confidence ``gate`` (H*W,): depth = coarse +
-        bilinear interpolation of the refined neighbours' (depth - coarse), likewise
-        ``depth_sdf``; confidence = coarse confidence x the interpolated ratio final / coarse
-        confidence (<= 1, so the gate's guarantee still holds). Pixels with no refined
-        neighbour keep the coarse values."""
-        B = res["depth"].shape[0]
-        Hg, Wg = -(-H // stride), -(-W // stride)
-        coarse = res["coarse_depth"].float()
-        conf_c = res["coarse_confidence"].float()
-        ratio = torch.where(
-            conf_c > 0, res["confidence"].float() / conf_c.clamp(min=1e-12), torch.ones_like(conf_c)
-        ).clamp(0, 1)
-        fields = [res["depth"].float() - coarse, res["depth_sdf"].float() - coarse, ratio]
-        w = refined.to(coarse.dtype).expand(B, -1)
-        stack = torch.stack([w, *[torch.nan_to_num(f) * w for f in fields]], 1)  # (B, 4, H*W)
-        stack = stack.reshape(B, 4, H, W)[:, :, ::stride, ::stride]  # (B, 4, Hg, Wg)
-        size = ((Hg - 1) * stride + 1, (Wg - 1) * stride + 1)
-        up = F.interpolate(stack, size=size, mode="bilinear", align_corners=True)
-        up = F.pad(up, (0, max(0, W - size[1]), 0, max(0, H - size[0])), mode="replicate")
-        up = up[:, :, :H, :W].reshape(B, 4, H * W)
-        den = up[:, 0]
-        fill = (gate & ~refined)[None] & (den > 1e-6)  # (B, H*W)
-        den = den.clamp(min=1e-6)
-        out = dict(res)
-        for key, num, base in (
-            ("depth", up[:, 1], coarse),
-            ("depth_sdf", up[:, 2], coarse),
-            ("confidence", up[:, 3], conf_c),
-        ):
-            value = base + num / den if key != "confidence" else base * (num / den).clamp(0, 1)
-            out[key] = torch.where(fill, value.to(res[key].dtype), res[key])
-        return out
 
-    def _scatter_refined(
-        self,
-        refined: dict[str, torch.Tensor],
-        todo: torch.Tensor,
-        coarse_full: torch.Tensor,
-        depth_min: torch.Tensor,
-        depth_max: torch.Tensor,
-        num_depth: int,
-        spacing: str,
-    ) -> dict[str, torch.Tensor]:
-        """Full-image ray-stage outputs (B, H*W[, K]) from the refined pixels ``todo``: the
-        others keep the coarse depth and confidence ``coarse_full`` (B, 2, H*W) (see
-        ``min_confidence`` in forward); ``num_depth`` planes with ``spacing`` set their
-        interval."""
-        cfg = self.config
-        B, _, HW = coarse_full.shape
-        d_c, conf_c = coarse_full.unbind(1)
-        base = {
-            "depth": d_c,
-            "depth_sdf": d_c,
-            "coarse_depth": d_c,
-            "coarse_confidence": conf_c,
-            "confidence": conf_c.clamp(0, 1),
-            "interval": hypothesis_interval(
-                d_c, depth_min.float(), depth_max.float(), num_depth, spacing
-            ),
-        }
-        nan = d_c.new_full((B, HW), float("nan"))
-        base.update(l=nan, ray_start=nan, ray_end=nan)
-        if cfg.use_sdf_head:
-            base["sdf"] = d_c.new_full((B, HW, cfg.num_samples), float("nan"))
-        out = {k: v.clone() for k, v in base.items()}
-        for k, v in refined.items():
-            out[k] = out[k].to(v.dtype)
-            out[k][:, todo] = v
-        return out
+def ray_maps(per_ray: dict[str, torch.Tensor], H: int, W: int) -> dict[str, torch.Tensor]:
+    """Per-ray outputs of every pixel in row-major order, (B, H*W) and "sdf" (B, H*W, K), as
+    maps (B, H, W) and "sdf" (B, K, H, W)."""
+    out = {}
+    for k, t in per_ray.items():
+        B = t.shape[0]
+        out[k] = t.reshape(B, H, W, -1).permute(0, 3, 1, 2) if k == "sdf" else t.reshape(B, H, W)
+    return out

@@ -12,6 +12,9 @@ Each item (V = reference + sources, H x W = the crop):
 Augmentation (training only): a random choice between a native-resolution random crop and a
 downscale of the whole image to the crop size, photometric jitter per view, and shuffling of the
 sources among the best ``src_pool`` views of pair.txt.
+
+:func:`build_datasets` splits a dataset folder into the training and validation sets of a
+``TrainConfig``.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -31,6 +35,9 @@ from ..io.images import read_image
 from ..io.pfm import read_pfm
 from ..io.scene import load_mvsnet_scene
 from ..types import View
+
+if TYPE_CHECKING:
+    from .config import TrainConfig
 
 logger = logging.getLogger(__name__)
 
@@ -266,3 +273,38 @@ class MVSDataset(Dataset):
                 x = x + rng.normal(0, rng.uniform(0.0, 0.02), size=x.shape).astype(np.float32)
             out[v] = np.clip(x, 0, 1)
         return out
+
+
+def build_datasets(
+    data_root: Path,
+    layout: str,
+    cfg: TrainConfig,
+    val_root: Path | None = None,
+    val_fraction: float = 0.05,
+) -> tuple[MVSDataset, MVSDataset | None]:
+    """Training and validation sets: DTU scan lists, or held-out synthetic scenes (``val_root``, or
+    the last ``val_fraction`` of the scene folders in ``data_root``)."""
+    common = dict(views=cfg.views, src_pool=cfg.src_pool)
+    tr = dict(common, crop=cfg.crop, downscale_prob=cfg.downscale_prob)
+    va = dict(common, crop=cfg.val_crop or cfg.crop)
+    probe = MVSDataset(data_root, layout, "train", augment=False, **tr)
+    if probe.layout == "dtu":
+        train = MVSDataset(data_root, "dtu", "train", augment=True, **tr)
+        try:
+            val = MVSDataset(data_root, "dtu", "val", augment=False, lights=(3,), **va)
+        except RaymvsError:
+            logger.warning("%s: no DTU validation scans present; validation skipped", data_root)
+            val = None
+        return train, val
+    if val_root is not None:
+        train = MVSDataset(data_root, "mvsnet", augment=True, **tr)
+        return train, MVSDataset(val_root, "mvsnet", augment=False, **va)
+    names = sorted(
+        p.name for p in Path(data_root).iterdir() if p.is_dir() and (p / "cams").is_dir()
+    )
+    if len(names) < 2:
+        return MVSDataset(data_root, "mvsnet", augment=True, **tr), None
+    n_val = max(1, int(round(len(names) * val_fraction)))
+    train = MVSDataset(data_root, "mvsnet", augment=True, scenes=names[:-n_val], **tr)
+    val = MVSDataset(data_root, "mvsnet", augment=False, scenes=names[-n_val:], **va)
+    return train, val

@@ -1,4 +1,4 @@
-"""Photometric depth refinement (raymvs_cli/photometric.py) on exactly rendered textured planes."""
+"""NCC refinement of the depth (raymvs_cli/ncc_refine.py) on exactly rendered textured planes."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 from _planes import look_at, plane_depth
 
-from raymvs_cli.photometric import RefineOptions, refine_depth
+from raymvs_cli.ncc_refine import NccOptions, ncc_refine
 
 H, W = 96, 128
 K = np.array([[110.0, 0, 63.5], [0, 110.0, 47.5], [0, 0, 1]])
@@ -47,7 +47,7 @@ def test_refinement_recovers_an_offset_depth_on_a_textured_slanted_plane():
     images, Ks, T, gt = scene()
     interval = 0.01 * gt  # 1 % of the depth per coarse interval (about 0.1 px of disparity)
     start = gt + 0.4 * interval
-    depth, accepted, score = refine_depth(images, Ks, T, start, interval, RefineOptions())
+    depth, accepted, score = ncc_refine(images, Ks, T, start, interval, NccOptions())
     inner = torch.zeros(H, W, dtype=torch.bool)
     inner[8:-8, 8:-8] = True
     assert accepted[inner].float().mean() > 0.9
@@ -64,7 +64,7 @@ def test_refinement_leaves_textureless_masked_and_invalid_pixels_alone():
     images, Ks, T, gt = scene(flat=True)
     interval = 0.01 * gt
     start = gt + 0.4 * interval
-    depth, accepted, _ = refine_depth(images, Ks, T, start, interval, RefineOptions())
+    depth, accepted, _ = ncc_refine(images, Ks, T, start, interval, NccOptions())
     assert not accepted.any()
     torch.testing.assert_close(depth, start, rtol=0, atol=0)
 
@@ -74,7 +74,7 @@ def test_refinement_leaves_textureless_masked_and_invalid_pixels_alone():
     start[30:40, 30:40] = 0.0
     mask = torch.ones(H, W, dtype=torch.bool)
     mask[50:60, 50:60] = False
-    depth, accepted, _ = refine_depth(images, Ks, T, start, interval, RefineOptions(), mask)
+    depth, accepted, _ = ncc_refine(images, Ks, T, start, interval, NccOptions(), mask)
     assert torch.isnan(depth[10:20, 10:20]).all() and (depth[30:40, 30:40] == 0).all()
     assert not accepted[10:20, 10:20].any() and not accepted[30:40, 30:40].any()
     assert not accepted[50:60, 50:60].any()
@@ -86,13 +86,13 @@ def test_a_peak_outside_the_searched_range_is_not_taken():
     images, Ks, T, gt = scene()
     interval = 0.01 * gt
     start = gt + 2.5 * interval  # the true depth lies beyond a fixed +-2 interval search
-    fixed = RefineOptions(half_range=2.0, samples=25, range_px=0.0)
-    depth, accepted, _ = refine_depth(images, Ks, T, start, interval, fixed)
+    fixed = NccOptions(half_range=2.0, samples=25, range_px=0.0)
+    depth, accepted, _ = ncc_refine(images, Ks, T, start, interval, fixed)
     inner = torch.zeros(H, W, dtype=torch.bool)
     inner[8:-8, 8:-8] = True
     assert accepted[inner].float().mean() < 0.05  # the best score sits at the range's end
-    wider = RefineOptions(half_range=3.0, samples=25, range_px=0.0)
-    depth, accepted, _ = refine_depth(images, Ks, T, start, interval, wider)
+    wider = NccOptions(half_range=3.0, samples=25, range_px=0.0)
+    depth, accepted, _ = ncc_refine(images, Ks, T, start, interval, wider)
     assert accepted[inner].float().mean() > 0.9
     assert ((depth - gt) / interval)[inner & accepted].abs().median() < 0.05
 
@@ -105,8 +105,8 @@ def test_range_in_pixels_sets_each_pixels_half_range():
     inner[8:-8, 8:-8] = True
 
     def took(**kw):
-        options = RefineOptions(**{"half_range": 6.0, "samples": 49, **kw})
-        depth, accepted, _ = refine_depth(images, Ks, T, start, interval, options)
+        options = NccOptions(**{"half_range": 6.0, "samples": 49, **kw})
+        depth, accepted, _ = ncc_refine(images, Ks, T, start, interval, options)
         return accepted[inner].float().mean(), depth
 
     # +-0.15 px is under 2 intervals: the true depth, 2.5 intervals off, is out of reach
@@ -120,33 +120,6 @@ def test_range_in_pixels_sets_each_pixels_half_range():
     assert took(range_px=0.01, min_range=3.0)[0] > 0.9
 
 
-def test_prior_chooses_between_peaks_without_moving_them():
-    from raymvs_cli.photometric import _choose_peak
-
-    k = torch.arange(21, dtype=torch.float32)
-    offsets = ((k - 10) * 0.5).view(21, 1, 1)  # intervals: the network's depth at sample 10
-    # a peak 4 intervals off (sample 2, 0.92) and a slightly lower one 1 off (sample 12, 0.90)
-    curve = 0.92 - 0.02 * (k - 2).abs()
-    curve = torch.maximum(curve, 0.90 - 0.02 * (k - 12).abs()).view(21, 1, 1)
-    kb, best = _choose_peak(curve, offsets, 0.0)
-    assert int(kb) == 2 and float(best) == pytest.approx(0.92)
-    kb, best = _choose_peak(curve, offsets, 0.01)  # 0.92 - 0.16 < 0.90 - 0.01
-    assert int(kb) == 12 and float(best) == pytest.approx(0.90)  # the score is not penalised
-    # a monotonic curve has no interior peak: index 0, which refine_depth rejects
-    kb, _ = _choose_peak(k.view(21, 1, 1), offsets, 0.01)
-    assert int(kb) == 0
-    # with one peak the prior changes nothing, even a strong one (away from the image borders,
-    # where windows leave the sources and the scores are noisy)
-    images, Ks, T, gt = scene()
-    interval = 0.01 * gt
-    start = gt + 0.4 * interval
-    plain = refine_depth(images, Ks, T, start, interval, RefineOptions())
-    pulled = refine_depth(images, Ks, T, start, interval, RefineOptions(prior=5.0))
-    inner = (slice(8, -8), slice(8, -8))
-    assert plain[1][inner].all()
-    torch.testing.assert_close(pulled[0][inner], plain[0][inner])
-
-
 @pytest.mark.parametrize(
     "bad",
     [
@@ -155,14 +128,14 @@ def test_prior_chooses_between_peaks_without_moving_them():
         dict(half_range=0.0),
         dict(radius=0),
         dict(top=0),
-        dict(prior=-0.1),
+        dict(min_score=1.0),
         dict(range_px=-1.0),
         dict(range_px=4.0, min_range=0.0),
     ],
 )
 def test_options_are_checked(bad):
     with pytest.raises(ValueError):
-        RefineOptions(**bad)
+        NccOptions(**bad)
 
 
 def test_predict_depth_refines_and_keeps_the_network_depth():
@@ -175,21 +148,21 @@ def test_predict_depth_refines_and_keeps_the_network_depth():
     images, Ks, T, gt = scene()
     lo, hi = float(gt.min()) * 0.9, float(gt.max()) * 1.1
     plain = predict_depth(model, images, Ks, T, lo, hi, ray_stride=2)
-    refined = predict_depth(model, images, Ks, T, lo, hi, ray_stride=2, photo_refine={})
+    refined = predict_depth(model, images, Ks, T, lo, hi, ray_stride=2, ncc={})
     np.testing.assert_array_equal(refined["depth_network"], plain["depth"])
     np.testing.assert_array_equal(refined["confidence"], plain["confidence"])
-    took = refined["photo_refined"]
+    took = refined["ncc_refined"]
     assert took.dtype == bool and took.shape == (H, W)
     np.testing.assert_array_equal(refined["depth"][~took], plain["depth"][~took])
     # the search spans +-half_range intervals of the 16 planes: accepted pixels moved at most so far
-    reach = RefineOptions().half_range * (hi - lo) / 15
+    reach = NccOptions().half_range * (hi - lo) / 15
     assert np.abs(refined["depth"] - plain["depth"])[took].max() <= reach * (1 + 1e-4)
-    assert refined["photo_score"].shape == (H, W)
+    assert refined["ncc_score"].shape == (H, W)
 
 
 @pytest.mark.parametrize("radius, size", [(1, (5, 7)), (3, (20, 31)), (3, (4, 4)), (5, (9, 30))])
 def test_box_mean_matches_brute_force_at_borders(radius, size):
-    from raymvs_cli.photometric import _box, _window_count
+    from raymvs_cli.ncc_refine import _box, _window_count
 
     H, W = size
     x = torch.rand(2, 3, H, W, generator=torch.Generator().manual_seed(radius))

@@ -1,4 +1,4 @@
-"""Photometric depth refinement: a normalised cross-correlation search along each ray.
+"""NCC refinement of the network's depth: a normalised cross-correlation search along each ray.
 
 The network's final depth is precise to a fraction of a coarse interval; on textured surfaces the
 photos themselves pin it down further. For every reference pixel p with depth d(p), ``samples``
@@ -13,11 +13,10 @@ than a fronto-parallel plane; the score of a source is the normalised cross-corr
 invariant to gain and bias) of the grey-level windows of radius ``radius`` around p, and the
 score of the offset the mean of the ``top`` best sources (occlusion-robust, as in COLMAP's and
 Gipuma's photo-consistency). A parabola through the best offset and its two neighbours gives the
-sub-sample peak. With ``prior`` > 0 the best offset is the local maximum of the scores whose
-score minus ``prior * o**2`` is highest (off by default: it traded accuracy for completeness).
+sub-sample peak.
 
 A pixel takes the refined depth only when the peak is inside the searched range (not at its
-ends), its score is at least ``min_ncc`` and its reference window has texture (standard
+ends), its score is at least ``min_score`` and its reference window has texture (standard
 deviation >= ``min_std`` of the grey range); every other pixel keeps its depth. The geometric
 consistency filter downstream then sees depths that agree across views to a fraction of a
 pixel, as the photos allow.
@@ -39,63 +38,48 @@ _LUMA = (0.299, 0.587, 0.114)
 
 
 @dataclass(frozen=True)
-class RefineOptions:
-    """Parameters of :func:`refine_depth` (see the module docstring)."""
+class NccOptions:
+    """Parameters of :func:`ncc_refine` (see the module docstring)."""
 
     half_range: float = 6.0
     """Search depth d +- half_range coarse intervals (with ``range_px``: at most so many)."""
     samples: int = 33
-    """Depths tried per pixel (odd: the network's depth is one of them): 33 over +-32 px, a
-    step of 2 px in the most sensitive source. 49 (4/3 px) measured 0.971 / 0.935 / 0.851 /
-    0.786 mm on the four scenes of ``range_px`` for twice the refinement time (2.7-3.2 against
-    1.4-1.8 s per 640x512 view on 2 cores); a coarse-to-fine search (every other of 49 depths,
-    then the two around the best) lost more (seed 102: 1.007) and saved less."""
+    """Depths tried per pixel (odd: the network's depth is one of them); 33 over +-32 px is a
+    step of 2 px in the most sensitive source."""
     radius: int = 3
     """NCC window radius in pixels (7x7 at 3)."""
     top: int = 2
     """Mean of this many best-scoring sources per depth (occlusions lose the others)."""
-    min_ncc: float = 0.1
+    min_score: float = 0.1
     """A peak scoring lower keeps the network's depth."""
     min_std: float = 0.01
     """Reference windows flatter than this (grey levels in [0, 1]) keep the network's depth."""
     range_px: float = 32.0
     """When > 0, each pixel searches +- this many pixels of epipolar shift in its most sensitive
     source: its half-range, in coarse intervals, is ``range_px`` over the pixels one interval
-    moves the projection there, clamped to [``min_range``, ``half_range``] (0: a fixed
-    +- ``half_range`` intervals). One interval moves a projection by 2-14 px between the views of
-    one held-out scene (median per view; depth ranges of ratio 2.5-31), so a fixed number of
-    intervals searched too little of some views and too coarsely in others. Measured (session
-    12, benchmarks/RESULTS.md; four held-out 49-view scenes, GT cameras, overall mm): fixed
-    +-2 intervals with 25 depths 1.028 / 1.086 / 0.853 / 0.797, +-4 with 49 0.966 / 0.978 /
-    0.874 / 0.790, +-32 px in [2, 6] intervals with 33 depths 0.987 / 0.940 / 0.856 / 0.793."""
+    moves the projection there, clamped to [``min_range``, ``half_range``]; 0: a fixed
+    +- ``half_range`` intervals everywhere."""
     min_range: float = 2.0
     """Smallest half-range (coarse intervals) with ``range_px``: the network's own error is in
     intervals, so at high resolution (many pixels per interval) the search still covers it."""
-    prior: float = 0.0
-    """The best depth is chosen by its score minus ``prior * o**2`` (o: its offset from the
-    network's depth in coarse intervals), so that of two similar peaks (a repetitive texture)
-    the one nearer the network's depth wins; the sub-sample peak is then fitted to the
-    unpenalised scores."""
 
     def __post_init__(self) -> None:
         if self.samples < 3 or self.samples % 2 == 0:
-            raise ValueError(f"RefineOptions.samples must be odd and >= 3, got {self.samples}")
+            raise ValueError(f"NccOptions.samples must be odd and >= 3, got {self.samples}")
         if not self.half_range > 0:
-            raise ValueError(f"RefineOptions.half_range must be positive, got {self.half_range}")
+            raise ValueError(f"NccOptions.half_range must be positive, got {self.half_range}")
         if self.radius < 1:
-            raise ValueError(f"RefineOptions.radius must be >= 1, got {self.radius}")
+            raise ValueError(f"NccOptions.radius must be >= 1, got {self.radius}")
         if self.top < 1:
-            raise ValueError(f"RefineOptions.top must be >= 1, got {self.top}")
+            raise ValueError(f"NccOptions.top must be >= 1, got {self.top}")
         if self.range_px < 0:
-            raise ValueError(f"RefineOptions.range_px must be >= 0, got {self.range_px}")
+            raise ValueError(f"NccOptions.range_px must be >= 0, got {self.range_px}")
         if self.range_px > 0 and not 0 < self.min_range <= self.half_range:
             raise ValueError(
-                f"RefineOptions.min_range must be in (0, half_range], got {self.min_range}"
+                f"NccOptions.min_range must be in (0, half_range], got {self.min_range}"
             )
-        if self.prior < 0:
-            raise ValueError(f"RefineOptions.prior must be >= 0, got {self.prior}")
-        if not -1.0 <= self.min_ncc < 1.0:
-            raise ValueError(f"RefineOptions.min_ncc must be in [-1, 1), got {self.min_ncc}")
+        if not -1.0 <= self.min_score < 1.0:
+            raise ValueError(f"NccOptions.min_score must be in [-1, 1), got {self.min_score}")
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -133,32 +117,13 @@ def _window_count(H: int, W: int, radius: int, device: torch.device) -> torch.Te
     return (ny[:, None] * nx[None, :]).float()
 
 
-def _choose_peak(
-    scores: torch.Tensor, offsets: torch.Tensor | None, prior: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Index (H, W) and score (H, W) of the chosen sample of ``scores`` (n, H, W) at
-    ``offsets`` (intervals, broadcastable to scores; unused, may be None, without a prior):
-    the best score without a prior; with
-    one, the local maximum (interior samples only) whose score minus ``prior * offset**2`` is
-    highest, its score unpenalised, so the prior picks a peak but never moves one. Where no
-    interior sample is a local maximum, index 0 (the caller rejects range ends)."""
-    if not prior:
-        best, kb = scores.max(0)
-        return kb, best
-    peak = torch.zeros_like(scores, dtype=torch.bool)
-    peak[1:-1] = (scores[1:-1] >= scores[:-2]) & (scores[1:-1] >= scores[2:])
-    ranked = torch.where(peak, scores - prior * offsets.square(), torch.full_like(scores, -3.0))
-    kb = ranked.argmax(0)
-    return kb, scores.gather(0, kb[None])[0]
-
-
-def refine_depth(
+def ncc_refine(
     images: torch.Tensor,
     K: torch.Tensor,
     cam_from_world: torch.Tensor,
     depth: torch.Tensor,
     interval: torch.Tensor,
-    options: RefineOptions = RefineOptions(),
+    options: NccOptions = NccOptions(),
     mask: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Refine the reference depth (view 0) by an NCC search along each ray.
@@ -177,7 +142,7 @@ def refine_depth(
     """
     V, _, H, W = images.shape
     if V < 2:
-        raise ValueError("photometric refinement needs at least one source view")
+        raise ValueError("NCC refinement needs at least one source view")
     dev = images.device
     d0 = depth.float().to(dev)
     valid = torch.isfinite(d0) & (d0 > 0)
@@ -237,9 +202,7 @@ def refine_depth(
     scores = torch.empty(n, H, W, device=dev)
     for k in range(n):
         scores[k] = score(float(unit[k]))
-    # the (n, H, W) offsets only matter to a prior
-    offsets = unit.view(n, 1, 1) * half if options.prior else None
-    kb, best = _choose_peak(scores, offsets, options.prior)
+    best, kb = scores.max(0)
     kc = kb.clamp(1, n - 2)
     c0 = scores.gather(0, (kc - 1)[None])[0]
     c1 = scores.gather(0, kc[None])[0]
@@ -253,7 +216,7 @@ def refine_depth(
         valid
         & (kb > 0)
         & (kb < n - 1)
-        & (best >= options.min_ncc)
+        & (best >= options.min_score)
         & (std_r[0, 0] >= options.min_std)
         & (step_map > 0)
     )

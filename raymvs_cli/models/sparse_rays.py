@@ -1,0 +1,193 @@
+"""Inference over a whole image with fewer rays: confidence gate, ray stride, chunks.
+
+Not part of the paper's model (:class:`~raymvs_cli.models.raymvsnet.RayMVSNet`): these choose
+which reference rays the ray stage runs on, and fill in the others, so that a full-resolution
+depth map costs a fraction of the ray stage:
+
+1. Confidence gate: pixels whose (upsampled) coarse confidence is below ``min_confidence`` keep
+   the coarse depth and confidence. The ray stage's confidence never exceeds the coarse one, so a
+   confidence filter at a threshold >= ``min_confidence`` discards exactly the pixels it would
+   have discarded with the ray stage run everywhere.
+2. Ray stride: the ray stage runs on every ``ray_stride``-th pixel of every ``ray_stride``-th row;
+   the other pixels that pass the gate take the coarse depth plus the bilinearly interpolated
+   correction (final - coarse depth) of their refined neighbours, and the coarse confidence times
+   the interpolated ratio final / coarse confidence (<= 1, so the gate's guarantee holds).
+3. Chunks: the rays run ``ray_chunk`` at a time, so memory stays bounded at any resolution.
+
+With ``min_confidence = 0`` and ``ray_stride = 1`` the result equals ``RayMVSNet.forward`` on
+every pixel (to float rounding of the chunked matmuls).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from ..geometry import pixel_grid
+from .cost_volume import hypothesis_interval
+from .feature_cache import FeatureCache
+from .raymvsnet import RayMVSNet, ray_maps, sample_map
+
+
+def predict_full_image(
+    model: RayMVSNet,
+    images: torch.Tensor,
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    depth_min: torch.Tensor,
+    depth_max: torch.Tensor,
+    ray_chunk: int = 1024,
+    min_confidence: float = 0.0,
+    ray_stride: int = 1,
+    feature_cache: FeatureCache | None = None,
+    depth_spacing: str | None = None,
+) -> dict[str, torch.Tensor]:
+    """``model``'s depth of the reference view (index 0) at every pixel, with fewer rays.
+
+    Args:
+        model, images, K, cam_from_world, depth_min, depth_max, depth_spacing: as
+            ``RayMVSNet.forward`` (images (B, V, 3, H, W)).
+        ray_chunk: rays per chunk of the ray stage (memory bound; ~1000 keeps the working set
+            in the CPU cache).
+        min_confidence: coarse confidence below which a pixel skips the ray stage (module
+            docstring, step 1); its "l", "sdf", "ray_start", "ray_end" are NaN.
+        ray_stride: ray stage on every ``ray_stride``-th pixel and row only (step 2); the
+            interpolated pixels have NaN "l", "sdf", "ray_start", "ray_end".
+        feature_cache: reuse the 2D U-Net features of images seen in earlier calls (a
+            reconstruction passes each image ~5 times, as reference and as source); a memo
+            keyed by the pixels, so the result does not depend on it.
+    Returns: the keys of ``RayMVSNet.forward`` without ``rays``, as maps (B, H, W).
+    """
+    if ray_stride < 1:
+        raise ValueError(f"ray_stride must be >= 1, got {ray_stride}")
+    B, V, _, H, W = images.shape
+    if V < 2:
+        raise ValueError(f"RayMVSNet needs a reference and at least one source view, got {V}")
+    padded = model.pad_images(images)
+    if feature_cache is None:
+        feats = model.extract_features(padded)
+    else:
+        feats = feature_cache.features(model, padded)
+    spacing = model.spacing(depth_spacing)
+    coarse = model.coarse_stage(feats["quarter"], K, cam_from_world, depth_min, depth_max, spacing)
+    out = model.coarse_maps(coarse, H, W)
+
+    uv_all = pixel_grid(H, W, images.device, K.dtype).reshape(1, H * W, 2).expand(B, -1, -1)
+    todo = coarse_full = None
+    if min_confidence > 0 or ray_stride > 1:
+        maps = torch.stack([coarse["depth"], coarse["confidence"]], 1).float()
+        coarse_full = sample_map(maps, uv_all.float())  # (B, 2, H*W)
+        gate = (coarse_full[:, 1] >= min_confidence).any(0)  # (H*W,), union over the batch
+        keep = gate
+        if ray_stride > 1:
+            grid = torch.zeros(H, W, dtype=torch.bool, device=gate.device)
+            grid[::ray_stride, ::ray_stride] = True
+            keep = gate & grid.reshape(-1)
+        todo = keep.nonzero().squeeze(1)
+        uv_all = uv_all[:, todo]
+    chunks: dict[str, list[torch.Tensor]] = {}
+    for s in range(0, uv_all.shape[1], ray_chunk):
+        part = model.ray_stage(
+            feats["full"],
+            K,
+            cam_from_world,
+            coarse,
+            depth_min,
+            depth_max,
+            uv_all[:, s : s + ray_chunk],
+            depth_spacing=spacing,
+        )
+        for k, v in part.items():
+            chunks.setdefault(k, []).append(v)
+    results = {k: torch.cat(v, 1) for k, v in chunks.items()} if chunks else {}
+    if todo is not None:
+        D = coarse["hypotheses"].shape[1]
+        results = scatter_refined(
+            model, results, todo, coarse_full, depth_min, depth_max, D, spacing
+        )
+        if ray_stride > 1:
+            results = interpolate_refined(results, keep, gate, ray_stride, H, W)
+    results["coarse_depth_full"] = results.pop("coarse_depth")
+    results["coarse_confidence_full"] = results.pop("coarse_confidence")
+    out.update(ray_maps(results, H, W))
+    return out
+
+
+def interpolate_refined(
+    res: dict[str, torch.Tensor],
+    refined: torch.Tensor,
+    gate: torch.Tensor,
+    stride: int,
+    H: int,
+    W: int,
+) -> dict[str, torch.Tensor]:
+    """Spread the ray stage's correction from the refined grid pixels (``refined``, (H*W,)
+    bool) to the other pixels that pass the confidence ``gate`` (H*W,): depth = coarse +
+    bilinear interpolation of the refined neighbours' (depth - coarse), likewise
+    ``depth_sdf``; confidence = coarse confidence x the interpolated ratio final / coarse
+    confidence (<= 1, so the gate's guarantee still holds). Pixels with no refined
+    neighbour keep the coarse values. ``res``: per-pixel outputs (B, H*W)."""
+    B = res["depth"].shape[0]
+    Hg, Wg = -(-H // stride), -(-W // stride)
+    coarse = res["coarse_depth"].float()
+    conf_c = res["coarse_confidence"].float()
+    ratio = torch.where(
+        conf_c > 0, res["confidence"].float() / conf_c.clamp(min=1e-12), torch.ones_like(conf_c)
+    ).clamp(0, 1)
+    fields = [res["depth"].float() - coarse, res["depth_sdf"].float() - coarse, ratio]
+    w = refined.to(coarse.dtype).expand(B, -1)
+    stack = torch.stack([w, *[torch.nan_to_num(f) * w for f in fields]], 1)  # (B, 4, H*W)
+    stack = stack.reshape(B, 4, H, W)[:, :, ::stride, ::stride]  # (B, 4, Hg, Wg)
+    size = ((Hg - 1) * stride + 1, (Wg - 1) * stride + 1)
+    up = F.interpolate(stack, size=size, mode="bilinear", align_corners=True)
+    up = F.pad(up, (0, max(0, W - size[1]), 0, max(0, H - size[0])), mode="replicate")
+    up = up[:, :, :H, :W].reshape(B, 4, H * W)
+    den = up[:, 0]
+    fill = (gate & ~refined)[None] & (den > 1e-6)  # (B, H*W)
+    den = den.clamp(min=1e-6)
+    out = dict(res)
+    for key, num, base in (
+        ("depth", up[:, 1], coarse),
+        ("depth_sdf", up[:, 2], coarse),
+        ("confidence", up[:, 3], conf_c),
+    ):
+        value = base + num / den if key != "confidence" else base * (num / den).clamp(0, 1)
+        out[key] = torch.where(fill, value.to(res[key].dtype), res[key])
+    return out
+
+
+def scatter_refined(
+    model: RayMVSNet,
+    refined: dict[str, torch.Tensor],
+    todo: torch.Tensor,
+    coarse_full: torch.Tensor,
+    depth_min: torch.Tensor,
+    depth_max: torch.Tensor,
+    num_depth: int,
+    spacing: str,
+) -> dict[str, torch.Tensor]:
+    """Full-image ray-stage outputs (B, H*W[, K]) from those of the refined pixels ``todo``:
+    the others keep the coarse depth and confidence ``coarse_full`` (B, 2, H*W) and NaN ray
+    outputs; ``num_depth`` planes with ``spacing`` set their interval."""
+    cfg = model.config
+    B, _, HW = coarse_full.shape
+    d_c, conf_c = coarse_full.unbind(1)
+    base = {
+        "depth": d_c,
+        "depth_sdf": d_c,
+        "coarse_depth": d_c,
+        "coarse_confidence": conf_c,
+        "confidence": conf_c.clamp(0, 1),
+        "interval": hypothesis_interval(
+            d_c, depth_min.float(), depth_max.float(), num_depth, spacing
+        ),
+    }
+    nan = d_c.new_full((B, HW), float("nan"))
+    base.update(l=nan, ray_start=nan, ray_end=nan)
+    if cfg.use_sdf_head:
+        base["sdf"] = d_c.new_full((B, HW, cfg.num_samples), float("nan"))
+    out = {k: v.clone() for k, v in base.items()}
+    for k, v in refined.items():
+        out[k] = out[k].to(v.dtype)
+        out[k][:, todo] = v
+    return out
