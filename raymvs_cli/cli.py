@@ -29,6 +29,7 @@ COMMANDS: dict[str, str] = {
     "synth": "Render synthetic scenes with exact ground truth (MVSNet or DTU layout).",
     "evaluate": "Score a reconstruction against ground truth (DTU, GT cloud, Tanks, depth maps).",
     "view": "Render a point cloud to a PNG (or open an interactive window).",
+    "mesh": "Fused point cloud -> coloured triangle mesh (screened Poisson, trimmed).",
 }
 
 _state = {"debug": False, "quiet": False}

@@ -101,12 +101,9 @@ def estimate_normals(
 
     o3d = _o3d()
     points = _check_cloud(points, "estimate_normals")
-    if int(np.isfinite(points).all(1).sum()) < MIN_POINTS:
-        raise RaymvsError(
-            f"only {int(np.isfinite(points).all(1).sum())} finite points; normals need at least "
-            f"{MIN_POINTS}"
-        )
     ok = np.isfinite(points).all(1)
+    if int(ok.sum()) < MIN_POINTS:
+        raise RaymvsError(f"{int(ok.sum())} finite points; normals need at least {MIN_POINTS}")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[ok]))
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=neighbours))
     if cam_centres is not None and len(cam_centres):
@@ -188,8 +185,7 @@ def poisson_mesh(
     n_used = int(ok.sum())
     if n_used < MIN_POINTS:
         raise RaymvsError(
-            f"{n_used} usable points (finite, with a normal); a surface needs at least "
-            f"{MIN_POINTS}"
+            f"{n_used} usable points (finite, with a normal); a surface needs at least {MIN_POINTS}"
         )
     if n_used < len(points):
         log.info("left out %d points without a finite position or normal", len(points) - n_used)

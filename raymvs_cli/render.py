@@ -17,10 +17,17 @@ Steps of :func:`render_points`:
 
 :func:`auto_camera` picks a viewpoint that frames the cloud: it looks at the robust centre
 (the median) from the mean direction of the given cameras (from the first one when they
-surround the scene, as a ring does), or else along the cloud's smallest
-principal axis (the normal of a mostly flat scene, on the side its normals face); azimuth and
-elevation orbit from there. Unless a distance is given, the focal length and principal point are
-then set so that the central 98 % of the points fill about 90 % of the frame.
+surround the scene, as a ring does: their viewing directions disagree), or else along the
+cloud's smallest principal axis (the normal of a mostly flat scene, on the side its normals
+face); azimuth and elevation orbit from there. Image up is the photos' up (the cameras' mean
+``-y`` axis) whichever side the view is from; without cameras it is the cloud's second principal
+axis, signed towards world ``-y`` (SfM frames start from a photo's camera: y down), or towards
+``+z`` when it is nearer the z axis than the y axis (z-up frames). Unless a
+distance is given, the focal length and principal point are then set so that the central 98 %
+of the points fill about 90 % of the frame.
+
+:func:`render_mesh` rasterises a triangle mesh instead (z-buffer, flat Lambert shading of the
+interpolated vertex colours).
 """
 
 from __future__ import annotations
@@ -36,8 +43,12 @@ logger = logging.getLogger(__name__)
 
 DEFAULT_GREY = (200, 200, 200)
 SURROUND_MEAN = 0.5
-"""Cameras whose mean unit direction from the cloud centre is shorter than this surround the
-scene (a ring has ~sin(elevation)); :func:`auto_camera` then looks from the first of them."""
+"""Cameras whose mean unit viewing direction (their optical axes; without those, their unit
+directions from the cloud centre) is shorter than this surround the scene (a ring has
+~sin(elevation)); :func:`auto_camera` then looks from the first of them."""
+UP_AGREEMENT = 0.25
+"""When the photos' unit up vectors average to less than this (photos turned every which way),
+image up is the up of the camera looked from (the first camera) instead of their mean."""
 
 
 @dataclass(frozen=True)
@@ -118,22 +129,48 @@ def _rotate(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
     )
 
 
-def camera_direction(offsets: np.ndarray) -> tuple[np.ndarray | None, int | None]:
+def camera_direction(
+    offsets: np.ndarray, forwards: np.ndarray | None = None
+) -> tuple[np.ndarray | None, int | None]:
     """Viewing direction from the photos' camera positions (``offsets``: (M, 3) centres minus
     the cloud centre, in photo order): the mean of their unit directions, or, when the cameras
-    surround the scene (that mean shorter than :data:`SURROUND_MEAN`: a ring looks at the
-    scene from every side and its mean points straight up or down), the direction of the
-    first camera. Returns ``(direction, index of the camera looked from or None)``;
-    ``(None, None)`` when no camera is away from the centre."""
+    surround the scene, the direction of the first camera. Returns ``(direction, index of the
+    camera looked from or None)``; ``(None, None)`` when no camera is away from the centre.
+
+    The cameras surround the scene when the mean of their unit viewing directions
+    (``forwards``: (M, 3) optical axes, camera ``+z`` in the world) is shorter than
+    :data:`SURROUND_MEAN`: a ring looks at the scene from every side. Without ``forwards`` the
+    unit directions from the centre are used instead; those misjudge a walk along a facade
+    (cameras spread far to both sides, all looking the same way) as surrounding it, and the
+    view would then be edge-on from the end of the walk."""
     norms = np.linalg.norm(offsets, axis=1)
     ok = np.flatnonzero(norms > 1e-12)
     if not len(ok):
         return None, None
     dirs = offsets[ok] / norms[ok, None]
     mean = dirs.mean(0)
-    if np.linalg.norm(mean) >= SURROUND_MEAN:
+    spread = np.linalg.norm(mean)
+    if forwards is not None and len(forwards) == len(offsets):
+        fwd = np.asarray(forwards, dtype=np.float64)[ok]
+        fwd = fwd / np.maximum(np.linalg.norm(fwd, axis=1, keepdims=True), 1e-12)
+        spread = np.linalg.norm(fwd.mean(0))
+        if spread >= SURROUND_MEAN and np.linalg.norm(mean) < 1e-6:
+            mean = -fwd.mean(0)  # cameras symmetric about the centre: look as they look
+    if spread >= SURROUND_MEAN:
         return mean, None
     return dirs[0], int(ok[0])
+
+
+def photos_up(ups: np.ndarray, k: int | None = None) -> np.ndarray:
+    """Image up from the photos' world up vectors (``ups``: (M, 3), camera ``-y``): their mean
+    unit vector, or, when they disagree (mean shorter than :data:`UP_AGREEMENT`), the up of
+    camera ``k`` (the one looked from; default the first)."""
+    ups = np.asarray(ups, dtype=np.float64)
+    unit = ups / np.maximum(np.linalg.norm(ups, axis=1, keepdims=True), 1e-12)
+    mean = unit.mean(0)
+    if np.linalg.norm(mean) >= UP_AGREEMENT:
+        return mean
+    return unit[0 if k is None else k]
 
 
 def auto_camera(
@@ -147,6 +184,7 @@ def auto_camera(
     elevation: float = 0.0,
     distance: float | None = None,
     fov_deg: float = 50.0,
+    cam_forwards: np.ndarray | None = None,
 ) -> RenderCamera:
     """A camera framing the cloud (module docstring).
 
@@ -156,8 +194,10 @@ def auto_camera(
         normals: optional (N, 3) normals: choose the side of the principal axis they face.
         cam_centres: optional (M, 3) centres of the cameras that took the photos: view from their
             mean direction as seen from the cloud centre (:func:`camera_direction`).
-        cam_ups: optional (M, 3) world "up" of those cameras (``-y`` axis): image up (their
-            mean, or the up of the camera looked from).
+        cam_ups: optional (M, 3) world "up" of those cameras (``-y`` axis): image up, whichever
+            side the view is from (:func:`photos_up`).
+        cam_forwards: optional (M, 3) viewing directions of those cameras (``+z`` axis): tell
+            whether they surround the scene (:func:`camera_direction`).
         azimuth, elevation: degrees, orbit from the automatic direction (about image up, then
             about image right; positive elevation looks from higher up).
         distance: eye distance from the centre (default: outside the cloud's robust extent).
@@ -180,13 +220,18 @@ def auto_camera(
         Vt = np.eye(3)
     axis_big, axis_small = Vt[0], Vt[2]
     up = np.cross(axis_small, axis_big)  # second principal axis: image up, longest side across
+    # SVD's sign is arbitrary: point up along world -y (OpenCV / SfM frames, y down) or, if up
+    # is nearer the z axis than the y axis, along +z (z-up frames)
+    if (up[1] > 0) if abs(up[1]) >= abs(up[2]) else (up[2] < 0):
+        up = -up
     if cam_centres is not None and len(cam_centres):
-        direction, k = camera_direction(np.asarray(cam_centres, dtype=np.float64) - centre)
+        forwards = None if cam_forwards is None else np.asarray(cam_forwards, dtype=np.float64)
+        cam_offsets = np.asarray(cam_centres, dtype=np.float64) - centre
+        direction, k = camera_direction(cam_offsets, forwards)
         if direction is None:
             direction = axis_small
         if cam_ups is not None and len(cam_ups):
-            ups = np.asarray(cam_ups, dtype=np.float64)
-            up = np.mean(ups, axis=0) if k is None else ups[k]
+            up = photos_up(cam_ups, k)
     else:
         direction = axis_small.copy()
         if normals is not None and len(normals):
@@ -372,6 +417,136 @@ def render_points(
         shade = _eye_dome(depth, hit, f, strength).reshape(-1)[pix]
     flat[pix] = np.clip(colours[owner].astype(np.float64) * shade[:, None], 0, 255).astype(np.uint8)
     return (image, depth) if return_depth else image
+
+
+def render_mesh(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    camera: RenderCamera,
+    rgb: np.ndarray | None = None,
+    background: tuple[int, int, int] = (255, 255, 255),
+    return_depth: bool = False,
+    batch: int = 1_000_000,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Rasterise a triangle mesh: z-buffer, flat Lambert shading, interpolated vertex colours.
+
+    Steps: project the vertices (:class:`RenderCamera` conventions); drop triangles with a
+    vertex behind the near plane, off screen or of zero image area; expand each triangle into
+    the pixel centres of its bounding box (``batch`` candidates at a time) and keep those inside
+    it (barycentric coordinates, both windings: no back-face culling); per pixel keep the
+    nearest fragment (depth interpolated perspective-correctly as 1 / z); colour it with the
+    perspective-correct blend of its triangle's vertex colours (light grey without colours),
+    shaded by the headlight ``0.35 + 0.65 |n . v|`` (``0.6 + 0.4 |n . v|`` with colours, as
+    :func:`render_points`), ``n`` the triangle's normal and ``v`` the viewing ray.
+
+    Args:
+        vertices: (V, 3) world positions.
+        faces: (F, 3) vertex indices.
+        camera: the :class:`RenderCamera`.
+        rgb: optional (V, 3) uint8 vertex colours.
+        background: RGB of empty pixels.
+        return_depth: also return the (H, W) float depth buffer (``inf`` = empty).
+        batch: candidate pixels processed at once (memory ~100 bytes each).
+    Returns:
+        uint8 (H, W, 3) image [and the depth buffer].
+    """
+    W, H = camera.width, camera.height
+    pts = np.asarray(vertices, dtype=np.float64)
+    tri = np.asarray(faces, dtype=np.int64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"render_mesh: vertices must be (V, 3), got {pts.shape}")
+    if tri.ndim != 2 or tri.shape[1] != 3:
+        raise ValueError(f"render_mesh: faces must be (F, 3), got {tri.shape}")
+    image = np.empty((H, W, 3), dtype=np.uint8)
+    image[:] = np.asarray(background, dtype=np.uint8)
+    depth = np.full(H * W, np.inf)
+    T = np.asarray(camera.cam_from_world, dtype=np.float64)
+    cam = pts @ T[:3, :3].T + T[:3, 3]
+    z = cam[:, 2]
+    front = np.isfinite(cam).all(1) & (z > 0)
+    if not len(tri) or not front.any():
+        return (image, depth.reshape(H, W)) if return_depth else image
+    near = 1e-6 * float(np.median(z[front]))
+    K = camera.K
+    zs = np.where(z > near, z, 1.0)
+    u = K[0, 0] * cam[:, 0] / zs + K[0, 1] * cam[:, 1] / zs + K[0, 2]
+    v = K[1, 1] * cam[:, 1] / zs + K[1, 2]
+
+    vis = (z > near) & np.isfinite(cam).all(1)
+    tri = tri[vis[tri].all(1)]
+    ua, va = u[tri], v[tri]  # (F, 3) image coordinates of the corners
+    x0 = np.maximum(np.ceil(ua.min(1)), 0).astype(np.int64)
+    x1 = np.minimum(np.floor(ua.max(1)), W - 1).astype(np.int64)
+    y0 = np.maximum(np.ceil(va.min(1)), 0).astype(np.int64)
+    y1 = np.minimum(np.floor(va.max(1)), H - 1).astype(np.int64)
+    # barycentric coordinates as affine functions of the pixel: l_i = A_i x + B_i y + C_i
+    det = (va[:, 1] - va[:, 2]) * (ua[:, 0] - ua[:, 2]) + (ua[:, 2] - ua[:, 1]) * (
+        va[:, 0] - va[:, 2]
+    )
+    keep = (x0 <= x1) & (y0 <= y1) & (np.abs(det) > 1e-12)
+    tri, ua, va, det = tri[keep], ua[keep], va[keep], det[keep]
+    x0, x1, y0, y1 = x0[keep], x1[keep], y0[keep], y1[keep]
+    A0 = (va[:, 1] - va[:, 2]) / det
+    B0 = (ua[:, 2] - ua[:, 1]) / det
+    A1 = (va[:, 2] - va[:, 0]) / det
+    B1 = (ua[:, 0] - ua[:, 2]) / det
+    inv_z = 1.0 / z[tri]  # (F, 3)
+
+    # flat headlight shading per triangle
+    p0, p1, p2 = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    normal = np.cross(p1 - p0, p2 - p0)
+    eye = -T[:3, :3].T @ T[:3, 3]
+    ray = (p0 + p1 + p2) / 3 - eye
+    cosang = np.abs(np.sum(normal * ray, 1)) / np.maximum(
+        np.linalg.norm(normal, axis=1) * np.linalg.norm(ray, axis=1), 1e-300
+    )
+    shade = (0.35 + 0.65 * cosang) if rgb is None else (0.6 + 0.4 * cosang)
+
+    winner = np.full(H * W, -1, dtype=np.int64)
+    bary = np.zeros((H * W, 3), dtype=np.float32)
+    bw = x1 - x0 + 1
+    counts = bw * (y1 - y0 + 1)
+    ends = np.cumsum(counts)
+    cuts = np.searchsorted(ends, np.arange(batch, ends[-1] if len(ends) else 0, batch), "right")
+    bounds = np.unique(np.concatenate([[0], cuts, [len(tri)]]))
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=False):
+        n_c = counts[lo:hi]
+        owner = np.repeat(np.arange(lo, hi), n_c)
+        local = np.arange(len(owner)) - np.repeat(np.cumsum(n_c) - n_c, n_c)
+        px = x0[owner] + local % bw[owner]
+        py = y0[owner] + local // bw[owner]
+        dx, dy = px - ua[owner, 2], py - va[owner, 2]
+        l0 = A0[owner] * dx + B0[owner] * dy
+        l1 = A1[owner] * dx + B1[owner] * dy
+        l2 = 1.0 - l0 - l1
+        eps = -1e-9
+        inside = (l0 >= eps) & (l1 >= eps) & (l2 >= eps)
+        owner, px, py = owner[inside], px[inside], py[inside]
+        lam = np.stack([l0[inside], l1[inside], l2[inside]], 1) * inv_z[owner]
+        iz = lam.sum(1)
+        fz = 1.0 / iz
+        pix = py * W + px
+        order = np.lexsort((fz, pix))  # by pixel, nearest first
+        pix, fz, owner, lam, iz = pix[order], fz[order], owner[order], lam[order], iz[order]
+        first = np.ones(len(pix), dtype=bool)
+        first[1:] = pix[1:] != pix[:-1]
+        pix, fz, owner, lam, iz = pix[first], fz[first], owner[first], lam[first], iz[first]
+        better = fz < depth[pix]
+        pix = pix[better]
+        depth[pix] = fz[better]
+        winner[pix] = owner[better]
+        bary[pix] = lam[better] / iz[better, None]
+
+    hit = np.flatnonzero(winner >= 0)
+    face = winner[hit]
+    if rgb is None:
+        colour = np.broadcast_to(np.array(DEFAULT_GREY, np.float64), (len(hit), 3))
+    else:
+        col = np.asarray(rgb, dtype=np.float64)[tri[face]]  # (n, 3 corners, 3 channels)
+        colour = np.einsum("nk,nkc->nc", bary[hit].astype(np.float64), col)
+    flat = image.reshape(-1, 3)
+    flat[hit] = np.clip(colour * shade[face, None], 0, 255).astype(np.uint8)
+    return (image, depth.reshape(H, W)) if return_depth else image
 
 
 def render_png(

@@ -272,7 +272,7 @@ def test_confidence_gate_skips_only_pixels_the_filter_would_drop():
     model = RayMVSNet().eval()
     images, K, T, dmin, dmax = toy_batch(H=32, W=48)
     with torch.inference_mode():
-        full = model(images, K, T, dmin, dmax)
+        full = predict_full_image(model, images, K, T, dmin, dmax)  # every ray, no gate
         conf_c = full["coarse_confidence_full"]
         gate = float(conf_c.median())  # half of the pixels refined, half skipped
         gated = predict_full_image(model, images, K, T, dmin, dmax, min_confidence=gate)
@@ -364,7 +364,7 @@ def test_ray_stride_refines_a_grid_and_interpolates_the_correction_between():
     model = RayMVSNet().eval()
     images, K, T, dmin, dmax = toy_batch(H=32, W=48)
     with torch.inference_mode():
-        full = model(images, K, T, dmin, dmax)
+        full = predict_full_image(model, images, K, T, dmin, dmax)  # every ray, no gate
         strided = predict_full_image(model, images, K, T, dmin, dmax, ray_stride=2)
     grid = torch.zeros(32, 48, dtype=torch.bool)
     grid[::2, ::2] = True
@@ -503,9 +503,12 @@ def test_feature_cache_reuses_features_and_changes_nothing():
     calls.clear()
     for a, ref in zip(args, plain, strict=True):
         cached = predict_depth(*a, ray_stride=2, feature_cache=cache)
-        for key in ("depth", "confidence", "coarse_depth"):
-            np.testing.assert_allclose(cached[key], ref[key], rtol=1e-5, atol=1e-5)
-    assert calls == [3, 1]  # views 0, 1, 2 at the first call, view 3 at the third
+        for key in ("depth", "confidence", "coarse_depth"):  # bit for bit: no batch effects
+            np.testing.assert_array_equal(cached[key], ref[key])
+    assert calls == [1, 1, 1, 1]  # each image alone: views 0, 1, 2, then view 3
+    # a run resumed at the last view (an empty cache) gives that view's map bit for bit
+    resumed = predict_depth(*args[-1], ray_stride=2, feature_cache=FeatureCache())
+    np.testing.assert_array_equal(resumed["depth"], plain[-1]["depth"])
     assert cache.misses == 4 and cache.hits == 8
     changed = images.clone()
     changed[0, :, 5, 5] += 0.5  # another image: a miss, not a stale hit

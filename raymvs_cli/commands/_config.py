@@ -1,7 +1,8 @@
-"""The ``--preset`` / ``--set`` options shared by the commands that run the pipeline's stages."""
+"""Options shared by the commands that run the pipeline's stages (reconstruct, depth)."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import click
@@ -9,8 +10,25 @@ import click
 from ..config import PRESETS, ReconstructConfig, preset
 
 
+def network_options(command):
+    """Add ``--weights FILE`` and ``--device auto|cpu|cuda`` to a click command."""
+    command = click.option(
+        "--device",
+        type=click.Choice(["auto", "cpu", "cuda"]),
+        default="auto",
+        show_default=True,
+        help="Where the network runs.",
+    )(command)
+    return click.option(
+        "--weights",
+        type=click.Path(path_type=Path),
+        help="RayMVSNet weights file (default: the shipped weights).",
+    )(command)
+
+
 def config_options(command):
-    """Add ``--preset NAME`` and ``--set KEY=VALUE`` (repeatable) to a click command."""
+    """Add ``--max-size``, ``--num-src``, ``--preset NAME`` and ``--set KEY=VALUE``
+    (repeatable) to a click command; :func:`build_config` combines them."""
     command = click.option(
         "--set",
         "settings",
@@ -20,13 +38,23 @@ def config_options(command):
         "any field of raymvs_cli/config.py (filter and fusion changes reuse the cached depth "
         "maps).",
     )(command)
-    return click.option(
+    command = click.option(
         "--preset",
         "preset_name",
         type=click.Choice(list(PRESETS)),
         default="default",
         show_default=True,
         help="Quality / speed trade-off of all stages.",
+    )(command)
+    command = click.option(
+        "--num-src",
+        type=click.IntRange(1),
+        help="Source views per depth map (default from the preset: 4).",
+    )(command)
+    return click.option(
+        "--max-size",
+        type=click.IntRange(16),
+        help="Long side of the network input images (default from the preset: 1600).",
     )(command)
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..console import console
 from ..errors import RaymvsError
-from ._config import build_config, config_options
+from ._config import build_config, config_options, network_options
 from ._progress import RichProgress
 
 
@@ -145,20 +145,7 @@ def plot_ray(
     type=click.Path(path_type=Path),
     help="Work folder for SfM when SOURCE is a photo folder (default: SOURCE + '_work').",
 )
-@click.option("--weights", type=click.Path(path_type=Path), help="RayMVSNet weights file.")
-@click.option(
-    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
-)
-@click.option(
-    "--max-size",
-    type=click.IntRange(16),
-    help="Long side of the network input images (default from the preset: 1600).",
-)
-@click.option(
-    "--num-src",
-    type=click.IntRange(1),
-    help="Source views (default from the preset: 4).",
-)
+@network_options
 @click.option(
     "--ncc-refine/--no-ncc-refine",
     default=True,

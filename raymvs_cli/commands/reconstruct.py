@@ -12,7 +12,8 @@ import click
 from rich.table import Table
 
 from ..console import console
-from ._config import build_config, config_options
+from ..errors import RaymvsError
+from ._config import build_config, config_options, network_options
 from ._progress import RichProgress
 
 
@@ -29,30 +30,16 @@ def default_work_dir(out_ply: Path) -> Path:
     type=click.Path(path_type=Path),
     help="Work folder (cache and intermediate results). Default: OUT's stem + '_work' next to OUT.",
 )
-@click.option(
-    "--weights",
-    type=click.Path(path_type=Path),
-    help="RayMVSNet weights file (default: the shipped weights).",
-)
-@click.option(
-    "--device",
-    type=click.Choice(["auto", "cpu", "cuda"]),
-    default="auto",
-    show_default=True,
-    help="Where the network runs.",
-)
-@click.option(
-    "--max-size",
-    type=click.IntRange(16),
-    help="Long side of the network input images (default from the preset: 1600).",
-)
-@click.option(
-    "--num-src",
-    type=click.IntRange(1),
-    help="Source views per depth map (default from the preset: 4).",
-)
+@network_options
 @config_options
 @click.option("--overwrite", is_flag=True, help="Recompute cached SfM and depth maps.")
+@click.option(
+    "--mesh",
+    "mesh_out",
+    type=click.Path(path_type=Path),
+    metavar="MESH.ply",
+    help="Also mesh the cloud (as `raymvs mesh OUT.ply MESH.ply`, Poisson depth 9, trim 0.05).",
+)
 @click.option(
     "--colmap-model",
     type=click.Path(path_type=Path),
@@ -75,6 +62,7 @@ def command(
     preset_name: str,
     settings: tuple[str, ...],
     overwrite: bool,
+    mesh_out: Path | None,
     colmap_model: Path | None,
     mvsnet_scene: Path | None,
 ) -> None:
@@ -101,6 +89,10 @@ def command(
     if out_ply.suffix.lower() != ".ply":
         raise click.UsageError(f"OUT must be a .ply file, got {out_ply}")
     config = build_config(preset_name, settings, max_size=max_size, num_src=num_src)
+    if mesh_out is not None:
+        from .mesh import check_mesh_output
+
+        check_mesh_output(mesh_out, out_ply)  # before any work
     work_dir = work if work is not None else default_work_dir(out_ply)
 
     with RichProgress() as progress:
@@ -142,3 +134,9 @@ def command(
     table.add_row("output", summary.out_ply)
     table.add_row("work folder", summary.work_dir)
     console.print(table)
+    if mesh_out is not None:
+        from .mesh import make_mesh
+
+        if summary.points == 0:
+            raise RaymvsError(f"{out_ply}: no points to mesh")
+        make_mesh(out_ply, mesh_out, cams=work_dir)

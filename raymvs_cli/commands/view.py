@@ -1,4 +1,5 @@
-"""``raymvs view``: look at a point cloud - a PNG rendered in software, or an Open3D window."""
+"""``raymvs view``: look at a point cloud or a mesh - a PNG rendered in software, or an Open3D
+window. A PLY whose header declares faces (``raymvs mesh`` output) is drawn as a surface."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from ..console import console
+from ..console import console, status
 from ..errors import RaymvsError
 
 
@@ -29,6 +30,12 @@ def _parse_rgb(ctx, param, value: str) -> tuple[int, int, int]:
 def _cameras(folder: Path) -> tuple[np.ndarray, np.ndarray]:
     """(M, 3) centres and (M, 3) world 'up' (-y) axes of the cameras in ``folder``: MVSNet cams
     (``*_cam.txt``) or a ``raymvs reconstruct`` work folder (``views.json``)."""
+    centres, ups, _ = _camera_axes(folder)
+    return centres, ups
+
+
+def _camera_axes(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_cameras` plus the (M, 3) viewing directions (camera +z axes in the world)."""
     from ..io.mvsnet import read_cam
 
     if (folder / "views.json").is_file():
@@ -46,12 +53,29 @@ def _cameras(folder: Path) -> tuple[np.ndarray, np.ndarray]:
         matrices = [read_cam(path).cam_from_world for path in files]
     if not matrices:
         raise RaymvsError(f"{folder}: no cameras")
-    centres, ups = [], []
+    centres, ups, forwards = [], [], []
     for T in matrices:
-        R, t = T[:3, :3], T[:3, 3]
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise RaymvsError(f"{folder}: a camera matrix is not a finite 4x4 matrix")
+        R, t = T[:3, :3], T[:3, 3]  # cam_from_world: rows of R are the camera axes in the world
         centres.append(-R.T @ t)
-        ups.append(-R[1])
-    return np.array(centres), np.array(ups)
+        ups.append(-R[1])  # image y points down: -y is the photo's up
+        forwards.append(R[2])
+    return np.array(centres), np.array(ups), np.array(forwards)
+
+
+def _mesh_cameras(ply: Path) -> Path | None:
+    """The cameras folder a ``raymvs mesh`` output names in its header (None if it names none,
+    or that folder is gone)."""
+    from ..io.ply import read_ply_comments
+    from .mesh import CAMERAS_COMMENT
+
+    for text in read_ply_comments(ply):
+        if text.startswith(CAMERAS_COMMENT):
+            folder = ply.absolute().parent / text[len(CAMERAS_COMMENT) :]
+            if (folder / "views.json").is_file() or any(folder.glob("*_cam.txt")):
+                return folder
+    return None
 
 
 def _interactive(cloud: dict, path: Path) -> None:
@@ -61,6 +85,16 @@ def _interactive(cloud: dict, path: Path) -> None:
         raise RaymvsError(
             f"open3d cannot be imported ({exc}); render a picture instead with --png FILE"
         ) from None
+    if "faces" in cloud:
+        mesh = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(cloud["xyz"].astype(np.float64)),
+            o3d.utility.Vector3iVector(cloud["faces"].astype(np.int32)),
+        )
+        if "rgb" in cloud:
+            mesh.vertex_colors = o3d.utility.Vector3dVector(cloud["rgb"].astype(np.float64) / 255)
+        mesh.compute_vertex_normals()
+        o3d.visualization.draw_geometries([mesh], window_name=f"raymvs view: {path.name}")
+        return
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud["xyz"].astype(np.float64)))
     if "rgb" in cloud:
         pcd.colors = o3d.utility.Vector3dVector(cloud["rgb"].astype(np.float64) / 255.0)
@@ -92,7 +126,11 @@ def _interactive(cloud: dict, path: Path) -> None:
     "look from the cameras' mean direction, their up is image up.",
 )
 @click.option(
-    "--point-size", type=float, default=1.0, show_default=True, help="Splat size multiplier."
+    "--point-size",
+    type=float,
+    default=1.0,
+    show_default=True,
+    help="Splat size multiplier (point clouds).",
 )
 @click.option(
     "--background",
@@ -106,7 +144,7 @@ def _interactive(cloud: dict, path: Path) -> None:
     type=click.IntRange(1),
     default=3_000_000,
     show_default=True,
-    help="Render a random subset of this many points (speed).",
+    help="Render a random subset of this many points (speed; point clouds only).",
 )
 def command(
     ply: Path,
@@ -121,34 +159,38 @@ def command(
     background: tuple[int, int, int],
     max_points: int,
 ) -> None:
-    """Show the point cloud PLY: render a PNG (--png), or open an interactive window.
+    """Show the point cloud or mesh PLY: render a PNG (--png), or open an interactive window.
 
     The automatic viewpoint looks at the cloud's median from the mean camera direction (--cams,
     or the cameras of reconstruct's work folder next to the PLY) or along its smallest principal
-    axis; --azimuth / --elevation orbit from there.
+    axis; --azimuth / --elevation orbit from there. With cameras, image up is the photos' up.
+    A PLY with faces (from `raymvs mesh`) is drawn as a shaded surface with its vertex colours.
     """
-    from ..io.ply import read_ply
-    from ..render import auto_camera, render_points
+    from ..io.ply import read_ply_mesh
+    from ..render import auto_camera, render_mesh, render_points
 
-    cloud = read_ply(ply)
+    cloud = read_ply_mesh(ply)
     if len(cloud["xyz"]) == 0:
         raise RaymvsError(f"{ply}: the point cloud is empty")
+    is_mesh = "faces" in cloud
     if png is None:
         if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             raise RaymvsError("no display to open a window: give --png FILE to render a picture")
         _interactive(cloud, ply)
         return
     n = len(cloud["xyz"])
-    if n > max_points:
+    if n > max_points and not is_mesh:
         keep = np.sort(np.random.default_rng(0).choice(n, max_points, replace=False))
         cloud = {k: v[keep] for k, v in cloud.items()}
         console.print(f"rendering {max_points:,} of {n:,} points", highlight=False)
-    centres = ups = None
+    centres = ups = forwards = None
     default_work = ply.with_name(ply.stem + "_work")
     if cams is None and (default_work / "views.json").is_file():
         cams = default_work  # reconstruct's default work folder: look like the photos do
+    if cams is None and is_mesh:
+        cams = _mesh_cameras(ply)
     if cams is not None:
-        centres, ups = _cameras(cams)
+        centres, ups, forwards = _camera_axes(cams)
     camera = auto_camera(
         cloud["xyz"],
         width,
@@ -156,20 +198,28 @@ def command(
         normals=cloud.get("normals"),
         cam_centres=centres,
         cam_ups=ups,
+        cam_forwards=forwards,
         azimuth=azimuth,
         elevation=elevation,
         distance=distance,
     )
     from ..io.images import write_image
 
-    with console.status(f"rendering {ply.name}"):
-        image = render_points(
-            cloud["xyz"],
-            camera,
-            rgb=cloud.get("rgb"),
-            normals=cloud.get("normals"),
-            radius_scale=point_size,
-            background=background,
-        )
+    if is_mesh:
+        what = f"{ply.name} ({n:,} vertices, {len(cloud['faces']):,} faces)"
+        with status(f"rendering {what}"):
+            image = render_mesh(
+                cloud["xyz"], cloud["faces"], camera, rgb=cloud.get("rgb"), background=background
+            )
+    else:
+        with status(f"rendering {ply.name}"):
+            image = render_points(
+                cloud["xyz"],
+                camera,
+                rgb=cloud.get("rgb"),
+                normals=cloud.get("normals"),
+                radius_scale=point_size,
+                background=background,
+            )
     write_image(png, image)
     console.print(f"wrote {png} ({width}x{height})", highlight=False)

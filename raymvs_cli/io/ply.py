@@ -11,6 +11,11 @@ The reader accepts ``ascii``, ``binary_little_endian`` and ``binary_big_endian``
 extra vertex properties (alpha, quality, ...) and other elements (faces, edges, ...), which it
 skips - e.g. the DTU ground-truth ``stl*_total.ply`` and open3d / MeshLab output. Only the vertex
 positions, colours and normals are returned.
+
+Triangle meshes: :func:`write_mesh_ply` adds ``element face F`` / ``property list uchar int
+vertex_indices`` after the vertices; :func:`read_ply_mesh` returns the vertices as
+:func:`read_ply` does plus the faces (polygons split into triangles) when the header declares a
+non-empty ``face`` element.
 """
 
 from __future__ import annotations
@@ -96,6 +101,56 @@ def write_ply_chunks(
             for r in records:
                 r.tofile(f)
     return n
+
+
+def write_mesh_ply(
+    path: str | os.PathLike,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    rgb: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+    comments: Sequence[str] = (),
+) -> None:
+    """Write a triangle mesh as binary PLY, atomically.
+
+    Args:
+        vertices: (V, 3) positions (stored as float32).
+        faces: (F, 3) vertex indices in [0, V) (stored as int32, one ``uchar 3`` count per face).
+        rgb: optional (V, 3) uint8 vertex colours.
+        normals: optional (V, 3) vertex normals (float32).
+        comments: extra header comment lines (one line each; :func:`read_ply_comments`).
+    """
+    path = Path(path)
+    vertices = np.asarray(vertices)
+    faces = np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"write_mesh_ply {path}: faces must be (F, 3), got {faces.shape}")
+    if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise ValueError(f"write_mesh_ply {path}: face indices outside [0, {len(vertices)})")
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if normals is not None:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if rgb is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    records = _vertex_bytes(path, vertices, rgb, normals, np.dtype(fields).itemsize)
+    tris = np.empty(len(faces), dtype=np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
+    tris["n"] = 3
+    tris["v"] = faces
+    type_names = {"<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", "comment written by raymvs"]
+    for text in comments:
+        if "\n" in text or "\r" in text or not text.isascii():
+            raise ValueError(f"write_mesh_ply {path}: a comment must be one ASCII line")
+        header.append(f"comment {text}")
+    header.append(f"element vertex {len(records)}")
+    header += [f"property {type_names[t]} {name}" for name, t in fields]
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+    header.append("end_header")
+    with atomic_write(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(("\n".join(header) + "\n").encode("ascii"))
+            records.tofile(f)
+            tris.tofile(f)
 
 
 def _vertex_bytes(
@@ -315,11 +370,22 @@ def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
         RaymvsError naming the file: not a PLY, bad header, no vertex x/y/z, truncated data.
     """
     path = Path(path)
+    data = _read_bytes(path)
+    fmt, elements, body = _parse_header(path, data)
+    return _vertices(path, data, fmt, elements, body)
+
+
+def _read_bytes(path: Path) -> bytes:
     try:
-        data = path.read_bytes()
+        return path.read_bytes()
     except OSError as exc:
         raise RaymvsError(f"{path}: cannot read PLY file ({exc.strerror or exc})") from exc
-    fmt, elements, body = _parse_header(path, data)
+
+
+def _vertices(
+    path: Path, data: bytes, fmt: str, elements: list[_Element], body: int
+) -> dict[str, np.ndarray]:
+    """The body of :func:`read_ply` once the file is read and its header parsed."""
     columns = _vertex_columns(path, data, fmt, elements, body)
     if not all(c in columns for c in ("x", "y", "z")):
         raise RaymvsError(f"{path}: PLY vertices have no x, y, z properties")
@@ -331,3 +397,154 @@ def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
     if all(c in columns for c in _NORMAL_NAMES):
         out["normals"] = np.stack([columns[c] for c in _NORMAL_NAMES], axis=1).astype(np.float32)
     return out
+
+
+# ---- meshes --------------------------------------------------------------------------------
+def read_ply_comments(path: str | os.PathLike, limit: int = 1 << 20) -> list[str]:
+    """The ``comment`` lines of a PLY header (text after ``comment ``), reading only the header
+    (at most ``limit`` bytes). Raises RaymvsError for an unreadable file or a missing header."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(limit)
+    except OSError as exc:
+        raise RaymvsError(f"{path}: cannot read PLY file ({exc.strerror or exc})") from exc
+    if not head.startswith(b"ply") or b"end_header" not in head:
+        raise RaymvsError(f"{path}: not a PLY file (no header)")
+    lines = head[: head.index(b"end_header")].decode("latin-1").splitlines()
+    return [line[len("comment ") :].strip() for line in lines if line.startswith("comment ")]
+
+
+_FACE_LISTS = ("vertex_indices", "vertex_index")
+
+
+def read_ply_mesh(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read a PLY file's vertices (as :func:`read_ply`) and, if it has any, its faces.
+
+    Returns:
+        :func:`read_ply`'s dict, plus ``"faces"``: int64 (F, 3) vertex indices when the header
+        declares a ``face`` element with at least one face (polygons are split into triangles
+        around their first vertex; faces with fewer than 3 vertices are dropped).
+    Raises:
+        RaymvsError naming the file: as :func:`read_ply`, or faces without a vertex index list,
+        truncated face data, indices outside the vertex range.
+    """
+    path = Path(path)
+    data = _read_bytes(path)
+    fmt, elements, body = _parse_header(path, data)
+    out = _vertices(path, data, fmt, elements, body)
+    names = [e.name for e in elements]
+    if "face" not in names or elements[names.index("face")].count == 0:
+        return out
+    polygons = _face_lists(path, data, fmt, elements, body, names.index("face"))
+    faces = _triangulate(polygons)
+    n = len(out["xyz"])
+    if faces.size and (faces.min() < 0 or faces.max() >= n):
+        bad = int(faces.max() if faces.max() >= n else faces.min())
+        raise RaymvsError(f"{path}: PLY face refers to vertex {bad} but there are {n} vertices")
+    out["faces"] = faces
+    return out
+
+
+def _face_lists(
+    path: Path, data: bytes, fmt: str, elements: list[_Element], body: int, index: int
+) -> list[np.ndarray]:
+    """The face element's vertex index lists, grouped as (F_k, k) arrays per polygon size k."""
+    face = elements[index]
+    lists = [p for p in face.properties if p.count_dtype is not None]
+    chosen = [p for p in lists if p.name in _FACE_LISTS] or lists
+    if not chosen:
+        raise RaymvsError(f"{path}: PLY face element has no vertex index list")
+    target = chosen[0].name
+    if fmt == "ascii":
+        lines = [line for line in data[body:].decode("latin-1").splitlines() if line.strip()]
+        start = sum(e.count for e in elements[:index])
+        rows = lines[start : start + face.count]
+        if len(rows) < face.count:
+            raise RaymvsError(f"{path}: truncated PLY (face {len(rows)} of {face.count} lines)")
+        polys = []
+        for row in rows:
+            tokens, k = row.split(), 0
+            try:
+                for prop in face.properties:
+                    if prop.count_dtype is None:
+                        k += 1
+                        continue
+                    m = int(float(tokens[k]))
+                    if prop.name == target:
+                        polys.append([int(float(t)) for t in tokens[k + 1 : k + 1 + m]])
+                        if len(polys[-1]) != m:
+                            raise IndexError
+                    k += 1 + m
+            except (ValueError, IndexError):
+                raise RaymvsError(
+                    f"{path}: PLY face line {row.strip()[:40]!r} unreadable"
+                ) from None
+        return _group(polys)
+
+    order = "<" if fmt == "binary_little_endian" else ">"
+    offset = body
+    for element in elements[:index]:
+        if element.has_lists:
+            offset = _skip_list_element(path, data, offset, element, order)
+        else:
+            offset += sum(np.dtype(p.dtype).itemsize for p in element.properties) * element.count
+    # fast path: one list property, the same length on every row (triangle or quad meshes)
+    if len(lists) == 1:
+        prop = lists[0]
+        cdt = np.dtype(order + prop.count_dtype)
+        before = 0
+        for p in face.properties:
+            if p is prop:
+                break
+            before += np.dtype(p.dtype).itemsize
+        if offset + before + cdt.itemsize > len(data):
+            raise RaymvsError(f"{path}: truncated PLY (face data missing)")
+        k = int(np.frombuffer(data, cdt, count=1, offset=offset + before)[0])
+        fields = []
+        for i, p in enumerate(face.properties):
+            if p is prop:
+                fields += [("count", cdt), ("index", np.dtype(order + p.dtype), (k,))]
+            else:
+                fields.append((f"_{i}", np.dtype(order + p.dtype)))
+        row = np.dtype(fields)
+        if offset + row.itemsize * face.count <= len(data):
+            table = np.frombuffer(data, row, count=face.count, offset=offset)
+            if np.all(table["count"] == k):
+                return [table["index"].astype(np.int64).reshape(face.count, k)]
+    # general rows: walk them one by one
+    polys = []
+    for _ in range(face.count):
+        for p in face.properties:
+            if p.count_dtype is None:
+                offset += np.dtype(p.dtype).itemsize
+                continue
+            cdt, idt = np.dtype(order + p.count_dtype), np.dtype(order + p.dtype)
+            if offset + cdt.itemsize > len(data):
+                raise RaymvsError(f"{path}: truncated PLY (face data)")
+            m = int(np.frombuffer(data, cdt, count=1, offset=offset)[0])
+            offset += cdt.itemsize
+            if offset + m * idt.itemsize > len(data):
+                raise RaymvsError(f"{path}: truncated PLY (face data)")
+            if p.name == target:
+                polys.append(np.frombuffer(data, idt, count=m, offset=offset).astype(np.int64))
+            offset += m * idt.itemsize
+    return _group(polys)
+
+
+def _group(polys: list) -> list[np.ndarray]:
+    """Index lists -> one (F_k, k) int64 array per polygon size k."""
+    sizes: dict[int, list] = {}
+    for poly in polys:
+        sizes.setdefault(len(poly), []).append(poly)
+    return [np.asarray(v, dtype=np.int64).reshape(len(v), k) for k, v in sizes.items()]
+
+
+def _triangulate(groups: list[np.ndarray]) -> np.ndarray:
+    """(F, 3) triangles of (F_k, k) polygons: a fan around each polygon's first vertex."""
+    tris = [np.zeros((0, 3), np.int64)]
+    for poly in groups:
+        k = poly.shape[1]
+        for i in range(1, k - 1):
+            tris.append(np.stack([poly[:, 0], poly[:, i], poly[:, i + 1]], axis=1))
+    return np.concatenate(tris)

@@ -4,7 +4,11 @@ A reconstruction predicts the depth of every view from the view and ~4 neighbour
 passes through the 2D U-Net about five times. :class:`FeatureCache` keeps the U-Net's outputs of
 recently seen images, keyed by a digest of the (padded) image itself, so a neighbour's features
 are computed once. The depth maps stay a function of their inputs only: an entry is reused only
-for the same pixels, model and precision; a different image is a miss.
+for the same pixels, model and precision; a different image is a miss; and every image's features
+are computed alone (a batch of one: :func:`extract_per_view`), so they do not depend on which
+other images happened to be missing in the same call. (A convolution over a batch of five gives
+features up to ~5e-7 off those of the same image alone, enough to move a few fused points
+between a straight run and one resumed from cached depth maps.)
 
 Memory is bounded by ``max_bytes`` (least recently used entries go first): at 640x512 one view's
 features take ~12 MB in float32, so the default 512 MiB holds ~40 views (a 1600x1200 view: ~75 MB).
@@ -16,6 +20,19 @@ import hashlib
 from collections import OrderedDict
 
 import torch
+
+
+def extract_per_view(model: torch.nn.Module, images: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``model.extract_features`` of images (B, V, 3, H, W), each image on its own: the same
+    values whatever the batch (as in the cache)."""
+    B, V = images.shape[:2]
+    parts = [
+        model.extract_features(images[b : b + 1, v : v + 1]) for b in range(B) for v in range(V)
+    ]
+    return {
+        name: torch.cat([p[name] for p in parts]).reshape(B, V, *parts[0][name].shape[2:])
+        for name in parts[0]
+    }
 
 
 class FeatureCache:
@@ -45,17 +62,15 @@ class FeatureCache:
     def features(self, model: torch.nn.Module, images: torch.Tensor) -> dict[str, torch.Tensor]:
         """``model.extract_features(images)`` for images (1, V, 3, H, W), computing only the
         views not cached. Returns the same dict: each value (1, V, C, h, w)."""
-        extract = model.extract_features
         if images.shape[0] != 1:
-            return extract(images)  # batches (training) are not cached
+            return extract_per_view(model, images)  # batches are not cached
         keys = [self._key(model, images[0, v]) for v in range(images.shape[1])]
         missing = [v for v, k in enumerate(keys) if k not in self._items]
         self.hits += len(keys) - len(missing)
         self.misses += len(missing)
-        if missing:
-            new = extract(images[:, missing])
-            for i, v in enumerate(missing):
-                self._put(keys[v], {name: t[0, i].clone() for name, t in new.items()})
+        for v in missing:
+            new = model.extract_features(images[:, v : v + 1])
+            self._put(keys[v], {name: t[0, 0].clone() for name, t in new.items()})
         for k in keys:
             self._items.move_to_end(k)
         entries = [self._items[k] for k in keys]

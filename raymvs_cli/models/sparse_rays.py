@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 from ..geometry import pixel_grid
 from .cost_volume import hypothesis_interval
-from .feature_cache import FeatureCache
+from .feature_cache import FeatureCache, extract_per_view
 from .raymvsnet import RayMVSNet, ray_maps, sample_map
 
 
@@ -55,7 +55,8 @@ def predict_full_image(
             interpolated pixels have NaN "l", "sdf", "ray_start", "ray_end".
         feature_cache: reuse the 2D U-Net features of images seen in earlier calls (a
             reconstruction passes each image ~5 times, as reference and as source); a memo
-            keyed by the pixels, so the result does not depend on it.
+            keyed by the pixels: with or without it, each image's features are computed alone,
+            so the result is the same bit for bit.
     Returns: the keys of ``RayMVSNet.forward`` without ``rays``, as maps (B, H, W).
     """
     if ray_stride < 1:
@@ -65,7 +66,7 @@ def predict_full_image(
         raise ValueError(f"RayMVSNet needs a reference and at least one source view, got {V}")
     padded = model.pad_images(images)
     if feature_cache is None:
-        feats = model.extract_features(padded)
+        feats = extract_per_view(model, padded)  # the cache's values, whatever the batch
     else:
         feats = feature_cache.features(model, padded)
     spacing = model.spacing(depth_spacing)
