@@ -14,25 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _pipeline_helpers import PlanePredictor, plane_scene
+from test_pipeline_errors import run_cli
 
 from raymvs_cli import pipeline
-from raymvs_cli.cli import main
 from raymvs_cli.io.lock import LOCK_NAME, folder_lock
 from raymvs_cli.io.pfm import read_pfm
 
 TESTS = Path(__file__).resolve().parent
 REPO = TESTS.parent
 EXAMPLE = REPO / "examples" / "tabletop"
-
-
-def run_cli(argv, capsys):
-    try:
-        main(argv)
-        code = 0
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def error_lines(err: str) -> list[str]:

@@ -7,7 +7,6 @@ write the mesh atomically, print one summary line.
 from __future__ import annotations
 
 import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -32,22 +31,11 @@ def check_mesh_output(out: Path, cloud: Path) -> None:
     """One-line errors before any work: OUT must be a writable .ply path other than CLOUD."""
     if out.suffix.lower() != ".ply":
         raise RaymvsError(f"{out}: MESH must be a .ply file")
-    if out.is_dir():
-        raise RaymvsError(f"{out}: MESH is a folder, expected a file path")
     if out.exists() and cloud.exists() and os.path.samefile(out, cloud):
         raise RaymvsError(f"{out}: MESH is the input cloud; choose another file name")
-    parent = out.absolute().parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise RaymvsError(f"{out}: cannot write the mesh ({parent} is not a folder)")
-    try:
-        with tempfile.NamedTemporaryFile(dir=parent, prefix=".raymvs-write-test-"):
-            pass
-    except OSError as exc:
-        raise RaymvsError(
-            f"{out}: cannot write the mesh ({parent}: {exc.strerror or exc})"
-        ) from None
+    from ..pipeline import check_writable
+
+    check_writable(out, "mesh")
 
 
 @click.command("mesh")

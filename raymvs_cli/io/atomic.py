@@ -56,10 +56,15 @@ def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
     with atomic_write(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+        try:
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as exc:
+            if exc.filename is None:  # name the file (a full disk says nothing else)
+                raise OSError(exc.errno, exc.strerror, str(path)) from None
+            raise
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:

@@ -56,6 +56,11 @@ class ModelConfig(Settings):
     """False: drop the trilinearly fetched F^V from F_p ('w/o 3D volume feature')."""
     use_sdf_head: bool = True
     """False: no MLP_s / SDF supervision ('w/o SDF prediction')."""
+    use_ncc_feature: bool = False
+    """Not in the paper: append to each ray sample's point feature the NCC of the photos there
+    (models/ray_ncc.py), one parameter-free channel."""
+    ncc_radius: int = 2
+    """Window radius (pixels) of that NCC: (2r+1)^2 pixels."""
 
     def __post_init__(self) -> None:
         if self.ray_model not in RAY_MODELS:

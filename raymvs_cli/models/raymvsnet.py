@@ -40,6 +40,7 @@ from .cost_volume import (
 from .epipolar_transformer import EpipolarTransformer, view_summary
 from .feature_unet import FeatureUNet
 from .ray_field import RayField, normalized_positions, sdf_zero_crossing
+from .ray_ncc import grey_images, ray_ncc
 
 PAD_MULTIPLE = 16
 QUARTER = 4
@@ -89,8 +90,10 @@ class RayMVSNet(nn.Module):
         else:
             self.epipolar_transformer = None
             token_dim = cfg.image_channels
-        self.point_features = (3 * token_dim if cfg.use_image_feature else 0) + (
-            cfg.volume_channels if cfg.use_volume_feature else 0
+        self.point_features = (
+            (3 * token_dim if cfg.use_image_feature else 0)
+            + (cfg.volume_channels if cfg.use_volume_feature else 0)
+            + (1 if cfg.use_ncc_feature else 0)
         )
         self.ray_field = RayField(
             self.point_features,
@@ -100,6 +103,26 @@ class RayMVSNet(nn.Module):
             cfg.ray_model,
             cfg.use_sdf_head,
         )
+
+    def load_without_ncc(self, state: dict[str, torch.Tensor]) -> None:
+        """Load the weights of a model without ``use_ncc_feature`` into this one (which has
+        it): the layers reading point features get a zero column for the NCC channel, so this
+        model then computes exactly what the other did, and training starts from there."""
+        if not self.config.use_ncc_feature:
+            raise ValueError("load_without_ncc: this model has no NCC feature")
+        own = self.state_dict()
+        grown = dict(state)
+        for key, value in state.items():
+            target = own.get(key)
+            if target is None or target.shape == value.shape:
+                continue
+            if value.dim() != 2 or target.shape != (value.shape[0], value.shape[1] + 1):
+                raise ValueError(f"load_without_ncc: {key} {tuple(value.shape)} does not fit")
+            # the NCC channel is the last point feature; MLP_s reads [c_K, F_k, x_k]
+            at = value.shape[1] - 1 if key == "ray_field.mlp_s.0.weight" else value.shape[1]
+            zero = value.new_zeros(value.shape[0], 1)
+            grown[key] = torch.cat([value[:, :at], zero, value[:, at:]], 1)
+        self.load_state_dict(grown, strict=True)
 
     @staticmethod
     def _geometry(x: torch.Tensor):
@@ -113,10 +136,13 @@ class RayMVSNet(nn.Module):
     # ------------------------------------------------------------------ stages
     def extract_features(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
         """images (B, V, 3, H, W), H and W multiples of 16 -> "full" (B, V, C, H, W), "quarter"
-        (B, V, C_v, H/4, W/4)."""
+        (B, V, C_v, H/4, W/4), and with ``use_ncc_feature`` "grey" (B, V, 1, H, W)."""
         B, V = images.shape[:2]
         out = self.feature_net(images.flatten(0, 1))
-        return {k: v.unflatten(0, (B, V)) for k, v in out.items()}
+        feats = {k: v.unflatten(0, (B, V)) for k, v in out.items()}
+        if self.config.use_ncc_feature:
+            feats["grey"] = grey_images(images.float())
+        return feats
 
     def spacing(self, depth_spacing: str | None = None) -> str:
         """The depth planes' spacing: ``depth_spacing`` ("depth" or "inverse", an inference-time
@@ -165,6 +191,7 @@ class RayMVSNet(nn.Module):
         coarse_noise: float = 0.0,
         center: torch.Tensor | None = None,
         depth_spacing: str | None = None,
+        grey: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Ray-based 1D implicit field for the reference rays through pixels ``uv``.
 
@@ -179,6 +206,8 @@ class RayMVSNet(nn.Module):
                 (training curriculum: centres near the GT depth, so the ray stage learns while
                 the coarse stage is still poor).
             depth_spacing: the spacing ``coarse`` was computed with (see :meth:`spacing`).
+            grey: (B, V, 1, H, W) grey images ("grey" of :meth:`extract_features`), needed with
+                ``use_ncc_feature``.
         Returns (each (B, R) unless noted): "depth" (from l), "depth_sdf" (zero crossing of the
         SDF), "l", "sdf" (B, R, K) or absent, "ray_start", "ray_end", "coarse_depth",
         "coarse_confidence", "interval", "confidence".
@@ -233,6 +262,12 @@ class RayMVSNet(nn.Module):
                     align_corners=True,
                 )  # (B, C_v, 1, K, R)
             parts.append(fv.squeeze(2).transpose(0, 1).reshape(fv.shape[1], -1))
+        if cfg.use_ncc_feature:
+            if grey is None:
+                raise ValueError("use_ncc_feature: ray_stage needs the grey images")
+            with self._geometry(full):
+                ncc = ray_ncc(grey, K, cam_from_world, uv, depths, cfg.ncc_radius)
+            parts.append(ncc.reshape(1, -1))  # (1, N), points ordered (B, K, R)
         point_feat = torch.cat([p.to(parts[0].dtype) for p in parts], 0)  # (F, N)
         point_feat = point_feat.unflatten(1, (B, Ks, R)).transpose(1, 2).reshape(-1, Ks, B * R)
 
@@ -366,6 +401,7 @@ class RayMVSNet(nn.Module):
             uv,
             coarse_noise,
             depth_spacing=spacing,
+            grey=feats.get("grey"),
         )
         ray_out["coarse_depth_full"] = ray_out.pop("coarse_depth")
         ray_out["coarse_confidence_full"] = ray_out.pop("coarse_confidence")

@@ -97,6 +97,7 @@ def predict_full_image(
             depth_max,
             uv_all[:, s : s + ray_chunk],
             depth_spacing=spacing,
+            grey=feats.get("grey"),
         )
         for k, v in part.items():
             chunks.setdefault(k, []).append(v)

@@ -81,8 +81,11 @@ class Trainer:
         if cfg.init_from:
             init = read_weights_file(Path(cfg.init_from))
             try:
-                self.model.load_state_dict(init["model"], strict=True)
-            except RuntimeError as exc:
+                if model_cfg.use_ncc_feature and not init["model_config"].get("use_ncc_feature"):
+                    self.model.load_without_ncc(init["model"])  # a new, zero-weighted input
+                else:
+                    self.model.load_state_dict(init["model"], strict=True)
+            except (RuntimeError, ValueError) as exc:
                 first = str(exc).splitlines()[0]
                 raise RaymvsError(
                     f"{cfg.init_from}: weights do not match the model config ({first})"
@@ -193,6 +196,7 @@ class Trainer:
                 uv,
                 cfg.coarse_noise if train else 0.0,
                 center,
+                grey=feats.get("grey"),
             )
         out = {k: v.float() for k, v in out.items()}
         out["coarse_depth_map"] = coarse["depth"].float()

@@ -1,0 +1,67 @@
+"""The NCC of the photos at the ray samples (models/ray_ncc.py), an extra point feature."""
+
+from __future__ import annotations
+
+import torch
+from test_model import toy_batch
+from test_ncc_refine import H, W, scene
+
+from raymvs_cli.models.config import ModelConfig
+from raymvs_cli.models.losses import raymvsnet_loss
+from raymvs_cli.models.ray_ncc import grey_images, ray_ncc
+from raymvs_cli.models.raymvsnet import RayMVSNet
+
+
+def test_ncc_peaks_at_the_true_depth_of_a_textured_plane():
+    images, Ks, T, gt = scene()
+    g = torch.Generator().manual_seed(0)
+    uv = torch.stack(
+        [
+            torch.randint(10, W - 10, (300,), generator=g),
+            torch.randint(10, H - 10, (300,), generator=g),
+        ],
+        -1,
+    ).float()
+    d = gt[uv[:, 1].long(), uv[:, 0].long()]
+    factors = torch.tensor([0.7, 0.9, 1.0, 1.1, 1.3])  # 1 % of depth: ~0.1 px here
+    depths = (d[None] * factors[:, None])[None]  # (1, 5, R)
+    grey = grey_images(images)[None]
+    ncc = ray_ncc(grey, Ks[None], T[None], uv[None], depths)[0]  # (5, R)
+    assert ncc.shape == (5, 300) and bool(((ncc >= -1) & (ncc <= 1)).all())
+    assert float(ncc[2].median()) > 0.95  # the true depth: the windows match
+    assert bool((ncc.argmax(0) == 2).float().mean() > 0.9)
+    assert float(ncc[0].median()) < float(ncc[2].median()) - 0.2  # 3 px off: they do not
+
+
+def test_a_flat_or_unseen_window_scores_minus_one():
+    images, Ks, T, gt = scene(flat=True)
+    uv = torch.tensor([[64.0, 48.0]])
+    depths = gt[48, 64].view(1, 1, 1)
+    assert float(ray_ncc(grey_images(images)[None], Ks[None], T[None], uv[None], depths)) == -1.0
+    images, Ks, T, gt = scene()
+    behind = torch.full((1, 1, 1), -5.0)  # behind the sources
+    assert float(ray_ncc(grey_images(images)[None], Ks[None], T[None], uv[None], behind)) == -1.0
+
+
+def test_the_ncc_model_starts_as_the_model_it_grows_from_and_trains():
+    torch.manual_seed(0)
+    base = RayMVSNet().eval()
+    grown = RayMVSNet(ModelConfig(use_ncc_feature=True)).eval()
+    grown.load_without_ncc(base.state_dict())
+    images, K, T, dmin, dmax = toy_batch(H=32, W=48)
+    rays = torch.randint(0, 32 * 48, (1, 200), generator=torch.Generator().manual_seed(1))
+    with torch.inference_mode():
+        a, b = base(images, K, T, dmin, dmax, rays=rays), grown(images, K, T, dmin, dmax, rays=rays)
+    for key in ("depth", "depth_sdf", "confidence", "sdf"):
+        torch.testing.assert_close(b[key], a[key], atol=1e-5, rtol=1e-5)
+    # the new input gets gradients (and so does everything else)
+    grown.train()
+    out = grown(images, K, T, dmin, dmax, rays=rays, coarse_noise=0.5)
+    loss = raymvsnet_loss(out, torch.full((1, 200), 5.0), torch.full((1, 8, 12), 5.0), dmax - dmin)
+    loss["total"].backward()
+    w = grown.ray_field.ray_model.input_proj.weight
+    assert w.grad[:, -1].abs().sum() > 0
+    missing = [
+        n for n, p in grown.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0
+    ]
+    assert missing == []

@@ -1,0 +1,121 @@
+"""The network campaign: resumable training stages on top of the shipped weights.
+
+    .venv/bin/python weights_recipe/campaign.py STAGE [--work DIR] [--max-minutes M]
+
+Each stage (``campaign.toml``) renders the recipe's training and validation scenes if they are
+not on disk yet (``recipe.toml`` [data], the same seeds: the benchmark scenes stay unseen), then
+trains from the shipped weights (or an earlier stage's ``best.pt``) in ``WORK/STAGE/``. A stage
+resumes from its ``last.pt``: stop it at any time (Ctrl-C, SIGTERM, or ``--max-minutes``) and run
+the same command again. ``--max-minutes`` ends a sitting cleanly (checkpoint written) so that a
+stage can span sessions; the CPU time of every sitting is added up in ``WORK/STAGE/timings.json``.
+The checkpoint and log to keep between sessions are copied to ``weights_recipe/campaign/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import tomllib
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
+
+from recipe import render  # noqa: E402
+
+from raymvs_cli.models.config import ModelConfig  # noqa: E402
+from raymvs_cli.signals import Interrupted, handle_stop_signals  # noqa: E402
+from raymvs_cli.train import TrainConfig, Trainer, build_datasets  # noqa: E402
+from raymvs_cli.weights import DEFAULT_WEIGHTS  # noqa: E402
+
+log = logging.getLogger("campaign")
+
+
+def render_data(work: Path) -> tuple[Path, Path]:
+    d = tomllib.loads((HERE / "recipe.toml").read_text())["data"]
+    train_root, val_root = work / "train_data", work / "val_data"
+    render(
+        train_root, d["train_scenes"], d["train_views"], d["train_seed"], d["width"], d["height"],
+        layout="random", texture_split="train", gt_points=False,
+        hfov_range=tuple(d.get("hfov_range", (35.0, 65.0))), roll_prob=float(d.get("roll_prob", 0)),
+    )  # fmt: skip
+    render(
+        val_root, d["val_scenes"], d["val_views"], d["val_seed"], d["width"], d["height"],
+        layout="dtu", texture_split="test", scale_range=(1.0, 1.0), gt_points=False,
+    )  # fmt: skip
+    return train_root, val_root
+
+
+class TimeUp(Exception):
+    pass
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("stage", help="a table of campaign.toml, e.g. stage1")
+    ap.add_argument("--work", type=Path, default=HERE.parent / "runs" / "campaign")
+    ap.add_argument("--max-minutes", type=float, help="end this sitting after M minutes")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    conf = tomllib.loads((HERE / "campaign.toml").read_text())[args.stage]
+    t0 = time.time()
+    train_root, val_root = render_data(args.work)
+    init = conf.get("init_from", "shipped")
+    init_path = DEFAULT_WEIGHTS if init == "shipped" else args.work / init / "best.pt"
+    cfg = TrainConfig.from_dict({**conf["train"], "init_from": str(init_path)})
+    model_cfg = ModelConfig.from_dict(conf.get("model", {}))
+    run = args.work / args.stage
+    meta = {"data_root": str(train_root), "val_root": str(val_root), "layout": "mvsnet",
+            "dataset": "synthetic", "campaign_stage": args.stage, "stage_config": conf}  # fmt: skip
+    train_set, val_set = build_datasets(train_root, "mvsnet", cfg, val_root)
+    trainer = Trainer(run, train_set, val_set, cfg, model_cfg, meta)
+    if (run / "last.pt").exists():
+        trainer.load(run / "last.pt")
+        log.info("%s: resuming at step %d", args.stage, trainer.step)
+    deadline = time.time() + 60 * args.max_minutes if args.max_minutes else None
+
+    def on_step(r: dict) -> None:
+        if r["step"] % 25 == 0:
+            log.info(
+                "step %d/%d loss %.4f err coarse %.3f final %.3f int (%.2f it/s)",
+                r["step"], r["total_steps"], r["total"], r["err_coarse_int"],
+                r["err_final_int"], r["it_s"],
+            )  # fmt: skip
+        if deadline is not None and time.time() > deadline:
+            raise TimeUp
+
+    t1 = time.time()
+    finished = False
+    try:
+        with handle_stop_signals():
+            trainer.fit(on_step)
+        finished = True
+    except (TimeUp, Interrupted, KeyboardInterrupt):
+        trainer.save("last.pt")
+        log.info("%s: stopped at step %d; rerun to resume", args.stage, trainer.step)
+    timings_path = run / "timings.json"
+    timings = json.loads(timings_path.read_text()) if timings_path.exists() else {"sittings": []}
+    timings["sittings"].append(
+        {"start": time.strftime("%Y-%m-%d %H:%M", time.localtime(t0)),
+         "data_s": round(t1 - t0, 1), "train_s": round(time.time() - t1, 1),
+         "step": trainer.step, "finished": finished}
+    )  # fmt: skip
+    timings["train_s_total"] = round(sum(s["train_s"] for s in timings["sittings"]), 1)
+    timings_path.write_text(json.dumps(timings, indent=1) + "\n")
+    keep = HERE / "campaign" / args.stage
+    keep.mkdir(parents=True, exist_ok=True)
+    for name in ("last.pt", "best.pt", "log.csv", "val.jsonl", "loss_curve.png", "timings.json",
+                 "config.json"):  # fmt: skip
+        if (run / name).exists():
+            shutil.copy(run / name, keep / name)
+    log.info("kept %s in %s", args.stage, keep)
+
+
+if __name__ == "__main__":
+    main()
