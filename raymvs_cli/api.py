@@ -103,6 +103,9 @@ def reconstruct(
     colmap_model: _PathLike | None = None,
     overwrite: bool = False,
     progress: bool | Callable[[str, int, int | None], None] = False,
+    masks: _PathLike | None = None,
+    fps: float = 2.0,
+    max_frames: int = 200,
 ) -> RunSummary:
     """Photos -> fused coloured point cloud ``out_ply``, as ``raymvs reconstruct`` does.
 
@@ -123,6 +126,8 @@ def reconstruct(
         overwrite: recompute cached SfM and depth maps.
         progress: False (silent), True (progress bars on stderr) or a callback
             ``progress(task, done, total)``.
+        masks: folder of one mask per photo (as ``--masks``).
+        fps, max_frames: with a video as ``images``: frames kept per second, at most so many.
     Returns:
         the run's summary (points, views fused, timings, paths, the configuration used).
     Raises:
@@ -161,6 +166,9 @@ def reconstruct(
         mvsnet_scene=scene,
         overwrite=bool(overwrite),
         progress=callback,
+        masks_dir=_optional_path(masks, "masks"),
+        fps=float(fps),
+        max_frames=int(max_frames),
     )
     if display is None:
         return pipeline.reconstruct(images_dir, out, work, run_config, **kwargs)

@@ -12,6 +12,9 @@ already on disk (resumable), and writes per view into ``depth_dir``::
     {name}_conf.png    confidence as grey levels
 
 The depth map's size defines its camera: ``view.resized(W, H)`` (see :func:`depth_view`).
+With masks (``--masks``, see :mod:`raymvs_cli.masks`), each view's mask is resized to its depth
+map (nearest neighbour) and the depth, confidence and extra depth maps are 0 outside it
+(:func:`mask_maps`), so those pixels are never kept by the filter nor fused.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from .errors import RaymvsError
 from .io.atomic import atomic_write_text
 from .io.images import read_image, write_image
 from .io.pfm import read_pfm, write_pfm
+from .masks import mask_digest, read_mask, resize_mask
 from .progress import ProgressFn, no_progress
 from .types import View
 from .visualize import colorize_depth
@@ -165,6 +169,23 @@ def write_maps(
     write_pfm(depth_pfm, maps["depth"])
 
 
+def mask_maps(maps: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
+    """``maps`` with depth, confidence and the EXTRA_MAPS set to 0 where ``mask`` is False.
+
+    Args:
+        maps: the predictor's maps, ``"depth"`` (H, W) among them.
+        mask: (H, W) bool at the depth map's size (``masks.resize_mask``), True = kept.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    if mask.shape != maps["depth"].shape:
+        raise ValueError(f"mask_maps: mask {mask.shape} for depth {maps['depth'].shape}")
+    out = dict(maps)
+    for key in ("depth", "confidence", *EXTRA_MAPS):
+        if key in out and np.shape(out[key]) == mask.shape:
+            out[key] = np.where(mask, out[key], 0).astype(np.float32)
+    return out
+
+
 def load_depth(depth_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
     """(depth, confidence) of view ``name`` from the cache."""
     depth_pfm, conf_pfm = depth_paths(depth_dir, name)
@@ -175,18 +196,26 @@ def load_depth(depth_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def cache_record(
-    view: View, srcs: Sequence[View], max_size: int, fingerprint: dict[str, Any] | None
+    view: View,
+    srcs: Sequence[View],
+    max_size: int,
+    fingerprint: dict[str, Any] | None,
+    mask: str | None = None,
 ) -> dict[str, Any]:
-    """What a cached depth map was computed from: its sources, depth range, input size and the
-    caller's ``fingerprint`` (weights, predictor options). A cached map is reused only when
-    this record is unchanged, so a run with other weights, sources or options recomputes."""
+    """What a cached depth map was computed from: its sources, depth range, input size, the
+    caller's ``fingerprint`` (weights, predictor options) and, with a mask, the mask's digest
+    (``masks.mask_digest``). A cached map is reused only when this record is unchanged, so a
+    run with other weights, sources, options or masks recomputes."""
     w, h = network_size(view.width, view.height, max_size)
-    return {
+    record = {
         "sources": [v.name for v in srcs],
         "depth_range": [round(float(view.depth_min), 9), round(float(view.depth_max), 9)],
         "size": [w, h],
         "predictor": fingerprint or {},
     }
+    if mask is not None:
+        record["mask"] = mask
+    return record
 
 
 def _record_path(depth_dir: Path, name: str) -> Path:
@@ -235,6 +264,7 @@ def run_depth(
     overwrite: bool = False,
     progress: ProgressFn = no_progress,
     fingerprint: dict[str, Any] | None = None,
+    masks: dict[str, Path] | None = None,
 ) -> DepthStats:
     """Infer and cache the depth of every view (views already on disk from the same inputs
     are skipped; see :func:`cache_record`).
@@ -250,6 +280,8 @@ def run_depth(
         progress: progress callback.
         fingerprint: JSON-able identity of the predictor (weights hash, options): cached maps
             made by another predictor are recomputed.
+        masks: ``{view name: mask PNG}`` at the views' size (``work/input_masks``): no depth
+            outside a view's mask (:func:`mask_maps`); views absent here are not masked.
     """
     depth_dir = Path(depth_dir)
     depth_dir.mkdir(parents=True, exist_ok=True)
@@ -264,13 +296,25 @@ def run_depth(
             progress(task, i + 1, len(views))
             continue
         src_views = [views[j] for j in srcs]
-        record = cache_record(view, src_views, config.max_size, fingerprint)
+        mask = None
+        if masks and view.name in masks:
+            mask = read_mask(masks[view.name])
+            if mask.shape != (view.height, view.width):
+                raise RaymvsError(
+                    f"{masks[view.name]}: mask is {mask.shape[1]}x{mask.shape[0]} but view "
+                    f"{view.name} is {view.width}x{view.height}"
+                )
+        digest = None if mask is None else mask_digest(mask)
+        record = cache_record(view, src_views, config.max_size, fingerprint, digest)
         if not overwrite and _cached(depth_dir, view, record):
             stats.cached.append(view.name)
         else:
             t0 = time.perf_counter()
             _record_path(depth_dir, view.name).unlink(missing_ok=True)
             maps = infer_view(view, src_views, predictor, device, config.max_size)
+            if mask is not None:
+                h, w = maps["depth"].shape
+                maps = mask_maps(maps, resize_mask(mask, w, h))
             write_maps(depth_dir, view.name, depth_view(view, maps["depth"]), maps, config.save_png)
             atomic_write_text(_record_path(depth_dir, view.name), json.dumps(record, indent=1))
             stats.seconds[view.name] = time.perf_counter() - t0

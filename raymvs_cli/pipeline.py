@@ -11,10 +11,16 @@ interrupted run resumes where it stopped. The work folder is meant to be inspect
     work/views.json      the views (name, photo, K, cam_from_world, depth range) and pairs
     work/depth/          {name}.pfm, {name}_conf.pfm + colourised PNGs per view
     work/masks/          {name}_mask.png: pixels kept by the consistency filter
+    work/input_masks/    with ``masks_dir``: each view's mask in its geometry (undistorted)
+    work/frames/         with a video: the frames taken from it (frame_000000.jpg, ...)
+    work/report.png      contact sheet: photo, depth, confidence, kept pixels per view + cloud
     work/summary.json    timings per stage, points per view, (un)registered images
 
 Cameras come from SfM on the photos, from an existing COLMAP model (``colmap_model``) or from
-an MVSNet scene (``mvsnet_scene``: cams + pair.txt, SfM skipped).
+an MVSNet scene (``mvsnet_scene``: cams + pair.txt, SfM skipped). ``images_dir`` may be a video
+instead of a folder: its sharpest frames become the photos (:mod:`raymvs_cli.video`), matched
+sequentially. With ``masks_dir`` (:mod:`raymvs_cli.masks`) the masked pixels of each photo get
+no SfM features and no depth, so they are never fused.
 """
 
 from __future__ import annotations
@@ -43,9 +49,10 @@ from .errors import RaymvsError
 from .filtering import filter_view, mask_to_rgb
 from .fusion import depth_to_points, fuse_views
 from .io.atomic import atomic_write_text
-from .io.images import read_image, write_image
+from .io.images import IMAGE_EXTENSIONS, list_images, read_image, write_image
 from .io.lock import folder_lock
 from .io.mvsnet import write_pair
+from .masks import VIEW_MASKS, check_masks, view_masks_of_photos
 from .progress import ProgressFn, no_progress
 from .types import View
 from .view_selection import prune_sources, select_views
@@ -63,6 +70,7 @@ class PreparedViews:
         registered, unregistered, skipped: input image names (SfM only).
         gt_depth_paths: ``{view index: GT depth PFM}`` (MVSNet scenes with ``depths/``).
         source: where the cameras came from: "sfm", "colmap-model" or "mvsnet-scene".
+        masks: ``{view name: mask PNG}`` in each view's geometry (with masks only).
     """
 
     views: list[View]
@@ -72,6 +80,7 @@ class PreparedViews:
     skipped: list[str] = field(default_factory=list)
     gt_depth_paths: dict[int, Path] = field(default_factory=dict)
     source: str = "sfm"
+    masks: dict[str, Path] = field(default_factory=dict)
 
 
 @dataclass
@@ -92,6 +101,12 @@ class RunSummary:
     depth_cached: int
     timings: dict[str, float]
     config: dict = field(default_factory=dict)
+    report: str | None = None
+    """The contact sheet ``work/report.png`` (None if it could not be made)."""
+    masks: str | None = None
+    """The masks folder, when the photos were masked."""
+    video: str | None = None
+    """The clip the photos were taken from (the frames are in ``work/frames``)."""
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2) + "\n"
@@ -186,6 +201,54 @@ def resolve_device(device: str) -> str:
     return str(_resolve(device))
 
 
+def _inside(path: Path, folder: Path) -> bool:
+    path, folder = path.resolve(), folder.resolve()
+    return path == folder or folder in path.parents
+
+
+def input_masks(
+    images_dir: str | os.PathLike | None,
+    masks_dir: str | os.PathLike,
+    colmap_model: str | os.PathLike | None = None,
+    mvsnet_scene: str | os.PathLike | None = None,
+) -> dict[str, Path]:
+    """``{image name: mask file}`` for the photos a run would use, each mask read and checked
+    (``masks.check_masks``), before any work.
+
+    Image names are relative to the photo folder (an MVSNet scene's ``images/``): the photos
+    SfM lists, a COLMAP model's registered images, or a scene's photos.
+    Raises:
+        RaymvsError: see ``masks.check_masks``; also a masks folder inside the photo folder
+            (whose photos are searched recursively).
+    """
+    masks_dir = Path(masks_dir)
+    if mvsnet_scene is not None:
+        folder = Path(mvsnet_scene) / "images"
+        photos = {}
+        if folder.is_dir():
+            photos = {p.name: p for p in list_images(folder) if p.stem.isdigit()}
+    else:
+        from . import sfm
+
+        if images_dir is None:
+            raise RaymvsError("an image folder is needed (or an MVSNet scene)")
+        folder = Path(images_dir)
+        if colmap_model is not None:
+            names = sfm.registered_image_names(colmap_model)
+            photos = {name: folder / name for name in names}
+        else:
+            photos = sfm.list_photos(folder)
+    if masks_dir.is_dir() and folder.is_dir():
+        if masks_dir.resolve() == folder.resolve():
+            raise RaymvsError(f"{masks_dir}: the masks folder is the photo folder; use another")
+        if mvsnet_scene is None and _inside(masks_dir, folder):
+            raise RaymvsError(
+                f"{masks_dir}: the masks folder is inside the photo folder {folder}, whose "
+                "images SfM searches recursively; move it out"
+            )
+    return check_masks(masks_dir, photos)
+
+
 # ---- stage 1: cameras, depth ranges, source views -------------------------------------------
 def prepare_views(
     images_dir: str | os.PathLike | None,
@@ -196,12 +259,18 @@ def prepare_views(
     overwrite: bool = False,
     device: str = "cpu",
     progress: ProgressFn = no_progress,
+    masks: dict[str, Path] | None = None,
+    sfm_inputs: dict | None = None,
 ) -> PreparedViews:
     """Cameras (SfM, COLMAP model or MVSNet scene), depth ranges and source views.
 
-    Writes ``work/pairs.txt`` and ``work/views.json``.
+    Writes ``work/pairs.txt`` and ``work/views.json``; with ``masks`` (:func:`input_masks`),
+    each view's mask in its geometry into ``work/input_masks`` (SfM also extracts no features
+    where they are zero). ``sfm_inputs``: more identity of the photos for the SfM cache (a
+    clip's frames).
     """
     work_dir = Path(work_dir)
+    mask_dir = work_dir / VIEW_MASKS
     num_src = ranked_neighbours(config)
     if mvsnet_scene is not None:
         from .io.scene import load_mvsnet_scene
@@ -216,6 +285,8 @@ def prepare_views(
         prepared = PreparedViews(
             scene.views, pairs, names, gt_depth_paths=scene.gt_depth_paths, source="mvsnet-scene"
         )
+        if masks:
+            prepared.masks = view_masks_of_photos(scene.views, masks, mask_dir)
     else:
         from . import sfm
 
@@ -225,15 +296,38 @@ def prepare_views(
             undistorted = work_dir / "colmap_model" / "dense"
             result = sfm.load_colmap_model(colmap_model, images_dir, undistorted)
             source = "colmap-model"
+            distorted_model = Path(colmap_model)
         else:
-            result = sfm.run_sfm(images_dir, work_dir, config.sfm, overwrite, device, progress)
+            result = sfm.run_sfm(
+                images_dir,
+                work_dir,
+                config.sfm,
+                overwrite,
+                device,
+                progress,
+                masks=masks,
+                inputs=sfm_inputs,
+            )
             source = "sfm"
+            distorted_model = work_dir / "sfm" / "sparse"
+        view_masks: dict[str, Path] = {}
+        if masks:
+            undistorted_model = None if result.model_dir == distorted_model else result.model_dir
+            view_masks = sfm.undistort_masks(
+                distorted_model, undistorted_model, images_dir, masks, mask_dir, progress
+            )
         views = with_depth_ranges(result.views, result.points, config.depth_range)
         pairs = select_views(
             views, result.points, config.view_selection.with_overrides(num_src=num_src)
         )
         prepared = PreparedViews(
-            views, pairs, result.registered, result.unregistered, result.skipped, source=source
+            views,
+            pairs,
+            result.registered,
+            result.unregistered,
+            result.skipped,
+            source=source,
+            masks=view_masks,
         )
     write_pair(work_dir / "pairs.txt", prepared.pairs)
     atomic_write_text(work_dir / "views.json", views_to_json(prepared))
@@ -241,6 +335,7 @@ def prepare_views(
 
 
 def views_to_json(prepared: PreparedViews) -> str:
+    extra = {"masks": {k: str(p) for k, p in prepared.masks.items()}} if prepared.masks else {}
     views = [
         {
             "name": v.name,
@@ -264,6 +359,7 @@ def views_to_json(prepared: PreparedViews) -> str:
                 "registered": prepared.registered,
                 "unregistered": prepared.unregistered,
                 "skipped": prepared.skipped,
+                **extra,
             },
             indent=1,
         )
@@ -291,6 +387,7 @@ def load_prepared(work_dir: str | os.PathLike) -> PreparedViews:
         ]
         pairs = {int(i): [(int(j), float(s)) for j, s in p] for i, p in data["pairs"].items()}
         gt = {int(i): Path(p) for i, p in data.get("gt_depths", {}).items()}
+        masks = {str(k): Path(p) for k, p in data.get("masks", {}).items()}
     except FileNotFoundError:
         raise RaymvsError(f"{path}: not found (is {work_dir} a raymvs work folder?)") from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
@@ -303,6 +400,7 @@ def load_prepared(work_dir: str | os.PathLike) -> PreparedViews:
         data.get("skipped", []),
         gt,
         data.get("source", "sfm"),
+        masks,
     )
 
 
@@ -332,12 +430,16 @@ def reconstruct(
     overwrite: bool = False,
     predictor: Predictor | None = None,
     progress: ProgressFn = no_progress,
+    masks_dir: str | os.PathLike | None = None,
+    fps: float = 2.0,
+    max_frames: int = 200,
 ) -> RunSummary:
     """Photos (or cameras) -> fused coloured point cloud ``out_ply``.
 
     Args:
-        images_dir: photo folder (with ``colmap_model``: the model's images); None with
-            ``mvsnet_scene``.
+        images_dir: photo folder (with ``colmap_model``: the model's images), or a video
+            (its sharpest frames, ``fps`` per second and at most ``max_frames``, become the
+            photos; matched sequentially); None with ``mvsnet_scene``.
         out_ply: output point cloud (written atomically at the end).
         work_dir: cache / inspection folder (see the module docstring).
         config: pipeline configuration (``config.preset(...)``).
@@ -348,12 +450,42 @@ def reconstruct(
         overwrite: recompute cached SfM and depth maps.
         predictor: depth predictor (default: RayMVSNet with ``weights``); see depth.Predictor.
         progress: progress callback.
+        masks_dir: one mask per photo (:mod:`raymvs_cli.masks`): masked pixels get no SfM
+            features and no depth, so they are never fused.
+        fps, max_frames: frames taken from a video (:func:`raymvs_cli.video.extract_frames`).
     Raises:
-        RaymvsError: bad input or unwritable output (checked before the long work).
+        RaymvsError: bad input (bad masks included) or unwritable output (checked before the
+            long work).
     """
+    from .video import MIN_FRAMES, check_video, is_video
+
     out_ply, work_dir = Path(out_ply), Path(work_dir)
     check_writable(out_ply, "output point cloud")
     check_writable(work_dir, "work folder", is_dir=True)
+    video = None
+    if images_dir is not None and Path(images_dir).is_file():
+        if Path(images_dir).suffix.lower() in IMAGE_EXTENSIONS:
+            raise RaymvsError(
+                f"{images_dir}: a single photo; IMAGES is a folder of photos or a video"
+            )
+        if not is_video(images_dir):
+            raise RaymvsError(f"{images_dir}: not a video")
+        if colmap_model is not None:
+            raise RaymvsError(f"{images_dir}: a video cannot be used with a COLMAP model")
+        if masks_dir is not None:
+            raise RaymvsError(
+                f"{images_dir}: masks cannot be used with a video (there are no photo names "
+                "to match them to)"
+            )
+        if not fps > 0:
+            raise RaymvsError(f"fps must be positive, got {fps:g}")
+        if max_frames < MIN_FRAMES:
+            raise RaymvsError(f"max_frames must be at least {MIN_FRAMES}, got {max_frames}")
+        video, images_dir = Path(images_dir), None
+        check_video(video)
+    photo_masks = None
+    if masks_dir is not None:
+        photo_masks = input_masks(images_dir, masks_dir, colmap_model, mvsnet_scene)
     with folder_lock(work_dir, "work folder"):
         return _reconstruct(
             images_dir,
@@ -367,6 +499,9 @@ def reconstruct(
             overwrite,
             predictor,
             progress,
+            photo_masks,
+            masks_dir,
+            (video, fps, max_frames),
         )
 
 
@@ -382,9 +517,13 @@ def _reconstruct(
     overwrite: bool,
     predictor: Predictor | None,
     progress: ProgressFn,
+    photo_masks: dict[str, Path] | None = None,
+    masks_dir=None,
+    clip: tuple[Path | None, float, int] = (None, 2.0, 200),
 ) -> RunSummary:
     """:func:`reconstruct` with the work folder locked."""
     timer = _Timer()
+    video, fps, max_frames = clip
     dev = resolve_device(device)
     fingerprint: dict[str, Any] = {"predictor": "supplied by the caller"}
     if predictor is None:
@@ -393,10 +532,29 @@ def _reconstruct(
             predictor = default_predictor(weights, dev, **options)
         fingerprint = {"weights_sha256": weights_digest(weights), **options}
     work_dir.mkdir(parents=True, exist_ok=True)
+    sfm_inputs = None
+    if video is not None:
+        from .video import extract_frames, frames_identity
+
+        images_dir = work_dir / "frames"
+        with timer("frames"):
+            extract_frames(video, images_dir, fps, max_frames, progress)
+        sfm_inputs = {"frames": frames_identity(images_dir)}
+        # frames of a clip overlap with their neighbours in time: sequential matching
+        config = config.with_overrides(exhaustive_max_images=0)
 
     with timer("cameras"):
         prepared = prepare_views(
-            images_dir, work_dir, config, colmap_model, mvsnet_scene, overwrite, dev, progress
+            images_dir,
+            work_dir,
+            config,
+            colmap_model,
+            mvsnet_scene,
+            overwrite,
+            dev,
+            progress,
+            photo_masks,
+            sfm_inputs,
         )
     views = prepared.views
     sources = {
@@ -415,6 +573,7 @@ def _reconstruct(
             overwrite,
             progress,
             fingerprint,
+            prepared.masks or None,
         )
     with_depth = {v.name for v in views} - set(stats.skipped)
     points_per_view, clouds = _filter_and_lift(
@@ -431,6 +590,21 @@ def _reconstruct(
             config.filter.min_consistent,
             work_dir,
         )
+    views_fused = sum(1 for n in points_per_view.values() if n > 0)
+    with timer("report"):
+        report = _report(
+            work_dir,
+            prepared,
+            images_dir,
+            points_per_view,
+            out_ply if n_points else None,
+            [
+                f"raymvs reconstruct: {out_ply.name}",
+                f"{n_points:,} points from {views_fused} of {len(views)} views",
+                *_report_lines(prepared, masks_dir, video, images_dir),
+                "times: " + ", ".join(f"{k} {v:.1f} s" for k, v in timer.seconds.items()),
+            ],
+        )
     summary = RunSummary(
         out_ply=str(out_ply),
         work_dir=str(work_dir),
@@ -439,16 +613,68 @@ def _reconstruct(
         unregistered=prepared.unregistered,
         skipped_images=prepared.skipped,
         views=len(views),
-        views_fused=sum(1 for n in points_per_view.values() if n > 0),
+        views_fused=views_fused,
         points=n_points,
         points_per_view=points_per_view,
         depth_computed=len(stats.computed),
         depth_cached=len(stats.cached),
         timings={k: round(v, 3) for k, v in timer.seconds.items()},
         config=config.to_dict(),
+        report=None if report is None else str(report),
+        masks=None if masks_dir is None else str(masks_dir),
+        video=None if video is None else str(video),
     )
     atomic_write_text(work_dir / "summary.json", summary.to_json())
     return summary
+
+
+def _report_lines(prepared: PreparedViews, masks_dir, video, images_dir) -> list[str]:
+    """The contact sheet's summary lines on the cameras, masks and video."""
+    lines = []
+    if prepared.source == "sfm":
+        n = len(prepared.registered) + len(prepared.unregistered)
+        lines.append(f"cameras: SfM, {len(prepared.registered)} of {n} photos registered")
+    else:
+        lines.append(f"cameras: {prepared.source}")
+    if prepared.unregistered:
+        shown = ", ".join(prepared.unregistered[:4])
+        more = (
+            f" and {len(prepared.unregistered) - 4} more" if len(prepared.unregistered) > 4 else ""
+        )
+        lines.append(f"not registered: {shown}{more}")
+    if prepared.skipped:
+        lines.append(f"unreadable: {len(prepared.skipped)} photo(s)")
+    if masks_dir is not None:
+        lines.append(f"masks: {masks_dir}")
+    if video is not None:
+        n_frames = len(list(Path(images_dir).glob("frame_*.jpg")))
+        lines.append(f"video: {Path(video).name}, {n_frames} frames")
+    return lines
+
+
+def _report(work_dir, prepared, images_dir, points_per_view, cloud_ply, lines) -> Path | None:
+    """``work/report.png`` (:func:`raymvs_cli.report.make_report`); None, with a warning, when
+    it cannot be made (the cloud is written by then: a failed report does not fail the run)."""
+    from .io.ply import read_ply
+    from .report import make_report
+
+    unregistered = {}
+    if images_dir is not None:
+        unregistered = {name: Path(images_dir) / name for name in prepared.unregistered}
+    try:
+        cloud = read_ply(cloud_ply) if cloud_ply is not None else None
+        return make_report(
+            work_dir,
+            prepared.views,
+            points_per_view,
+            unregistered,
+            cloud,
+            lines,
+            prepared.masks,
+        )
+    except (RaymvsError, ValueError, cv2.error) as exc:
+        log.warning("no report.png: %s", exc)
+        return None
 
 
 def _filter_and_lift(

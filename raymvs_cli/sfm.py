@@ -4,7 +4,9 @@ The only module that imports pycolmap. Steps of :func:`run_sfm` (each cached in 
 
 1. List the photos (recursively; sub-folders may hold different cameras), decode each once and
    skip unreadable ones with a warning (at least 3 must remain).
-2. SIFT features on the CPU, images capped at ``max_image_size`` (``database.db``).
+2. SIFT features on the CPU, images capped at ``max_image_size`` (``database.db``); with
+   masks (``--masks``), none where a photo's mask is zero (COLMAP reads ``masks/NAME.png`` for
+   photo ``NAME``, written here in COLMAP's pixel order).
 3. Matching: exhaustive up to ``exhaustive_max_images`` photos, sequential beyond; COLMAP's
    guided matching on, off, or auto (``guided_matching``; ``matches.done`` records which ran).
 4. Incremental mapping; the model with the most registered images is kept (``sparse/``). In
@@ -17,7 +19,8 @@ The only module that imports pycolmap. Steps of :func:`run_sfm` (each cached in 
    -0.5: raymvs puts pixel centres at integer coordinates) and :class:`SparsePoints`.
 
 COLMAP's own log (glog) goes to ``work/sfm/colmap.log.<time>``, not to the terminal.
-:func:`load_colmap_model` converts an existing COLMAP model instead (``--colmap-model``).
+:func:`load_colmap_model` converts an existing COLMAP model instead (``--colmap-model``);
+:func:`undistort_masks` gives each view its photo's mask, undistorted as the photo.
 """
 
 from __future__ import annotations
@@ -37,7 +40,8 @@ import pycolmap
 from .config import SfMConfig
 from .errors import RaymvsError
 from .io.atomic import atomic_write_text
-from .io.images import IMAGE_EXTENSIONS, read_image
+from .io.images import IMAGE_EXTENSIONS, exif_orientation, read_image
+from .masks import file_digest, photo_mask, write_mask, write_view_mask
 from .progress import ProgressFn, no_progress
 from .signals import reclaim
 from .sparse import SparsePoints
@@ -82,6 +86,15 @@ def view_name(image_name: str) -> str:
     """View name of a COLMAP image name: the relative path without suffix, ``/`` -> ``__``."""
     stem = image_name.rsplit(".", 1)[0] if "." in Path(image_name).name else image_name
     return stem.replace("\\", "/").replace("/", "__")
+
+
+def list_photos(images_dir: str | os.PathLike) -> dict[str, Path]:
+    """``{image name: file}`` of the photos SfM would use from ``images_dir`` (recursive,
+    hidden entries skipped; names are relative posix paths; nothing is decoded)."""
+    images_dir = Path(images_dir)
+    if not images_dir.is_dir():
+        return {}
+    return {name: images_dir / name for name in _list_photos(images_dir)}
 
 
 def _list_photos(images_dir: Path) -> list[str]:
@@ -265,6 +278,114 @@ def views_from_reconstruction(
     return views, points, names
 
 
+def registered_image_names(model_dir: str | os.PathLike) -> list[str]:
+    """Names of the images with a pose in a COLMAP model (RaymvsError if unreadable)."""
+    model_dir = Path(model_dir)
+    if not model_dir.is_dir():
+        raise RaymvsError(f"{model_dir}: COLMAP model folder not found")
+    rec = _read_model(model_dir)
+    return sorted(img.name for img in rec.images.values() if _call(img.has_pose))
+
+
+def _camera_record(camera) -> list:
+    return [
+        camera.model_name,
+        int(camera.width),
+        int(camera.height),
+        [round(float(p), 12) for p in camera.params],
+    ]
+
+
+def warp_mask(mask: np.ndarray, source, target, rows: int = 256) -> np.ndarray:
+    """A mask of an image of camera ``source`` in the image of camera ``target`` (same pose), as
+    COLMAP's undistorter warps the photos: each target pixel centre is unprojected by
+    ``target`` and projected by ``source``; the nearest source pixel's value (outside the
+    source image: masked). Pixel centres at +0.5 (COLMAP's convention, both cameras).
+
+    Args:
+        mask: (source.height, source.width) bool.
+        source, target: ``pycolmap.Camera``.
+    Returns:
+        (target.height, target.width) bool.
+    """
+    Hs, Ws = int(source.height), int(source.width)
+    if mask.shape != (Hs, Ws):
+        raise ValueError(f"warp_mask: mask {mask.shape} for a {Ws}x{Hs} camera")
+    if _camera_record(source) == _camera_record(target):
+        return np.asarray(mask, dtype=bool).copy()
+    H, W = int(target.height), int(target.width)
+    out = np.zeros((H, W), dtype=bool)
+    u = np.arange(W, dtype=np.float64) + 0.5
+    for r0 in range(0, H, rows):
+        v = np.arange(r0, min(H, r0 + rows), dtype=np.float64) + 0.5
+        uu, vv = np.meshgrid(u, v)
+        rays = target.cam_from_img(np.stack([uu.ravel(), vv.ravel()], axis=1))
+        xy = source.img_from_cam(np.column_stack([rays, np.ones(len(rays))]))
+        with np.errstate(invalid="ignore"):
+            x, y = np.floor(xy[:, 0]), np.floor(xy[:, 1])
+            ok = np.isfinite(x) & np.isfinite(y) & (x >= 0) & (x < Ws) & (y >= 0) & (y < Hs)
+        values = np.zeros(len(x), dtype=bool)
+        values[ok] = mask[y[ok].astype(np.int64), x[ok].astype(np.int64)]
+        out[r0 : r0 + len(v)] = values.reshape(len(v), W)
+    return out
+
+
+def undistort_masks(
+    model_dir: str | os.PathLike,
+    undistorted_model_dir: str | os.PathLike | None,
+    images_dir: str | os.PathLike,
+    masks: dict[str, Path],
+    out_dir: str | os.PathLike,
+    progress: ProgressFn = no_progress,
+) -> dict[str, Path]:
+    """Each registered image's mask in the geometry of its view (cached in ``out_dir`` by
+    ``masks.write_view_mask``): in COLMAP's pixel order (as stored) and, with
+    ``undistorted_model_dir``, undistorted as :func:`_undistort` undistorts the photos
+    (:func:`warp_mask` from the model's camera to the undistorted one).
+
+    Args:
+        model_dir: the (distorted) model the photos were registered in.
+        undistorted_model_dir: its undistorted PINHOLE model, or None when the views use the
+            photos as they are (a pinhole model).
+        images_dir: the photos (image names relative to it).
+        masks: ``{image name: mask file}`` (``masks.check_masks``).
+        out_dir: where the view masks go (``{view name}.png``).
+    Returns:
+        ``{view name: mask PNG}``.
+    """
+    images_dir = Path(images_dir)
+    rec = _read_model(Path(model_dir))
+    target = rec if undistorted_model_dir is None else _read_model(Path(undistorted_model_dir))
+    source_cameras = {img.name: rec.cameras[img.camera_id] for img in rec.images.values()}
+    images = sorted(
+        (img for img in target.images.values() if _call(img.has_pose)), key=lambda im: im.name
+    )
+    task = "masks: undistorting" if undistorted_model_dir is not None else "masks"
+    out: dict[str, Path] = {}
+    for k, img in enumerate(images):
+        source, camera = source_cameras[img.name], target.cameras[img.camera_id]
+        photo, mask_path = images_dir / img.name, masks[img.name]
+
+        def make(source=source, camera=camera, photo=photo, mask_path=mask_path) -> np.ndarray:
+            mask = photo_mask(mask_path, photo, stored=True)
+            if mask.shape != (source.height, source.width):
+                raise RaymvsError(
+                    f"{mask_path}: mask is {mask.shape[1]}x{mask.shape[0]} but the camera of "
+                    f"{photo.name} is {source.width}x{source.height}"
+                )
+            return warp_mask(mask, source, camera)
+
+        geometry = {
+            "from": _camera_record(source),
+            "to": _camera_record(camera),
+            "orientation": exif_orientation(photo),
+        }
+        name = view_name(img.name)
+        out[name] = write_view_mask(out_dir, name, mask_path, geometry, make)
+        progress(task, k + 1, len(images))
+    return out
+
+
 def _check_images_exist(views: list[View], what: str) -> None:
     missing = [v.image_path for v in views if v.image_path is None or not v.image_path.is_file()]
     if missing:
@@ -328,6 +449,8 @@ def run_sfm(
     overwrite: bool = False,
     device: str = "auto",
     progress: ProgressFn = no_progress,
+    masks: dict[str, Path] | None = None,
+    inputs: dict | None = None,
 ) -> SfMResult:
     """Photos -> undistorted pinhole views + sparse points (module steps 1-6), cached.
 
@@ -338,6 +461,10 @@ def run_sfm(
         overwrite: redo every step even when cached.
         device: "auto", "cpu" or "cuda" (pycolmap's own CUDA support, when built with it).
         progress: progress callback.
+        masks: ``{image name: mask file}`` (``masks.check_masks``): no features where a
+            photo's mask is zero. Their digests are part of the cache identity.
+        inputs: more JSON-able identity of the inputs (e.g. the frames of a clip): a cached
+            SfM made from other inputs is redone.
     Raises:
         RaymvsError: bad image folder (see :func:`collect_images`), or SfM registered fewer
             than ``config.min_registered`` images.
@@ -349,7 +476,10 @@ def run_sfm(
     if overwrite and sfm_dir.exists():
         shutil.rmtree(sfm_dir)
     options_path = sfm_dir / "options.json"
-    options = sfm_options_record(config)
+    identity = dict(inputs or {})
+    if masks:
+        identity["masks"] = {name: file_digest(path) for name, path in sorted(masks.items())}
+    options = sfm_options_record(config, identity or None)
     if sfm_dir.is_dir() and _read_json(options_path) not in (None, options):
         log.info("SfM options differ from the cached run in %s; running SfM again", sfm_dir)
         shutil.rmtree(sfm_dir)
@@ -380,7 +510,15 @@ def run_sfm(
         if not features_done.is_file():
             database.unlink(missing_ok=True)  # a half-written database from an interruption
             progress(f"SfM: extracting features ({len(good)} images)", 0, None)
-            _extract(database, images_dir, good, config, dev)
+            mask_dir = None
+            if masks:
+                mask_dir = sfm_dir / "masks"
+                for name in good:  # COLMAP reads masks/NAME.png, in its (stored) pixel order
+                    write_mask(
+                        mask_dir / f"{name}.png",
+                        photo_mask(masks[name], images_dir / name, stored=True),
+                    )
+            _extract(database, images_dir, good, config, dev, mask_dir)
             atomic_write_text(features_done, "\n".join(good) + "\n")
             progress(f"SfM: extracting features ({len(good)} images)", 1, 1)
         guided = config.guided_matching is True
@@ -434,10 +572,13 @@ def run_sfm(
     return _load_cached(images_dir, sfm_dir)
 
 
-def sfm_options_record(config: SfMConfig) -> dict:
-    """The SfM options a cached result depends on (all but the thread count)."""
+def sfm_options_record(config: SfMConfig, inputs: dict | None = None) -> dict:
+    """The SfM options a cached result depends on (all but the thread count) and, when given,
+    the identity of further ``inputs`` (masks, a clip's frames) under ``"inputs"``."""
     record = asdict(config)
     record.pop("num_threads", None)
+    if inputs:
+        record["inputs"] = inputs
     return json.loads(json.dumps(record))
 
 
@@ -472,9 +613,18 @@ def _load_cached(images_dir: Path, sfm_dir: Path) -> SfMResult:
     )
 
 
-def _extract(database: Path, images_dir: Path, names: list[str], config: SfMConfig, dev) -> None:
+def _extract(
+    database: Path,
+    images_dir: Path,
+    names: list[str],
+    config: SfMConfig,
+    dev,
+    mask_dir: Path | None = None,
+) -> None:
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = config.camera_model
+    if mask_dir is not None:  # mask of image NAME: mask_dir/NAME.png, black = no features
+        reader.mask_path = str(mask_dir)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = config.max_image_size
     extraction.num_threads = config.num_threads

@@ -288,3 +288,53 @@ def test_sequential_matching_beyond_exhaustive_max_images(photos, tmp_path, monk
     config = CFG.with_overrides(exhaustive_max_images=4, sequential_overlap=3)
     result = sfm.run_sfm(images, tmp_path / "work", config)
     assert len(result.views) == len(gt_views) and result.unregistered == []
+
+
+@pytest.mark.slow
+def test_masks_keep_features_out_and_are_undistorted_like_the_photos(photos, tmp_path):
+    """SfM with masks: no keypoint where a photo's mask is zero; the views' masks follow the
+    photos' undistortion (a mask made from a photo matches that photo undistorted)."""
+    from raymvs_cli.masks import check_masks, read_mask
+
+    images, gt_views = photos
+    h, w = read_image(images / "00000000.png").shape[:2]
+    keep = np.zeros((h, w), bool)
+    keep[:, : w * 2 // 3] = True  # the right third of every photo is masked
+    for v in gt_views:
+        write_image(tmp_path / "masks" / f"{v.name}.png", keep.astype(np.uint8) * 255)
+    masks = check_masks(tmp_path / "masks", sfm.list_photos(images))
+    result = sfm.run_sfm(images, tmp_path / "work", CFG, masks=masks)
+    assert len(result.views) >= 6
+    db = pycolmap.Database.open(str(tmp_path / "work" / "sfm" / "database.db"))
+    try:
+        for image in db.read_all_images():
+            xy = db.read_keypoints(image.image_id)[:, :2]
+            assert len(xy) > 50
+            cols = np.floor(xy[:, 0]).astype(int)  # COLMAP: pixel centres at +0.5
+            assert cols.max() < w * 2 // 3, image.name
+    finally:
+        db.close()
+    options = (tmp_path / "work" / "sfm" / "options.json").read_text()
+    assert '"masks"' in options and "00000003.png" in options
+
+    # the views' masks are those masks undistorted as COLMAP undistorts images: compared with
+    # COLMAP's own undistortion of the mask images (bilinear, thresholded at half), on a pattern
+    # of 16 px squares; a mask one pixel off would disagree along every edge (~12 %)
+    yy, xx = np.mgrid[0:h, 0:w]
+    pattern = ((xx // 16 + yy // 16) % 2 == 0) & (xx < w - 5)
+    for v in gt_views:
+        write_image(tmp_path / "pattern" / f"{v.name}.png", pattern.astype(np.uint8) * 255)
+    patterns = check_masks(tmp_path / "pattern", sfm.list_photos(images))
+    work = tmp_path / "work"
+    out = sfm.undistort_masks(
+        work / "sfm" / "sparse", result.model_dir, images, patterns, work / "input_masks"
+    )
+    assert sorted(out) == [v.name for v in result.views]
+    reference = sfm._undistort(work / "sfm" / "sparse", tmp_path / "pattern", tmp_path / "ref")
+    assert reference.is_dir()
+    for v in result.views:
+        mask = read_mask(out[v.name])
+        assert mask.shape == (v.height, v.width)
+        colmap = read_image(tmp_path / "ref" / "images" / f"{v.name}.png")[..., 0] >= 128
+        assert np.mean(mask == colmap) > 0.99
+        assert np.mean(np.roll(mask, 1, axis=1) == colmap) < 0.95

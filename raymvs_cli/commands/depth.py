@@ -152,6 +152,14 @@ def plot_ray(
     show_default=True,
     help="Refine the network's depth by an NCC search along each ray, as reconstruct.",
 )
+@click.option(
+    "--masks",
+    "masks_dir",
+    type=click.Path(path_type=Path),
+    metavar="DIR",
+    help="One mask per photo, as for reconstruct: no depth where the mask is zero (a work "
+    "folder uses the masks of its reconstruct run).",
+)
 @config_options
 def command(
     source: Path,
@@ -166,18 +174,21 @@ def command(
     ncc_refine: bool,
     preset_name: str,
     settings: tuple[str, ...],
+    masks_dir: Path | None,
 ) -> None:
     """Predict the depth map of one view of SOURCE and plot the 1D implicit field on rays.
 
     The depth is computed exactly as reconstruct computes it with the same preset and --set
     overrides; ray plots show the nearest pixel on which the ray stage ran.
     """
-    from ..depth import depth_view, infer_view, write_maps
+    from ..depth import depth_view, infer_view, mask_maps, write_maps
     from ..io.lock import folder_lock
     from ..io.pfm import read_pfm
+    from ..masks import read_mask, resize_mask
     from ..pipeline import (
         check_writable,
         default_predictor,
+        input_masks,
         load_prepared,
         predictor_options,
         prepare_views,
@@ -188,6 +199,19 @@ def command(
         raise RaymvsError(f"{source}: not found")
     out_dir = out_dir if out_dir is not None else Path(f"depth_{view_name}")
     check_writable(out_dir, "output folder", is_dir=True)
+    kind = kind_of_source(source)
+    photo_masks = None
+    if masks_dir is not None:
+        if kind == "work":
+            raise RaymvsError(
+                f"{source}: a work folder uses the masks of its reconstruct run; for --masks "
+                "give the photo folder (with --work) or the MVSNet scene"
+            )
+        photo_masks = input_masks(
+            source if kind == "images" else None,
+            masks_dir,
+            mvsnet_scene=source if kind == "mvsnet" else None,
+        )
     dev = resolve_device(device)
     config = build_config(
         preset_name, settings, max_size=max_size, num_src=num_src, ncc_refine=ncc_refine
@@ -195,7 +219,6 @@ def command(
     max_size, num_src = config.depth.max_size, config.view_selection.num_src
     predictor = default_predictor(weights, dev, **predictor_options(config))
 
-    kind = kind_of_source(source)
     if kind == "work":
         prepared = load_prepared(source)
     else:
@@ -208,6 +231,7 @@ def command(
                 mvsnet_scene=source if kind == "mvsnet" else None,
                 device=dev,
                 progress=progress,
+                masks=photo_masks,
             )
     i = _find_view(prepared.views, view_name)
     ref = prepared.views[i]
@@ -217,6 +241,9 @@ def command(
     with folder_lock(out_dir, "output folder"):
         with console.status(f"depth of {ref.name} from {len(srcs)} source views"):
             maps = infer_view(ref, srcs, predictor, dev, max_size)
+        if ref.name in prepared.masks:  # no depth outside the view's mask, as reconstruct
+            h, w = maps["depth"].shape
+            maps = mask_maps(maps, resize_mask(read_mask(prepared.masks[ref.name]), w, h))
         dv = depth_view(ref, maps["depth"])
         write_maps(out_dir, ref.name, dv, maps, png=True, extras=("coarse_depth", "depth_network"))
 

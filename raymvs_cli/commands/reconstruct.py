@@ -52,6 +52,24 @@ def default_work_dir(out_ply: Path) -> Path:
     type=click.Path(path_type=Path),
     help="Use this MVSNet scene (images/, cams/, pair.txt) instead of SfM; IMAGES is then omitted.",
 )
+@click.option(
+    "--masks",
+    "masks_dir",
+    type=click.Path(path_type=Path),
+    metavar="DIR",
+    help="One mask per photo (IMG_0001.jpg: DIR/IMG_0001.png or DIR/IMG_0001.jpg.png); zero "
+    "pixels get no SfM features and no depth, so they are never fused.",
+)
+@click.option(
+    "--fps",
+    type=click.FloatRange(0, min_open=True),
+    help="IMAGES is a video: keep the sharpest frame of every 1/FPS seconds (default 2).",
+)
+@click.option(
+    "--max-frames",
+    type=click.IntRange(3),
+    help="IMAGES is a video: keep at most this many frames, evenly spread (default 200).",
+)
 def command(
     paths: tuple[str, ...],
     work: Path | None,
@@ -65,12 +83,17 @@ def command(
     mesh_out: Path | None,
     colmap_model: Path | None,
     mvsnet_scene: Path | None,
+    masks_dir: Path | None,
+    fps: float | None,
+    max_frames: int | None,
 ) -> None:
     """Reconstruct a coloured point cloud OUT.ply from the photos in IMAGES.
 
     Runs SfM (pycolmap), picks source views, predicts a depth map per photo with RayMVSNet,
     keeps the geometrically consistent depths and fuses them. Finished steps are cached in the
-    work folder: rerunning after an interruption resumes.
+    work folder: rerunning after an interruption resumes. IMAGES may be a video (.mp4, .mov,
+    ...): its sharpest frames (--fps per second, at most --max-frames) become the photos.
+    Every run writes a contact sheet, WORK/report.png.
     """
     from ..pipeline import reconstruct
 
@@ -88,6 +111,11 @@ def command(
         raise click.UsageError(f"expected IMAGES OUT.ply, got {len(paths)} paths")
     if out_ply.suffix.lower() != ".ply":
         raise click.UsageError(f"OUT must be a .ply file, got {out_ply}")
+    from ..video import is_video
+
+    clip = images is not None and is_video(images)
+    if (fps is not None or max_frames is not None) and not clip:
+        raise click.UsageError("--fps and --max-frames apply to a video (IMAGES is a video file)")
     config = build_config(preset_name, settings, max_size=max_size, num_src=num_src)
     if mesh_out is not None:
         from .mesh import check_mesh_output
@@ -107,6 +135,9 @@ def command(
             mvsnet_scene=mvsnet_scene,
             overwrite=overwrite,
             progress=progress,
+            masks_dir=masks_dir,
+            fps=2.0 if fps is None else fps,
+            max_frames=200 if max_frames is None else max_frames,
         )
 
     table = Table(title="raymvs reconstruct", show_header=False)
@@ -124,6 +155,10 @@ def command(
             table.add_row("unreadable images", str(len(summary.skipped_images)))
     else:
         table.add_row("cameras from", summary.source)
+    if summary.video is not None:
+        table.add_row("video", summary.video)
+    if summary.masks is not None:
+        table.add_row("masks", summary.masks)
     table.add_row("views fused", f"{summary.views_fused} / {summary.views}")
     table.add_row(
         "depth maps computed / reused", f"{summary.depth_computed} / {summary.depth_cached}"
@@ -133,6 +168,8 @@ def command(
         table.add_row(f"time: {stage}", f"{seconds:.1f} s")
     table.add_row("output", summary.out_ply)
     table.add_row("work folder", summary.work_dir)
+    if summary.report is not None:
+        table.add_row("report", summary.report)
     console.print(table)
     if mesh_out is not None:
         from .mesh import make_mesh

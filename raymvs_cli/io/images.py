@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from ..errors import RaymvsError
-from .atomic import atomic_write
+from .atomic import atomic_write_bytes
 
 logger = logging.getLogger(__name__)
 
@@ -173,13 +173,13 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray, jpeg_quality: int = 95
     params: list[int] = []
     if suffix in (".jpg", ".jpeg"):
         params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
-    with atomic_write(path) as tmp:
-        try:
-            ok = cv2.imwrite(str(tmp), np.ascontiguousarray(image), params)
-        except cv2.error as exc:
-            raise RaymvsError(f"{path}: cannot write image ({exc})") from exc
-        if not ok:
-            raise RaymvsError(f"{path}: cannot write image")
+    try:  # encoded in memory, so that a full disk is reported as such (OSError ENOSPC)
+        ok, encoded = cv2.imencode(suffix, np.ascontiguousarray(image), params)
+    except cv2.error as exc:
+        raise RaymvsError(f"{path}: cannot encode image ({exc})") from exc
+    if not ok:
+        raise RaymvsError(f"{path}: cannot encode image")
+    atomic_write_bytes(path, encoded.tobytes())
 
 
 def list_images(folder: str | os.PathLike) -> list[Path]:
@@ -192,3 +192,17 @@ def list_images(folder: str | os.PathLike) -> list[Path]:
         for p in folder.iterdir()
         if not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file()
     )
+
+
+def exif_orientation(path: str | os.PathLike) -> int:
+    """The EXIF orientation (1..8) :func:`read_image` applies to the stored pixels of ``path``
+    (1 when there is none, for TIFF, or when the header cannot be read)."""
+    header = _header(Path(path))
+    return 1 if header is None else header[1]
+
+
+def inverse_orientation(orientation: int) -> int:
+    """The EXIF orientation that undoes ``orientation``: :func:`apply_exif_orientation` with it
+    turns an upright image back into the stored pixels (6 and 8 are each other's inverse, the
+    other six are their own)."""
+    return {6: 8, 8: 6}.get(int(orientation), int(orientation))
