@@ -40,7 +40,7 @@ import pycolmap
 from .config import SfMConfig
 from .errors import RaymvsError
 from .io.atomic import atomic_write_text
-from .io.images import IMAGE_EXTENSIONS, exif_orientation, read_image
+from .io.images import IMAGE_EXTENSIONS, exif_orientation, read_image, write_upright_copy
 from .masks import file_digest, photo_mask, write_mask, write_view_mask
 from .progress import ProgressFn, no_progress
 from .signals import reclaim
@@ -386,6 +386,28 @@ def undistort_masks(
     return out
 
 
+def upright_photos(
+    images_dir: Path, names: list[str], out_dir: Path, progress: ProgressFn = no_progress
+) -> Path:
+    """The folder SfM reads the photos from: ``images_dir`` itself, or, when some photos carry
+    an EXIF rotation, ``out_dir`` with an upright copy of every photo (rotated pixels,
+    orientation reset, other EXIF kept; the others copied as they are). COLMAP ignores the EXIF
+    orientation and its undistorted copies keep the tag, so without this the cameras would
+    describe the stored pixels while raymvs reads the photos upright (a phone photo held
+    sideways or upside down: wrong depth, a cloud shown the wrong way up)."""
+    rotated = [n for n in names if exif_orientation(images_dir / n) != 1]
+    if not rotated:
+        return images_dir
+    log.info("%d photo(s) carry an EXIF rotation: SfM reads upright copies", len(rotated))
+    task = "SfM: upright copies of rotated photos"
+    for k, name in enumerate(names):
+        dst = out_dir / name
+        if not dst.is_file():  # atomic writes: a file present is complete
+            write_upright_copy(images_dir / name, dst)
+        progress(task, k + 1, len(names))
+    return out_dir
+
+
 def _check_images_exist(views: list[View], what: str) -> None:
     missing = [v.image_path for v in views if v.image_path is None or not v.image_path.is_file()]
     if missing:
@@ -479,6 +501,10 @@ def run_sfm(
     identity = dict(inputs or {})
     if masks:
         identity["masks"] = {name: file_digest(path) for name, path in sorted(masks.items())}
+    if images_dir.is_dir() and any(
+        exif_orientation(images_dir / n) != 1 for n in _list_photos(images_dir)
+    ):
+        identity["upright_copies"] = 1  # SfM of upright copies (see upright_photos)
     options = sfm_options_record(config, identity or None)
     if sfm_dir.is_dir() and _read_json(options_path) not in (None, options):
         log.info("SfM options differ from the cached run in %s; running SfM again", sfm_dir)
@@ -506,6 +532,7 @@ def run_sfm(
     if config.camera_mode == "auto":
         config = replace(config, camera_mode=auto_camera_mode(images_dir, good))
         log.info("SfM camera mode: %s", config.camera_mode)
+    images_dir = upright_photos(images_dir, good, sfm_dir / "upright", progress)
     with colmap_log(sfm_dir / "colmap.log."):
         if not features_done.is_file():
             database.unlink(missing_ok=True)  # a half-written database from an interruption

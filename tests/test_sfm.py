@@ -338,3 +338,36 @@ def test_masks_keep_features_out_and_are_undistorted_like_the_photos(photos, tmp
         colmap = read_image(tmp_path / "ref" / "images" / f"{v.name}.png")[..., 0] >= 128
         assert np.mean(mask == colmap) > 0.99
         assert np.mean(np.roll(mask, 1, axis=1) == colmap) < 0.95
+
+
+def test_photos_with_an_exif_rotation_get_cameras_of_their_upright_pixels(photos, tmp_path):
+    """A phone photo held sideways is stored rotated with EXIF orientation 6. COLMAP ignores the
+    tag; raymvs reads photos upright. SfM runs on upright copies, so the cameras describe the
+    pixels every later stage reads (the GT views are those of the upright photos)."""
+    from PIL import Image
+
+    images, gt_views = photos
+    rotated = tmp_path / "rotated"
+    rotated.mkdir()
+    for v in gt_views:
+        upright = read_image(v.image_path)
+        stored = Image.fromarray(np.ascontiguousarray(np.rot90(upright, 1)))  # 90 deg CCW
+        exif = Image.Exif()
+        exif[0x0112] = 6  # display: rotate 90 deg clockwise
+        stored.save(rotated / f"{v.name}.jpg", quality=98, exif=exif.tobytes())
+        assert read_image(rotated / f"{v.name}.jpg").shape == upright.shape
+    result = sfm.run_sfm(rotated, tmp_path / "work", CFG)
+    assert len(result.views) == len(gt_views)
+    gt = np.stack([v.center for v in gt_views])
+    est = np.stack([v.center for v in result.views])
+    s, R, t = umeyama(est, gt)
+    extent = np.linalg.norm(gt - gt.mean(0), axis=1).mean()
+    assert np.linalg.norm(s * est @ R.T + t - gt, axis=1).max() < 0.02 * extent
+    for v_est, v_gt in zip(result.views, gt_views, strict=True):
+        # upright, landscape (undistortion may crop a pixel): not the stored 256 x 320
+        assert abs(v_est.width - v_gt.width) <= 4 and abs(v_est.height - v_gt.height) <= 4
+        assert read_image(v_est.image_path).shape[:2] == (v_est.height, v_est.width)
+        dR = v_gt.R @ (v_est.R @ R.T).T  # not 90 degrees about the optical axis
+        angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+        assert angle < 3.0
+    assert (tmp_path / "work" / "sfm" / "upright").is_dir()

@@ -206,3 +206,28 @@ def inverse_orientation(orientation: int) -> int:
     turns an upright image back into the stored pixels (6 and 8 are each other's inverse, the
     other six are their own)."""
     return {6: 8, 8: 6}.get(int(orientation), int(orientation))
+
+
+def write_upright_copy(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """Copy the photo ``src`` to ``dst`` with its EXIF orientation applied to the pixels and
+    reset to 1 (the other EXIF fields, e.g. the focal length, kept), atomically. A photo without
+    a rotation is copied byte for byte. JPEGs are re-encoded at quality 95 without chroma
+    subsampling; other formats losslessly."""
+    from PIL import Image, ImageOps
+
+    src, dst = Path(src), Path(dst)
+    if exif_orientation(src) == 1:
+        atomic_write_bytes(dst, src.read_bytes())
+        return
+    try:
+        with Image.open(src) as img:
+            upright = ImageOps.exif_transpose(img)
+            exif = upright.getexif()
+            exif[0x0112] = 1  # Orientation
+            buf = io.BytesIO()
+            fmt = img.format or "PNG"
+            extra = {"quality": 95, "subsampling": 0} if fmt == "JPEG" else {}
+            upright.save(buf, format=fmt, exif=exif.tobytes(), **extra)
+    except (OSError, ValueError) as exc:
+        raise RaymvsError(f"{src}: cannot write an upright copy ({exc})") from None
+    atomic_write_bytes(dst, buf.getvalue())
