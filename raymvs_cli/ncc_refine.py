@@ -33,8 +33,7 @@ import torch
 import torch.nn.functional as F
 
 from .geometry import pixel_grid, relative_projection
-
-_LUMA = (0.299, 0.587, 0.114)
+from .models.ray_ncc import grey_images
 
 
 @dataclass(frozen=True)
@@ -83,12 +82,6 @@ class NccOptions:
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
-
-
-def _grey(images: torch.Tensor) -> torch.Tensor:
-    """(V, 3, H, W) in [0, 1] -> (V, 1, H, W) luma."""
-    w = images.new_tensor(_LUMA).view(1, 3, 1, 1)
-    return (images * w).sum(1, keepdim=True)
 
 
 def _box(x: torch.Tensor, radius: int, count: torch.Tensor) -> torch.Tensor:
@@ -152,7 +145,7 @@ def ncc_refine(
     step_map = torch.broadcast_to(interval.float().to(dev), (H, W))
     step_map = torch.where(torch.isfinite(step_map), step_map, torch.zeros_like(step_map))
 
-    grey = _grey(images.float())
+    grey = grey_images(images.float())
     ref, src = grey[:1], grey[1:]  # (1, 1, H, W), (S, 1, H, W)
     S = src.shape[0]
     r = options.radius
