@@ -5,6 +5,8 @@ Usage::
     python benchmarks/bench_depth.py [--sizes 640x512,1600x1200] [--views 5] [--repeat 3]
                                      [--threads 2] [--bf16] [--ray-chunk 1024]
                                      [--weights PATH] [--out JSON] [--quick]
+                                     [--preset default [--set KEY=VALUE] [--scene DIR]
+                                      [--refs 0,16,32]] [--competitor N]
 
 For each image size a fresh subprocess of this script builds a RayMVSNet (the shipped weights,
 or a randomly initialised one when they do not exist yet: speed does not depend on the
@@ -16,6 +18,20 @@ centre), runs one warm-up pass and then ``--repeat`` timed passes of
 1. ``extract_features``: the feature net;
 2. ``coarse_stage``: cost volume, UNet3D, soft-argmax depth;
 3. ``ray_stage`` over chunks of ``--ray-chunk`` rays plus the assembly of the maps: the ray stage.
+
+With ``--preset`` the timed call is what ``reconstruct`` runs per view instead:
+``inference.predict_depth`` with the preset's ``pipeline.predictor_options`` (coarse-confidence
+gate, ray stride, NCC refinement), split into features / coarse / ray / ncc / other (the
+assembly and the gate's bookkeeping), with a fresh feature cache per pass (a reconstruction
+reuses each image's features about ``views`` times: its features share is the most it can cost).
+``--scene DIR`` (an MVSNet-layout scene, e.g. a ``bench_quality`` render) takes the photos,
+cameras and depth range of its reference views ``--refs`` and their best ``--views - 1``
+sources from ``pair.txt``, resized to each ``--sizes`` entry, instead of the plane (the gate and
+the NCC's acceptance depend on what the photos show).
+
+``--competitor N`` runs N single-threaded CPU-bound processes (a busy loop each) beside the
+measurement, from before the warm-up to the end: a user running other work during a
+reconstruction. ``--threads 0`` leaves the thread pools as raymvs sets them itself.
 
 Reported per size: parameter count, median seconds per reference view and per stage, peak RSS
 of the subprocess (``ru_maxrss``, so sizes do not pollute each other).
@@ -30,6 +46,7 @@ by the other benchmark scripts of this folder.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -125,6 +142,18 @@ def plane_rig(
 
 
 # ---- one size, in its own process ------------------------------------------------------------
+DEVICE = {"type": "cpu"}  # the child's --device: timings wait for a GPU's queued work
+
+
+def now() -> float:
+    """perf_counter after the device's queued work (``torch.cuda.synchronize`` on a GPU)."""
+    if DEVICE["type"] == "cuda":
+        import torch
+
+        torch.cuda.synchronize()
+    return time.perf_counter()
+
+
 def staged_forward(model, images, K, cam_from_world, depth_min, depth_max, ray_chunk: int):
     """``predict_full_image`` for all pixels (no gate, stride 1), timed by stage: the model's
     ``extract_features`` and ``coarse_stage`` calls are timed where they run, the ray stage is
@@ -140,25 +169,34 @@ def staged_forward(model, images, K, cam_from_world, depth_min, depth_max, ray_c
 
     def timed(stage, method):
         def run(*args, **kwargs):
-            t = time.perf_counter()
+            t = now()
             try:
                 return method(*args, **kwargs)
             finally:
-                spent[stage] += time.perf_counter() - t
+                spent[stage] += now() - t
 
         return run
 
     model.extract_features = timed("features", model.extract_features)
     model.coarse_stage = timed("coarse", model.coarse_stage)
     try:
-        t0 = time.perf_counter()
+        t0 = now()
         maps = predict_full_image(
             model, images, K, cam_from_world, depth_min, depth_max, ray_chunk=ray_chunk
         )
-        total = time.perf_counter() - t0
+        total = now() - t0
     finally:
         del model.extract_features, model.coarse_stage  # back to the class's methods
     return maps["depth"], {**spent, "ray": total - sum(spent.values())}
+
+
+def gpu_peak_mib() -> float | None:
+    """Peak GPU memory allocated by torch in this process, MiB (None without CUDA)."""
+    import torch
+
+    if not torch.cuda.is_available():
+        return None
+    return torch.cuda.max_memory_allocated() / 2**20
 
 
 def max_rss_mib() -> float:
@@ -176,6 +214,7 @@ def measure_size(
     weights: str | None,
     bf16: bool,
     ray_chunk: int,
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """All numbers of one size (run in a fresh process; see the module docstring)."""
     import torch
@@ -184,23 +223,25 @@ def measure_size(
     from raymvs_cli.models.sparse_rays import predict_full_image
 
     set_threads(threads)
-    model, weights_info = load_model(weights)
+    DEVICE["type"] = torch.device(device).type
+    model, weights_info = load_model(weights, device)
     params = sum(p.numel() for p in model.parameters())
     imgs, K, T = plane_rig(width, height, views)
     images = torch.from_numpy(imgs.transpose(0, 3, 1, 2).astype(np.float32) / 255.0)[None]
-    K, T = torch.from_numpy(K)[None], torch.from_numpy(T)[None]
-    dmin = torch.tensor([DEPTH_RANGE[0]])
-    dmax = torch.tensor([DEPTH_RANGE[1]])
+    images = images.to(device)
+    K, T = torch.from_numpy(K)[None].to(device), torch.from_numpy(T)[None].to(device)
+    dmin = torch.tensor([DEPTH_RANGE[0]], device=device)
+    dmax = torch.tensor([DEPTH_RANGE[1]], device=device)
     rss_setup = max_rss_mib()
 
     def autocast():
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
+        return torch.autocast(DEVICE["type"], dtype=torch.bfloat16, enabled=bf16)
 
     with torch.inference_mode():
-        t0 = time.perf_counter()
+        t0 = now()
         with autocast():
             predict_full_image(model, images, K, T, dmin, dmax, ray_chunk=ray_chunk)
-        warmup = time.perf_counter() - t0
+        warmup = now() - t0
         runs, depth = [], None
         for _ in range(repeat):
             with autocast():
@@ -231,7 +272,137 @@ def measure_size(
         "median_s": median,
         "rss_after_setup_mib": rss_setup,
         "rss_peak_mib": rss_peak,
+        "gpu_peak_mib": gpu_peak_mib(),
+        "device": device,
         "bf16_vs_fp32": bf16_diff,
+    }
+
+
+# ---- the default preset's per-view call (--preset) -------------------------------------------
+@contextlib.contextmanager
+def competitors(n: int):
+    """``n`` single-threaded busy-loop processes for the duration of the block."""
+    procs = [
+        subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
+        for _ in range(n)
+    ]
+    try:
+        yield
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+
+
+def scene_inputs(scene_dir: Path, ref: int, views: int, width: int, height: int):
+    """Reference ``ref`` of an MVSNet-layout scene and its best ``views - 1`` sources (pair.txt),
+    photos resized to width x height: (images (V, H, W, 3) uint8, K (V, 3, 3),
+    cam_from_world (V, 4, 4), (depth_min, depth_max))."""
+    from raymvs_cli.depth import load_image
+    from raymvs_cli.io.scene import load_mvsnet_scene
+
+    scene = load_mvsnet_scene(scene_dir)
+    if not 0 <= ref < len(scene.views):
+        raise SystemExit(f"--refs: view {ref} not in {scene_dir} ({len(scene.views)} views)")
+    chosen = [scene.views[i] for i in [ref, *(j for j, _ in scene.pairs[ref][: views - 1])]]
+    images = np.stack([load_image(v, width, height) for v in chosen])
+    small = [v.resized(width, height) for v in chosen]
+    K = np.stack([v.K for v in small]).astype(np.float32)
+    T = np.stack([v.cam_from_world for v in small]).astype(np.float32)
+    return images, K, T, (float(chosen[0].depth_min), float(chosen[0].depth_max))
+
+
+def staged_predict(model, images, K, cam_from_world, depth_min, depth_max, options):
+    """``inference.predict_depth`` with ``options``, timed by stage (the model's
+    ``extract_features`` / ``coarse_stage`` / ``ray_stage`` and ``inference.ncc_refine`` where
+    they run; "other" is the rest). Returns (result maps, seconds per stage)."""
+    import raymvs_cli.inference as inference
+
+    spent = {"features": 0.0, "coarse": 0.0, "ray": 0.0, "ncc": 0.0}
+
+    def timed(stage, fn):
+        def run(*args, **kwargs):
+            t = now()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[stage] += now() - t
+
+        return run
+
+    model.extract_features = timed("features", model.extract_features)
+    model.coarse_stage = timed("coarse", model.coarse_stage)
+    model.ray_stage = timed("ray", model.ray_stage)
+    ncc = inference.ncc_refine
+    inference.ncc_refine = timed("ncc", ncc)
+    try:
+        t0 = now()
+        out = inference.predict_depth(
+            model, images, K, cam_from_world, depth_min, depth_max, **options
+        )
+        total = now() - t0
+    finally:
+        del model.extract_features, model.coarse_stage, model.ray_stage
+        inference.ncc_refine = ncc
+    return out, {**spent, "other": total - sum(spent.values())}
+
+
+def measure_preset(args: argparse.Namespace, width: int, height: int) -> dict[str, Any]:
+    """The preset's per-view call at one size (fresh process; see the module docstring)."""
+    import torch
+
+    from raymvs_cli.config import preset
+    from raymvs_cli.pipeline import predictor_options
+
+    if args.threads > 0:
+        set_threads(args.threads)
+    DEVICE["type"] = torch.device(args.device).type
+    model, weights_info = load_model(args.weights, args.device)
+    config = preset(args.preset).with_settings(args.set or [])
+    options = predictor_options(config)
+    if args.scene:
+        refs = [int(r) for r in args.refs.split(",")]
+        inputs = [scene_inputs(args.scene, r, args.views, width, height) for r in refs]
+    else:
+        refs = [0]
+        imgs, K, T = plane_rig(width, height, args.views)
+        inputs = [(imgs, K, T, DEPTH_RANGE)]
+    rss_setup = max_rss_mib()
+    runs, accepted = [], []
+    with competitors(args.competitor), torch.inference_mode():
+        t0 = now()
+        imgs, K, T, (lo, hi) = inputs[0]
+        inference_out = staged_predict(model, imgs, K, T, lo, hi, options)  # warm-up
+        warmup = now() - t0
+        for _ in range(args.repeat):
+            for imgs, K, T, (lo, hi) in inputs:
+                out, stages = staged_predict(model, imgs, K, T, lo, hi, options)
+                runs.append({**stages, "total": sum(stages.values())})
+                if "ncc_refined" in out:
+                    accepted.append(float(out["ncc_refined"].mean()))
+        del inference_out
+    median = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+    return {
+        "size": [width, height],
+        "views": args.views,
+        "preset": args.preset,
+        "settings": args.set or [],
+        "options": options,
+        "scene": str(args.scene) if args.scene else None,
+        "refs": refs,
+        "competitor": args.competitor,
+        "torch_threads": torch.get_num_threads(),
+        "params": int(sum(p.numel() for p in model.parameters())),
+        "weights": weights_info,
+        "warmup_s": warmup,
+        "runs_s": runs,
+        "median_s": median,
+        "ncc_accepted_share": float(np.mean(accepted)) if accepted else None,
+        "rss_after_setup_mib": rss_setup,
+        "rss_peak_mib": max_rss_mib(),
+        "gpu_peak_mib": gpu_peak_mib(),
+        "device": args.device,
+        "bf16_vs_fp32": None,
     }
 
 
@@ -247,11 +418,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--weights", help="weights file (default: the shipped weights)")
     ap.add_argument("--out", type=Path, help="JSON output (default: benchmarks/results/...)")
     ap.add_argument("--quick", action="store_true", help=quick_help(DEFAULTS))
+    ap.add_argument("--preset", help="time the preset's predict_depth call (e.g. default)")
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="with --preset (repeat)")
+    ap.add_argument("--scene", type=Path, help="with --preset: MVSNet-layout scene folder")
+    ap.add_argument("--refs", default="0,16,32", help="with --scene: reference views (0,16,32)")
+    ap.add_argument("--competitor", type=int, default=0, help="busy-loop processes beside it")
+    ap.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     ap.add_argument("--_child", help=argparse.SUPPRESS)  # WxH: measure one size, write JSON
     args = ap.parse_args(argv)
     apply_defaults(args, DEFAULTS)
     if args.views < 2:
         ap.error("--views must be >= 2 (a reference and at least one source)")
+    if (args.set or args.scene) and not args.preset:
+        ap.error("--set and --scene go with --preset")
+    if args.preset and args.bf16:
+        ap.error("--bf16 times the network stages alone (without --preset)")
     return args
 
 
@@ -264,7 +445,12 @@ def run_child(args: argparse.Namespace, size: str) -> dict[str, Any]:
         cmd += ["--threads", str(args.threads), "--ray-chunk", str(args.ray_chunk)]
         cmd += ["--bf16"] if args.bf16 else []
         cmd += ["--weights", args.weights] if args.weights else []
-        env = dict(os.environ, **thread_env(args.threads))
+        cmd += ["--competitor", str(args.competitor), "--device", args.device]
+        if args.preset:
+            cmd += ["--preset", args.preset, "--refs", args.refs]
+            cmd += [f"--set={kv}" for kv in args.set or []]
+            cmd += ["--scene", str(args.scene)] if args.scene else []
+        env = dict(os.environ, **(thread_env(args.threads) if args.threads > 0 else {}))
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
         if proc.returncode != 0:
             tail = "\n".join(proc.stderr.strip().splitlines()[-15:])
@@ -276,15 +462,27 @@ def main() -> None:
     args = parse_args()
     if args._child:
         w, h = parse_size(args._child)
-        result = measure_size(
-            w, h, args.views, args.repeat, args.threads, args.weights, args.bf16, args.ray_chunk
-        )
+        if args.preset:
+            result = measure_preset(args, w, h)
+        else:
+            result = measure_size(
+                w,
+                h,
+                args.views,
+                args.repeat,
+                args.threads,
+                args.weights,
+                args.bf16,
+                args.ray_chunk,
+                args.device,
+            )
         args.out.write_text(json.dumps(jsonable(result)))
         return
 
     from rich.table import Table
 
-    set_threads(args.threads)
+    if args.threads > 0:
+        set_threads(args.threads)
     console = make_console()
     sizes = [s.strip() for s in args.sizes.split(",") if s.strip()]
     for s in sizes:
@@ -296,12 +494,20 @@ def main() -> None:
     ok = [r for r in rows if "error" not in r]
     weights_info = ok[0]["weights"] if ok else {}
 
+    threads = f"{args.threads} thread(s)" if args.threads > 0 else "raymvs's own threads"
     title = (
-        f"RayMVSNet depth per reference view: {args.views} views, CPU, {args.threads} thread(s)"
+        f"RayMVSNet depth per reference view: {args.views} views, {args.device}, {threads}"
         + (", bf16 autocast" if args.bf16 else ", fp32")
+        + (f", preset {args.preset} (predict_depth)" if args.preset else "")
+        + (f", {args.competitor} competing process(es)" if args.competitor else "")
     )
     table = Table(title=title)
-    for col in ("size", "params", "s / view", "features", "coarse", "ray", "peak RSS"):
+    stages = (
+        ("features", "coarse", "ray", "ncc", "other")
+        if args.preset
+        else ("features", "coarse", "ray")
+    )
+    for col in ("size", "params", "s / view", *stages, "peak RSS"):
         table.add_column(col, justify="right")
     if args.bf16:
         table.add_column("bf16 max diff", justify="right")
@@ -314,8 +520,7 @@ def main() -> None:
             "x".join(map(str, r["size"])),
             f"{r['params']:,}",
             f"{m['total']:.2f} s",
-            *(f"{m[k]:.2f} s ({100 * m[k] / m['total']:.0f}%)" for k in ("features", "coarse")),
-            f"{m['ray']:.2f} s ({100 * m['ray'] / m['total']:.0f}%)",
+            *(f"{m[k]:.2f} s ({100 * m[k] / m['total']:.0f}%)" for k in stages),
             f"{r['rss_peak_mib']:,.0f} MiB",
         ]
         if args.bf16:
@@ -340,6 +545,12 @@ def main() -> None:
             "threads": args.threads,
             "bf16": args.bf16,
             "ray_chunk": args.ray_chunk,
+            "preset": args.preset,
+            "settings": args.set or [],
+            "scene": str(args.scene) if args.scene else None,
+            "refs": args.refs if args.scene else None,
+            "competitor": args.competitor,
+            "device": args.device,
             "depth_range_mm": list(DEPTH_RANGE),
             "baseline_mm": BASELINE,
         },

@@ -8,13 +8,20 @@ Python API (see :mod:`raymvs_cli.api`)::
     print(f"{summary.points:,} points in {summary.work_dir}")
 
 The names below are imported on first use, so ``import raymvs_cli`` (and ``raymvs --help``)
-stays light: torch, OpenCV and pycolmap load only when a reconstruction needs them.
+stays light: torch, OpenCV and pycolmap load only when a reconstruction needs them. Importing the
+package sets ``OMP_WAIT_POLICY=PASSIVE`` unless the variable is set or torch is already loaded
+(:mod:`raymvs_cli.threads`: torch's idle threads then sleep instead of spinning, so raymvs stays
+fast beside other CPU-bound work).
 """
 
 from __future__ import annotations
 
 import importlib
 from typing import TYPE_CHECKING, Any
+
+from .threads import passive_wait
+
+passive_wait()  # before torch loads: see raymvs_cli.threads
 
 __version__ = "0.1.0"
 

@@ -36,6 +36,11 @@ OUTPUT_KEYS = {
 """Name in :func:`predict_depth`'s result -> key of the model's output."""
 
 
+RAY_CHUNK = {"cpu": 1024, "cuda": 65536}
+"""Rays per ray-stage chunk by device type: on the CPU a chunk's tensors stay in the cache; a GPU
+needs large launches to be busy (65536 rays of 16 points and 5 views is ~1 GB of activations)."""
+
+
 def _as_tensor(x: Any, dtype=torch.float32) -> torch.Tensor:
     return (
         x.to(dtype) if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x), dtype=dtype)
@@ -50,7 +55,7 @@ def predict_depth(
     depth_min: float,
     depth_max: float,
     device: str | torch.device | None = None,
-    ray_chunk: int = 1024,
+    ray_chunk: int | None = None,
     min_confidence: float = 0.0,
     ray_stride: int = 1,
     feature_cache: FeatureCache | None = None,
@@ -67,10 +72,11 @@ def predict_depth(
         device: where to run (default: the model's device).
         ray_chunk, min_confidence, ray_stride, feature_cache: see
             :func:`raymvs_cli.models.sparse_rays.predict_full_image` (0 and 1: the ray stage on
-            every pixel).
+            every pixel); ray_chunk None: :data:`RAY_CHUNK` of the device type.
         ncc: refine the network's depth by an NCC search along each ray
-            (:mod:`raymvs_cli.ncc_refine`; an :class:`NccOptions` or its fields as a dict);
-            None: the network's depth as it is.
+            (:mod:`raymvs_cli.ncc_refine`; an :class:`NccOptions` or its fields as a dict),
+            on the pixels whose confidence is at least ``min_confidence``; None: the
+            network's depth as it is.
         depth_spacing: spacing of the coarse depth planes, "depth" or "inverse" (None: as the
             weights were trained).
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
@@ -82,7 +88,14 @@ def predict_depth(
     dev = torch.device(device) if device is not None else next(model.parameters()).device
     if isinstance(images, np.ndarray) and images.dtype == np.uint8:
         images = images.transpose(0, 3, 1, 2).astype(np.float32) / 255.0
-    imgs = _as_tensor(images).to(dev)[None]
+    if ray_chunk is None:
+        ray_chunk = RAY_CHUNK.get(dev.type, RAY_CHUNK["cuda"])
+    host = _as_tensor(images)
+    digests = None
+    if feature_cache is not None and host.device.type == "cpu" and dev.type != "cpu":
+        # hash the host copy: the cache then never copies images back from the GPU
+        digests = [FeatureCache.digest(image) for image in host]
+    imgs = host.to(dev)[None]
     Kt = _as_tensor(K).to(dev)[None]
     Tt = _as_tensor(cam_from_world).to(dev)[None]
     dmin = torch.tensor([float(depth_min)], device=dev)
@@ -100,6 +113,7 @@ def predict_depth(
             ray_stride=ray_stride,
             feature_cache=feature_cache,
             depth_spacing=depth_spacing,
+            image_digests=digests,
         )
         if ncc is not None:
             options = ncc
@@ -108,8 +122,11 @@ def predict_depth(
             depth = out["depth"].float()
             spacing = model.spacing(depth_spacing)
             interval = hypothesis_interval(depth, dmin, dmax, model.config.num_depth, spacing)
+            # pixels below the gate fail a confidence filter at >= min_confidence whatever
+            # their depth: not searched (the others' results do not change)
+            todo = out["confidence"][0] >= min_confidence if min_confidence > 0 else None
             refined, accepted, score = ncc_refine(
-                imgs[0], Kt[0], Tt[0], depth[0], interval[0], options
+                imgs[0], Kt[0], Tt[0], depth[0], interval[0], options, todo
             )
             out["depth_network"] = out["depth"]
             out["depth"] = refined[None]

@@ -84,21 +84,45 @@ class NccOptions:
         return asdict(self)
 
 
-def _box(x: torch.Tensor, radius: int, count: torch.Tensor) -> torch.Tensor:
-    """Mean over the (2r+1)^2 window of (N, C, H, W), borders averaged over the pixels inside
-    the image (``count``: (H, W) pixels inside each window, :func:`_window_count`). Separable
-    sums of shifted slices: exact to float32 rounding, and on the CPU faster than avg_pool2d
+BAND_ROWS = 64
+"""Rows of the reference image scored at a time: one band's warps and window sums (about 3 MB at
+640 px wide with 4 sources) stay in the CPU's cache, which makes the search ~2x faster than
+whole-image passes. Each band is cropped to the columns of its pixels to refine (plus the
+windows' radius); bands with none are skipped."""
+
+
+def _box(x: torch.Tensor, radius: int, inv_count: torch.Tensor) -> torch.Tensor:
+    """Mean over the (2r+1)^2 window of (..., H, W), borders averaged over the pixels inside
+    (``inv_count``: (H, W) 1 / pixels inside each window, :func:`_window_count`). Separable sums
+    of shifted slices, added in a fixed order: exact to float32 rounding, the same on a band of
+    rows as on the whole image for the band's inner rows, and on the CPU faster than avg_pool2d
     without padded pixels."""
     H, W = x.shape[-2:]
     k = 2 * radius + 1
     p = F.pad(x, (radius, radius, radius, radius))
-    rows = p[..., :W].clone()
-    for i in range(1, k):
+    rows = p[..., :W] + p[..., 1 : W + 1]
+    for i in range(2, k):
         rows += p[..., i : i + W]
-    out = rows[..., :H, :].clone()
-    for i in range(1, k):
+    out = rows[..., :H, :] + rows[..., 1 : H + 1, :]
+    for i in range(2, k):
         out += rows[..., i : i + H, :]
-    return out / count
+    return out.mul_(inv_count)
+
+
+def _mean_of_best(x: torch.Tensor, top: int) -> torch.Tensor:
+    """Mean of the ``top`` largest of (S, ...) over dim 0 (the same numbers as ``topk``; for the
+    default top 2 a running max / second max, several times faster than ``topk`` over a short
+    first axis)."""
+    S = x.shape[0]
+    if top >= S:
+        return x.mean(0)
+    if top != 2:
+        return x.topk(top, 0).values.mean(0)
+    first, second = torch.maximum(x[0], x[1]), torch.minimum(x[0], x[1])
+    for j in range(2, S):
+        second = torch.maximum(second, torch.minimum(first, x[j]))
+        first = torch.maximum(first, x[j])
+    return (first + second) * 0.5
 
 
 def _window_count(H: int, W: int, radius: int, device: torch.device) -> torch.Tensor:
@@ -127,7 +151,9 @@ def ncc_refine(
         depth: (H, W) reference depth (non-finite or <= 0: left alone).
         interval: (H, W) (or broadcastable) coarse interval at each pixel, scene units.
         options: search parameters.
-        mask: optional (H, W) bool, pixels to refine (default: all with a valid depth).
+        mask: optional (H, W) bool, pixels to refine (default: all with a valid depth); the
+            others keep their depth and score -1, and rows of the image with none are not
+            searched at all (the result at the masked pixels does not depend on the mask).
     Returns:
         depth: (H, W) float32, refined where accepted, the input elsewhere.
         accepted: (H, W) bool.
@@ -138,10 +164,11 @@ def ncc_refine(
         raise ValueError("NCC refinement needs at least one source view")
     dev = images.device
     d0 = depth.float().to(dev)
-    valid = torch.isfinite(d0) & (d0 > 0)
-    if mask is not None:
-        valid &= mask.to(dev)
-    d_safe = torch.where(valid, d0, torch.ones_like(d0))
+    has_depth = torch.isfinite(d0) & (d0 > 0)
+    # windows warp every pixel at its own depth, masked or not: the mask picks the pixels to
+    # refine, it does not change their scores
+    d_safe = torch.where(has_depth, d0, torch.ones_like(d0))
+    valid = has_depth if mask is None else has_depth & mask.to(dev)
     step_map = torch.broadcast_to(interval.float().to(dev), (H, W))
     step_map = torch.where(torch.isfinite(step_map), step_map, torch.zeros_like(step_map))
 
@@ -149,52 +176,70 @@ def ncc_refine(
     ref, src = grey[:1], grey[1:]  # (1, 1, H, W), (S, 1, H, W)
     S = src.shape[0]
     r = options.radius
-    count = _window_count(H, W, r, dev)
-    mean_r = _box(ref, r, count)
-    std_r = (_box(ref * ref, r, count) - mean_r.square()).clamp(min=0).sqrt()
+    inv_count = _window_count(H, W, r, dev).reciprocal()
+    mean_r = _box(ref, r, inv_count)[0, 0]
+    std_r = (_box(ref * ref, r, inv_count)[0, 0] - mean_r.square()).clamp(min=0).sqrt()
 
     # source pixel ~ A [u, v, 1] d + b, composed in float64
     Kd, Td = K.double().to(dev), cam_from_world.double().to(dev)
     A, b = relative_projection(Kd[:1].expand(S, 3, 3), Td[:1].expand(S, 4, 4), Kd[1:], Td[1:])
-    A, b = A.float(), b.float().unsqueeze(-1)  # (S, 3, 3), (S, 3, 1)
-    uv = pixel_grid(H, W, dev).reshape(H * W, 2).T
-    pix = torch.cat([uv, torch.ones_like(uv[:1])])  # (3, H*W)
-    rays = A @ pix  # (S, 3, H*W)
-    scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], device=dev).view(1, 2, 1)
+    A, b = A.float(), b.float().view(S, 3, 1, 1)
+    uv = pixel_grid(H, W, dev).permute(2, 0, 1)  # (2, H, W)
+    pix = torch.cat([uv, torch.ones_like(uv[:1])])  # (3, H, W)
+    rays = (A @ pix.reshape(3, H * W)).reshape(S, 3, H, W)
+    scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], device=dev)
 
     n = options.samples
     half = torch.full((H, W), float(options.half_range), device=dev)
     if options.range_px > 0:
         # pixels one coarse interval moves the projection, in the most sensitive source
-        q0 = rays * d_safe.reshape(1, 1, H * W) + b
+        q0 = rays * d_safe + b
         z0 = q0[:, 2:].clamp(min=1e-6)
         duv = (rays[:, :2] * z0 - q0[:, :2] * rays[:, 2:]) / z0.square()
-        ppi = duv.norm(dim=1).amax(0).reshape(H, W) * step_map
+        ppi = torch.hypot(duv[:, 0], duv[:, 1]).amax(0) * step_map
         half = (options.range_px / ppi.clamp(min=1e-6)).clamp(options.min_range, options.half_range)
-    unit = torch.linspace(-1.0, 1.0, n, device=dev)
+    offsets = torch.linspace(-1.0, 1.0, n, device=dev).tolist()
     span = half * step_map  # depth change from offset -1 to 0 (or 0 to +1)
     top = min(options.top, S)
+    min_var = 0.25 * options.min_std**2
 
-    def score(t: float) -> torch.Tensor:
-        """(H, W) aggregated NCC at depth d + t * span."""
-        d = (d_safe + t * span).reshape(1, 1, H * W)
-        q = rays * d + b  # (S, 3, H*W)
-        z = q[:, 2:]
-        uv = q[:, :2] / z.clamp(min=1e-6)
-        grid = (uv * scale - 1).transpose(1, 2).reshape(S, H, W, 2)
-        warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-        inside = (grid.abs() <= 1).all(-1) & (z.reshape(S, H, W) > 0)
-        stats = _box(torch.cat([warped, warped.square(), warped * ref], 1), r, count)
-        mean_w = stats[:, 0]
-        var_w = (stats[:, 1] - mean_w.square()).clamp(min=0)
-        cov = stats[:, 2] - mean_w * mean_r[:, 0]
-        ncc = cov / (std_r[:, 0] * var_w.sqrt()).clamp(min=1e-6)
-        ncc = torch.where(inside & (var_w > 0.25 * options.min_std**2), ncc, -1.0)
-        return ncc.topk(top, 0).values.mean(0) if top < S else ncc.mean(0)
+    scores = torch.full((n, H, W), -1.0, device=dev)
+    band = BAND_ROWS if dev.type == "cpu" else H  # a GPU wants few, large kernels
+    for y0 in range(0, H, band):
+        y1 = min(H, y0 + band)
+        cols = valid[y0:y1].any(0).nonzero()
+        if len(cols) == 0:
+            continue
+        # the band's rows and the columns of its pixels to refine, with the windows' halo
+        x0, x1 = int(cols[0]), int(cols[-1]) + 1
+        ya, yb, xa, xb = max(0, y0 - r), min(H, y1 + r), max(0, x0 - r), min(W, x1 + r)
+        inner = (slice(y0 - ya, y1 - ya), slice(x0 - xa, x1 - xa))
+        box_ref, box_rays = ref[..., ya:yb, xa:xb], rays[..., ya:yb, xa:xb]
+        box_inv = inv_count[ya:yb, xa:xb]
+        box_d, box_span = d_safe[ya:yb, xa:xb], span[ya:yb, xa:xb]
+        mr, sr = mean_r[y0:y1, x0:x1], std_r[y0:y1, x0:x1]
+        for k, t in enumerate(offsets):
+            # every pixel warped at its own depth d + t * span: the windows follow the surface
+            # the network predicted
+            q = box_rays * (box_d + t * box_span) + b  # (S, 3, h, w)
+            z = q[:, 2]
+            grid = (q[:, :2] / z.clamp(min=1e-6).unsqueeze(1)).permute(0, 2, 3, 1) * scale - 1
+            warped = F.grid_sample(
+                src, grid, mode="bilinear", padding_mode="zeros", align_corners=True
+            )
+            g = grid[:, inner[0], inner[1]]
+            inside = (
+                (g[..., 0].abs() <= 1) & (g[..., 1].abs() <= 1) & (z[:, inner[0], inner[1]] > 0)
+            )
+            stats = _box(torch.cat([warped, warped.square(), warped * box_ref], 1), r, box_inv)
+            stats = stats[:, :, inner[0], inner[1]]
+            mean_w = stats[:, 0]
+            var_w = (stats[:, 1] - mean_w.square()).clamp(min=0)
+            cov = stats[:, 2] - mean_w * mr
+            ncc = cov / (sr * var_w.sqrt()).clamp(min=1e-6)
+            ncc = torch.where(inside & (var_w > min_var), ncc, -1.0)
+            scores[k, y0:y1, x0:x1] = _mean_of_best(ncc, top)
 
-    scores = torch.empty(n, H, W, device=dev)
-    for k in range(n):
-        scores[k] = score(float(unit[k]))
     best, kb = scores.max(0)
     kc = kb.clamp(1, n - 2)
     c0 = scores.gather(0, (kc - 1)[None])[0]
@@ -210,8 +255,9 @@ def ncc_refine(
         & (kb > 0)
         & (kb < n - 1)
         & (best >= options.min_score)
-        & (std_r[0, 0] >= options.min_std)
+        & (std_r >= options.min_std)
         & (step_map > 0)
     )
     out = torch.where(accepted, d_safe + offset * step_map, d0)
+    best = torch.where(valid, best, torch.full_like(best, -1.0))
     return out, accepted, best

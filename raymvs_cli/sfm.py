@@ -45,6 +45,7 @@ from .masks import file_digest, photo_mask, write_mask, write_view_mask
 from .progress import ProgressFn, no_progress
 from .signals import reclaim
 from .sparse import SparsePoints
+from .threads import colmap_threads
 from .types import View
 
 log = logging.getLogger(__name__)
@@ -654,7 +655,7 @@ def _extract(
         reader.mask_path = str(mask_dir)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = config.max_image_size
-    extraction.num_threads = config.num_threads
+    extraction.num_threads = colmap_threads(config.num_threads)
     extraction.use_gpu = dev == pycolmap.Device.cuda
     extraction.sift.max_num_features = config.max_num_features
     # images enter the database in name order first: the extractor's threads would otherwise
@@ -704,7 +705,7 @@ def _match_and_record(
 
 def _match(database: Path, num_images: int, config: SfMConfig, dev, guided: bool) -> None:
     matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = config.num_threads
+    matching.num_threads = colmap_threads(config.num_threads)
     matching.use_gpu = dev == pycolmap.Device.cuda
     matching.guided_matching = guided
     verification = pycolmap.TwoViewGeometryOptions()
@@ -750,7 +751,7 @@ def _map(
     # with a seed, one thread: multi-threaded bundle adjustment sums in a varying order, and
     # one flipped decision (a point kept or not) changes the whole model; on 49 views one
     # thread maps as fast
-    options.num_threads = 1 if config.seed >= 0 else config.num_threads
+    options.num_threads = 1 if config.seed >= 0 else colmap_threads(config.num_threads)
     if config.seed >= 0:
         options.random_seed = config.seed
     registered = [0]

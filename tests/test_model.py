@@ -520,3 +520,19 @@ def test_feature_cache_reuses_features_and_changes_nothing():
     for ids in order:
         predict_depth(model, images[ids], K[ids], T[ids], 3.0, 7.0, feature_cache=small)
         assert small._bytes <= 2.5 * one_view + 1
+
+
+def test_batched_attention_is_the_per_channel_loops():
+    """The GPU's einsum form of the epipolar attention computes the CPU's loops."""
+    from raymvs_cli.models.epipolar_transformer import attention_cf
+
+    g = torch.Generator().manual_seed(0)
+    q, k, v = torch.randn(3, 8, 5, 300, generator=g).unbind(0)
+    bias = torch.zeros(5, 300).masked_fill(torch.rand(5, 300, generator=g) < 0.3, -1e4)
+    bias[0] = 0
+    loops = attention_cf(q, k, v, bias, batched=False)
+    torch.testing.assert_close(attention_cf(q, k, v, bias, batched=True), loops)
+    # a masked key view gets no weight
+    v2 = v.clone()
+    v2[:, 3][:, bias[3] < 0] = 1e3
+    torch.testing.assert_close(attention_cf(q, k, v2, bias, batched=False), loops)

@@ -82,6 +82,43 @@ def test_refinement_leaves_textureless_masked_and_invalid_pixels_alone():
     assert accepted[60:80, 60:100].float().mean() > 0.9  # the rest of the image still is
 
 
+def test_bands_and_masks_do_not_change_the_result(monkeypatch):
+    """Scoring in row bands cropped to the pixels to refine is the whole-image computation, bit
+    for bit, and a mask only selects pixels: the others' scores do not depend on it."""
+    import raymvs_cli.ncc_refine as module
+
+    images = torch.cat([scene()[0], scene()[0][1:2].flip(-1)])  # a 4th view, to use top-2 of 3
+    Ks = torch.as_tensor(np.stack([K] * 4), dtype=torch.float32)
+    T = torch.cat([scene()[2], scene()[2][1:2]])
+    gt = scene()[3]
+    interval = 0.01 * gt
+    start = gt + 0.4 * interval
+    mask = torch.zeros(H, W, dtype=torch.bool)
+    mask[5:40, 20:70] = True
+    mask[70:90, 100:120] = True
+    monkeypatch.setattr(module, "BAND_ROWS", 16)
+    banded = ncc_refine(images, Ks, T, start, interval, NccOptions(), mask)
+    all_pixels = ncc_refine(images, Ks, T, start, interval, NccOptions())
+    monkeypatch.setattr(module, "BAND_ROWS", H)
+    whole = ncc_refine(images, Ks, T, start, interval, NccOptions(), mask)
+    for a, b in zip(banded, whole, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    for a, b in zip(banded, all_pixels, strict=True):
+        torch.testing.assert_close(a[mask], b[mask], rtol=0, atol=0)
+    assert (banded[2][~mask] == -1).all() and not banded[1][~mask].any()
+    assert banded[1][mask].float().mean() > 0.8
+
+
+def test_mean_of_best_is_topk():
+    from raymvs_cli.ncc_refine import _mean_of_best
+
+    x = torch.randn(5, 7, 9)
+    x[2, 0, 0] = x[4, 0, 0]  # ties
+    for top in range(1, 6):
+        expected = x.topk(top, 0).values.mean(0) if top < 5 else x.mean(0)
+        torch.testing.assert_close(_mean_of_best(x, top), expected, rtol=0, atol=0)
+
+
 def test_a_peak_outside_the_searched_range_is_not_taken():
     images, Ks, T, gt = scene()
     interval = 0.01 * gt
@@ -166,7 +203,7 @@ def test_box_mean_matches_brute_force_at_borders(radius, size):
 
     H, W = size
     x = torch.rand(2, 3, H, W, generator=torch.Generator().manual_seed(radius))
-    got = _box(x, radius, _window_count(H, W, radius, x.device))
+    got = _box(x, radius, _window_count(H, W, radius, x.device).reciprocal())
     want = torch.zeros_like(x)
     for i in range(H):
         for j in range(W):

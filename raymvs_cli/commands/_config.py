@@ -10,8 +10,30 @@ import click
 from ..config import PRESETS, ReconstructConfig, preset
 
 
+def _use_threads(ctx: click.Context, param: click.Parameter, value: int | None) -> None:
+    if value is not None:
+        from ..threads import use_threads
+
+        use_threads(value)
+
+
+def threads_option(command):
+    """Add ``--threads N`` (torch, OpenCV and COLMAP on N threads; applied while parsing, so the
+    command's function does not see it) to a click command."""
+    return click.option(
+        "--threads",
+        type=click.IntRange(1),
+        expose_value=False,
+        callback=_use_threads,
+        help="CPU threads for the network, OpenCV and COLMAP (default: OMP_NUM_THREADS when "
+        "set, else all cores).",
+    )(command)
+
+
 def network_options(command):
-    """Add ``--weights FILE`` and ``--device auto|cpu|cuda`` to a click command."""
+    """Add ``--weights FILE``, ``--device auto|cpu|cuda`` and ``--threads N`` to a click
+    command."""
+    command = threads_option(command)
     command = click.option(
         "--device",
         type=click.Choice(["auto", "cpu", "cuda"]),

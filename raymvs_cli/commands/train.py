@@ -12,6 +12,7 @@ import click
 
 from ..console import console, make_progress
 from ..errors import RaymvsError
+from ._config import threads_option
 
 logger = logging.getLogger(__name__)
 
@@ -84,6 +85,7 @@ def read_config_file(path: Path) -> dict[str, Any]:
 @click.option("--crop", help="Training crop HxW (default 256x320).")
 @click.option("--rays", "rays_per_sample", type=int, help="Supervised rays per sample.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]))
+@threads_option
 @click.option("--precision", type=click.Choice(["bf16", "fp32"]))
 @click.option("--workers", type=int)
 @click.option("--seed", type=int)

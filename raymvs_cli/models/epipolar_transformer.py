@@ -46,6 +46,30 @@ def layer_norm_cf(norm: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
     return xc * inv * norm.weight.view(shape) + norm.bias.view(shape)
 
 
+def attention_cf(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_bias: torch.Tensor, batched: bool
+) -> torch.Tensor:
+    """Softmax(q k^T + bias) v over the view axis for channels-first (d, V, N) q, k, v (q already
+    scaled) and a (V, N) additive key bias -> (d, V, N).
+
+    ``batched=False`` (the CPU): accumulated one channel / one key view at a time, so no
+    (d, V, V, N) temporary leaves the cache; ``batched=True`` (a GPU): two einsums, a few large
+    kernels instead of ~2 d + V small ones. Same function (float rounding aside)."""
+    V = q.shape[1]
+    if batched:
+        scores = torch.einsum("dvn,dwn->vwn", q, k) + key_bias.unsqueeze(0)
+        return torch.einsum("vwn,dwn->dvn", torch.softmax(scores, dim=1), v)
+    # scores[i, j, n] = <q_i, k_j> (query view i, key view j, point n)
+    scores = key_bias.unsqueeze(0).expand(V, V, -1).clone()
+    for c in range(q.shape[0]):
+        scores.addcmul_(q[c].unsqueeze(1), k[c].unsqueeze(0))
+    attn = torch.softmax(scores, dim=1)
+    s = v[:, :1] * attn[:, 0].unsqueeze(0)  # (d, V, N) = sum_j attn[i, j] v_j
+    for j in range(1, V):
+        s.addcmul_(v[:, j : j + 1], attn[:, j].unsqueeze(0))
+    return s
+
+
 class EpipolarAttentionLayer(nn.Module):
     """Self-attention across views + AddNorm + feed-forward + AddNorm. Tokens (d, V, N)."""
 
@@ -62,17 +86,7 @@ class EpipolarAttentionLayer(nn.Module):
         """x: (d, V, N); key_bias: (V, N) additive (0 valid, -1e4 invalid) over the keys."""
         d = x.shape[0]
         q, k, v = linear_cf(self.qkv, x).unflatten(0, (3, d)).float().unbind(0)
-        V = x.shape[1]
-        # scores[i, j, n] = <q_i, k_j> / sqrt(d) (query view i, key view j, point n), accumulated
-        # one channel at a time so no (d, V, V, N) temporary leaves the cache
-        scores = key_bias.unsqueeze(0).expand(V, V, -1).clone()
-        q = q * self.scale
-        for c in range(d):
-            scores.addcmul_(q[c].unsqueeze(1), k[c].unsqueeze(0))
-        attn = torch.softmax(scores, dim=1)
-        s = v[:, :1] * attn[:, 0].unsqueeze(0)  # (d, V, N) = sum_j attn[i, j] v_j
-        for j in range(1, V):
-            s.addcmul_(v[:, j : j + 1], attn[:, j].unsqueeze(0))
+        s = attention_cf(q * self.scale, k, v, key_bias, batched=x.device.type != "cpu")
         x = layer_norm_cf(self.norm1, x + linear_cf(self.out, s))
         h = torch.relu(linear_cf(self.ffn[0], x))
         return layer_norm_cf(self.norm2, x + linear_cf(self.ffn[2], h))

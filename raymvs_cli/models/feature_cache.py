@@ -46,9 +46,15 @@ class FeatureCache:
         self.misses = 0
 
     @staticmethod
-    def _key(model: torch.nn.Module, image: torch.Tensor) -> tuple:
+    def digest(image: torch.Tensor) -> str:
+        """Digest of an image's pixels (a CPU tensor is hashed in place; a GPU one is copied to
+        the host first, so callers holding the host copy pass its digest instead)."""
         pixels = image.detach().contiguous().cpu().numpy()
-        digest = hashlib.blake2b(pixels.data, digest_size=16).hexdigest()  # no copy
+        return hashlib.blake2b(pixels.data, digest_size=16).hexdigest()  # no copy on the CPU
+
+    @classmethod
+    def _key(cls, model: torch.nn.Module, image: torch.Tensor, digest: str | None = None) -> tuple:
+        digest = cls.digest(image) if digest is None else digest
         autocast = torch.is_autocast_enabled(image.device.type)
         return (
             id(model),
@@ -59,12 +65,23 @@ class FeatureCache:
             digest,
         )
 
-    def features(self, model: torch.nn.Module, images: torch.Tensor) -> dict[str, torch.Tensor]:
+    def features(
+        self, model: torch.nn.Module, images: torch.Tensor, digests: list[str] | None = None
+    ) -> dict[str, torch.Tensor]:
         """``model.extract_features(images)`` for images (1, V, 3, H, W), computing only the
-        views not cached. Returns the same dict: each value (1, V, C, h, w)."""
+        views not cached. ``digests``: optional per-view identities of the pixels (e.g.
+        :meth:`digest` of the host copy of each image before padding; on a GPU this saves
+        copying every image back to the host). Returns the same dict: each value
+        (1, V, C, h, w)."""
         if images.shape[0] != 1:
             return extract_per_view(model, images)  # batches are not cached
-        keys = [self._key(model, images[0, v]) for v in range(images.shape[1])]
+        V = images.shape[1]
+        if digests is not None and len(digests) != V:
+            raise ValueError(f"FeatureCache.features: {len(digests)} digests for {V} views")
+        keys = [
+            self._key(model, images[0, v], None if digests is None else "in:" + digests[v])
+            for v in range(V)
+        ]
         missing = [v for v, k in enumerate(keys) if k not in self._items]
         self.hits += len(keys) - len(missing)
         self.misses += len(missing)

@@ -41,6 +41,7 @@ def predict_full_image(
     ray_stride: int = 1,
     feature_cache: FeatureCache | None = None,
     depth_spacing: str | None = None,
+    image_digests: list[str] | None = None,
 ) -> dict[str, torch.Tensor]:
     """``model``'s depth of the reference view (index 0) at every pixel, with fewer rays.
 
@@ -57,6 +58,8 @@ def predict_full_image(
             reconstruction passes each image ~5 times, as reference and as source); a memo
             keyed by the pixels: with or without it, each image's features are computed alone,
             so the result is the same bit for bit.
+        image_digests: with ``feature_cache``, the views' identities for it (see
+            ``FeatureCache.features``); None: digests of the padded images.
     Returns: the keys of ``RayMVSNet.forward`` without ``rays``, as maps (B, H, W).
     """
     if ray_stride < 1:
@@ -68,7 +71,7 @@ def predict_full_image(
     if feature_cache is None:
         feats = extract_per_view(model, padded)  # the cache's values, whatever the batch
     else:
-        feats = feature_cache.features(model, padded)
+        feats = feature_cache.features(model, padded, image_digests)
     spacing = model.spacing(depth_spacing)
     coarse = model.coarse_stage(feats["quarter"], K, cam_from_world, depth_min, depth_max, spacing)
     out = model.coarse_maps(coarse, H, W)

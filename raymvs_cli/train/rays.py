@@ -49,7 +49,9 @@ def select_rays(
     """Pick ``count`` flat pixel indices per sample among pixels with GT, biased to depth edges
     and to pixels whose coarse depth is more than 2 intervals off.
 
-    Args: gt, edges (B, H, W); coarse_full (B, H, W) or None; interval (B,). Returns (B, count).
+    Args: gt, edges (B, H, W); coarse_full (B, H, W) or None; interval (B,); generator: a
+        CPU generator (the draw happens on the CPU, so a run gives the same rays on a GPU).
+    Returns (B, count) on the device of ``gt``.
     """
     B = gt.shape[0]
     valid = (gt > 0).reshape(B, -1).float()
@@ -63,9 +65,14 @@ def select_rays(
     w[empty] = 1.0
     n = w.shape[1]
     replace_ = count > int(valid.sum(1).min().item())
-    return torch.multinomial(
-        w, min(count, n) if not replace_ else count, replace_, generator=generator
+    # drawn on the generator's device (the CPU): the same rays on any training device
+    picked = torch.multinomial(
+        w.to(generator.device),
+        min(count, n) if not replace_ else count,
+        replace_,
+        generator=generator,
     )
+    return picked.to(w.device)
 
 
 def validation_rays(

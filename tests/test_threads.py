@@ -1,0 +1,72 @@
+"""Thread pools (raymvs_cli/threads.py): the OpenMP waiting policy set before torch loads, the
+thread count from --threads / OMP_NUM_THREADS."""
+
+import os
+import subprocess
+import sys
+
+import click
+import pytest
+import torch
+from click.testing import CliRunner
+
+from raymvs_cli.commands._config import threads_option
+from raymvs_cli.threads import colmap_threads, requested_threads
+
+PROBE = "import os, sys; {first}import raymvs_cli; print(os.environ.get('OMP_WAIT_POLICY'))"
+
+
+def _policy(env_policy: str | None, torch_first: bool = False) -> str:
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if env_policy is not None:
+        env["OMP_WAIT_POLICY"] = env_policy
+    code = PROBE.format(first="import torch; " if torch_first else "")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.strip()
+
+
+def test_importing_raymvs_makes_idle_threads_sleep_unless_the_user_chose():
+    assert _policy(None) == "PASSIVE"
+    assert _policy("ACTIVE") == "ACTIVE"  # the user's choice wins
+    assert _policy(None, torch_first=True) == "None"  # too late: the runtime has loaded
+
+
+def test_requested_threads_come_from_omp_num_threads(monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert requested_threads() is None and colmap_threads(-1) == -1
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert requested_threads() == 3 and colmap_threads(-1) == 3
+    assert colmap_threads(5) == 5  # an explicit setting wins
+    for bad in ("0", "x", ""):
+        monkeypatch.setenv("OMP_NUM_THREADS", bad)
+        assert requested_threads() is None
+
+
+def test_threads_option_sets_every_pool(monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    seen = {}
+
+    @click.command()
+    @threads_option
+    def command():
+        seen["torch"] = torch.get_num_threads()
+        seen["env"] = os.environ.get("OMP_NUM_THREADS")
+
+    before = torch.get_num_threads()
+    try:
+        result = CliRunner().invoke(command, ["--threads", "1"])
+        assert result.exit_code == 0, result.output
+        assert seen == {"torch": 1, "env": "1"}
+        result = CliRunner().invoke(command, ["--threads", "0"])
+        assert result.exit_code == 2 and "--threads" in result.output
+    finally:
+        torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("name", ["reconstruct", "depth", "train"])
+def test_commands_take_threads(name):
+    from raymvs_cli.cli import cli
+
+    result = CliRunner().invoke(cli, [name, "--help"])
+    assert result.exit_code == 0 and "--threads" in result.output
