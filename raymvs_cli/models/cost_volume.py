@@ -58,6 +58,10 @@ def hypothesis_interval(
     return ((dmax - dmin) / (num - 1)).expand_as(depth)
 
 
+PLANES_PER_CHUNK = 16
+"""Depth planes of a 160x128 volume computed at a time on the CPU (scaled by the volume's size)."""
+
+
 class CostVolume(nn.Module):
     """Variance of the views' warped features over the reference's depth planes.
 
@@ -74,9 +78,21 @@ class CostVolume(nn.Module):
     ) -> torch.Tensor:
         B, V, C, h, w = features.shape
         D = hypotheses.shape[1]
+        out = torch.empty(B, C, D, h, w, device=features.device, dtype=features.dtype)
+        # a few planes at a time, so that the warps and running sums of a chunk stay in the
+        # CPU's cache (the whole volume is ~60 MB at 640x512); per plane the same arithmetic
+        step = max(1, PLANES_PER_CHUNK * 160 * 128 // (h * w)) if features.is_cpu else D
+        for d0 in range(0, D, step):
+            d1 = min(D, d0 + step)
+            out[:, :, d0:d1] = self._variance(features, K, cam_from_world, hypotheses[:, d0:d1])
+        return out
+
+    @staticmethod
+    def _variance(features, K, cam_from_world, hypotheses) -> torch.Tensor:
+        B, V, C, h, w = features.shape
+        D = hypotheses.shape[1]
         ref = features[:, 0].unsqueeze(2).expand(B, C, D, h, w)
-        # running sums updated in place (the volumes are the stage's largest tensors; fresh
-        # ones per view cost more than the arithmetic); warps are 0 outside the source
+        # running sums updated in place; warps are 0 outside the source
         total = ref.clone()
         total_sq = ref.square()
         count = torch.ones(B, 1, D, h, w, device=features.device, dtype=features.dtype)
