@@ -34,7 +34,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from bench_depth import command_line, machine_info, make_console, write_json
+
+USER_ENV = dict(os.environ)
+"""The environment as given, before bench_depth imports this tree's raymvs_cli (whose import sets
+``OMP_WAIT_POLICY``): each side's processes start from it, so side A runs as its own code would."""
+
+from bench_depth import command_line, machine_info, make_console, write_json  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -82,7 +87,7 @@ def run_side(code_root: Path, script: Path, args: list[str], out: Path) -> dict[
     site = AB_DIR / "_site"
     site.mkdir(parents=True, exist_ok=True)
     (site / "sitecustomize.py").write_text(SITECUSTOMIZE)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), str(code_root), str(HERE)]))
+    env = dict(USER_ENV, PYTHONPATH=os.pathsep.join([str(site), str(code_root), str(HERE)]))
     probe = subprocess.run(
         [sys.executable, "-c", "import raymvs_cli; print(raymvs_cli.__file__)"],
         env=env,

@@ -29,9 +29,10 @@ cameras and depth range of its reference views ``--refs`` and their best ``--vie
 sources from ``pair.txt``, resized to each ``--sizes`` entry, instead of the plane (the gate and
 the NCC's acceptance depend on what the photos show).
 
-``--competitor N`` runs N single-threaded CPU-bound processes (a busy loop each) beside the
-measurement, from before the warm-up to the end: a user running other work during a
-reconstruction. ``--threads 0`` leaves the thread pools as raymvs sets them itself.
+``--competitor N`` runs N CPU-bound processes beside the measurement, from before the warm-up to
+the end: a user running other work during a reconstruction. ``--competitor-kind loop`` (default)
+is a single-threaded busy loop, ``torch`` another torch program with its own default thread
+pool. ``--threads 0`` leaves the thread pools as raymvs sets them itself.
 
 Reported per size: parameter count, median seconds per reference view and per stage, peak RSS
 of the subprocess (``ru_maxrss``, so sizes do not pollute each other).
@@ -279,13 +280,31 @@ def measure_size(
 
 
 # ---- the default preset's per-view call (--preset) -------------------------------------------
+COMPETITORS = {
+    "loop": "while True: pass",
+    # another torch program with its default thread pool (one thread per core) and OpenMP's
+    # default idle spin: small matrix products and elementwise work, as a training run would do
+    "torch": (
+        "import torch\na = torch.randn(256, 256)\nwhile True:\n    b = torch.relu(a @ a) + 1"
+    ),
+}
+"""What ``--competitor-kind`` runs beside the measurement."""
+
+
 @contextlib.contextmanager
-def competitors(n: int):
-    """``n`` single-threaded busy-loop processes for the duration of the block."""
+def competitors(n: int, kind: str = "loop"):
+    """``n`` CPU-bound processes (:data:`COMPETITORS`) for the duration of the block."""
+    # a program of the user's: OpenMP's defaults, not the settings raymvs makes for itself
+    drop = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "OMP_NUM_THREADS")
+    env = {k: v for k, v in os.environ.items() if k not in drop}
     procs = [
-        subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
+        subprocess.Popen(
+            [sys.executable, "-c", COMPETITORS[kind]], stdin=subprocess.DEVNULL, env=env
+        )
         for _ in range(n)
     ]
+    if n:
+        time.sleep(3.0)  # let them start (torch takes a second or two to import)
     try:
         yield
     finally:
@@ -369,7 +388,7 @@ def measure_preset(args: argparse.Namespace, width: int, height: int) -> dict[st
         inputs = [(imgs, K, T, DEPTH_RANGE)]
     rss_setup = max_rss_mib()
     runs, accepted = [], []
-    with competitors(args.competitor), torch.inference_mode():
+    with competitors(args.competitor, args.competitor_kind), torch.inference_mode():
         t0 = now()
         imgs, K, T, (lo, hi) = inputs[0]
         inference_out = staged_predict(model, imgs, K, T, lo, hi, options)  # warm-up
@@ -391,6 +410,7 @@ def measure_preset(args: argparse.Namespace, width: int, height: int) -> dict[st
         "scene": str(args.scene) if args.scene else None,
         "refs": refs,
         "competitor": args.competitor,
+        "competitor_kind": args.competitor_kind,
         "torch_threads": torch.get_num_threads(),
         "params": int(sum(p.numel() for p in model.parameters())),
         "weights": weights_info,
@@ -422,7 +442,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="with --preset (repeat)")
     ap.add_argument("--scene", type=Path, help="with --preset: MVSNet-layout scene folder")
     ap.add_argument("--refs", default="0,16,32", help="with --scene: reference views (0,16,32)")
-    ap.add_argument("--competitor", type=int, default=0, help="busy-loop processes beside it")
+    ap.add_argument("--competitor", type=int, default=0, help="CPU-bound processes beside it")
+    ap.add_argument(
+        "--competitor-kind", choices=list(COMPETITORS), default="loop", help="what they run"
+    )
     ap.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     ap.add_argument("--_child", help=argparse.SUPPRESS)  # WxH: measure one size, write JSON
     args = ap.parse_args(argv)
@@ -445,7 +468,8 @@ def run_child(args: argparse.Namespace, size: str) -> dict[str, Any]:
         cmd += ["--threads", str(args.threads), "--ray-chunk", str(args.ray_chunk)]
         cmd += ["--bf16"] if args.bf16 else []
         cmd += ["--weights", args.weights] if args.weights else []
-        cmd += ["--competitor", str(args.competitor), "--device", args.device]
+        cmd += ["--competitor", str(args.competitor), "--competitor-kind", args.competitor_kind]
+        cmd += ["--device", args.device]
         if args.preset:
             cmd += ["--preset", args.preset, "--refs", args.refs]
             cmd += [f"--set={kv}" for kv in args.set or []]
@@ -499,7 +523,11 @@ def main() -> None:
         f"RayMVSNet depth per reference view: {args.views} views, {args.device}, {threads}"
         + (", bf16 autocast" if args.bf16 else ", fp32")
         + (f", preset {args.preset} (predict_depth)" if args.preset else "")
-        + (f", {args.competitor} competing process(es)" if args.competitor else "")
+        + (
+            f", {args.competitor} competing {args.competitor_kind} process(es)"
+            if args.competitor
+            else ""
+        )
     )
     table = Table(title=title)
     stages = (
@@ -550,6 +578,7 @@ def main() -> None:
             "scene": str(args.scene) if args.scene else None,
             "refs": args.refs if args.scene else None,
             "competitor": args.competitor,
+            "competitor_kind": args.competitor_kind,
             "device": args.device,
             "depth_range_mm": list(DEPTH_RANGE),
             "baseline_mm": BASELINE,

@@ -9,9 +9,9 @@ Python API (see :mod:`raymvs_cli.api`)::
 
 The names below are imported on first use, so ``import raymvs_cli`` (and ``raymvs --help``)
 stays light: torch, OpenCV and pycolmap load only when a reconstruction needs them. Importing the
-package sets ``OMP_WAIT_POLICY=PASSIVE`` unless the variable is set or torch is already loaded
-(:mod:`raymvs_cli.threads`: torch's idle threads then sleep instead of spinning, so raymvs stays
-fast beside other CPU-bound work).
+package sets ``GOMP_SPINCOUNT=1000`` unless the user set it or ``OMP_WAIT_POLICY``, or torch is
+already loaded (:mod:`raymvs_cli.threads`: torch's idle threads then sleep after a short spin
+instead of a long one, so raymvs stays fast beside other CPU-bound work).
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from .threads import passive_wait
+from .threads import short_spin
 
-passive_wait()  # before torch loads: see raymvs_cli.threads
+short_spin()  # before torch loads: see raymvs_cli.threads
 
 __version__ = "0.1.0"
 

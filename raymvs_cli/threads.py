@@ -2,15 +2,18 @@
 
 Two settings decide how raymvs shares a machine with other work:
 
-1. The OpenMP waiting policy. torch's intra-op pool (GNU OpenMP on Linux) lets a thread that
-   finished its share of a parallel region spin for a while before it sleeps. Alone on the
-   machine that saves a wake-up; beside another CPU-bound process it burns the core the other
-   process (or the pool's own late thread) needs, and every one of the depth stage's tens of
-   thousands of small parallel regions waits for a descheduled thread: measured here, one
-   320x256 depth map took 19x its time alone beside a second torch process, 2.5x with
-   ``OMP_WAIT_POLICY=PASSIVE`` (threads sleep at once). The policy is read once, when the OpenMP
-   runtime loads with torch, so :func:`passive_wait` runs when ``raymvs_cli`` is imported -
-   before torch - unless the user set the variable (theirs wins) or torch was loaded first.
+1. How long an idle OpenMP thread spins. torch's intra-op pool (GNU OpenMP in the Linux builds)
+   lets a thread that finished its share of a parallel region spin for a while (300,000 turns
+   by default) before it sleeps. Alone on the machine that saves a wake-up; beside another
+   CPU-bound process it burns the core the other process (or the pool's own late thread) needs,
+   and every one of the depth stage's tens of thousands of small parallel regions waits for a
+   descheduled thread. Measured here (640x512, default preset, 2 threads, beside a second torch
+   program): 58x the time alone with the default spin, 2.0x with no spin at all
+   (``OMP_WAIT_POLICY=PASSIVE``, which costs ~10 % alone: every region starts with a
+   wake-up), 2.1x with a short spin of ``GOMP_SPINCOUNT=1000`` turns, which costs nothing
+   measurable alone (benchmarks/RESULTS.md, session 15). The runtime reads the setting once, when
+   it loads with torch, so :func:`short_spin` runs when ``raymvs_cli`` is imported - before
+   torch - unless the user chose a policy or a spin count (theirs win) or torch was loaded first.
 2. The thread count: torch's default (the usable cores), ``OMP_NUM_THREADS`` when the user sets
    it, or ``--threads N`` (:func:`use_threads`), for torch, OpenCV and COLMAP alike.
 """
@@ -20,15 +23,19 @@ from __future__ import annotations
 import os
 import sys
 
-WAIT_POLICY = "PASSIVE"
+SPIN_COUNT = "1000"
+"""``GOMP_SPINCOUNT``: turns an idle thread spins before it sleeps (GNU OpenMP default 300,000)."""
 
 
-def passive_wait() -> bool:
-    """Set ``OMP_WAIT_POLICY=PASSIVE`` for this process if the user has not chosen a policy and
-    the OpenMP runtime has not loaded yet (torch not imported). Returns whether it is in effect."""
-    if "OMP_WAIT_POLICY" not in os.environ and "torch" not in sys.modules:
-        os.environ["OMP_WAIT_POLICY"] = WAIT_POLICY
-    return os.environ.get("OMP_WAIT_POLICY", "").upper() == WAIT_POLICY
+def short_spin() -> bool:
+    """Set ``GOMP_SPINCOUNT`` to :data:`SPIN_COUNT` for this process if the user set neither it nor
+    ``OMP_WAIT_POLICY`` and the OpenMP runtime has not loaded yet (torch not imported). Returns
+    whether raymvs's setting is in effect."""
+    if "torch" in sys.modules:
+        return False
+    if "GOMP_SPINCOUNT" not in os.environ and "OMP_WAIT_POLICY" not in os.environ:
+        os.environ["GOMP_SPINCOUNT"] = SPIN_COUNT
+    return os.environ.get("GOMP_SPINCOUNT") == SPIN_COUNT
 
 
 def requested_threads() -> int | None:

@@ -13,23 +13,23 @@ from click.testing import CliRunner
 from raymvs_cli.commands._config import threads_option
 from raymvs_cli.threads import colmap_threads, requested_threads
 
-PROBE = "import os, sys; {first}import raymvs_cli; print(os.environ.get('OMP_WAIT_POLICY'))"
+PROBE = "import os, sys; {first}import raymvs_cli; print(os.environ.get('GOMP_SPINCOUNT'))"
 
 
-def _policy(env_policy: str | None, torch_first: bool = False) -> str:
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    if env_policy is not None:
-        env["OMP_WAIT_POLICY"] = env_policy
+def _spin(env_set: dict[str, str], torch_first: bool = False) -> str:
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    env.update(env_set)
     code = PROBE.format(first="import torch; " if torch_first else "")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     return out.stdout.strip()
 
 
-def test_importing_raymvs_makes_idle_threads_sleep_unless_the_user_chose():
-    assert _policy(None) == "PASSIVE"
-    assert _policy("ACTIVE") == "ACTIVE"  # the user's choice wins
-    assert _policy(None, torch_first=True) == "None"  # too late: the runtime has loaded
+def test_importing_raymvs_shortens_the_idle_spin_unless_the_user_chose():
+    assert _spin({}) == "1000"
+    assert _spin({"GOMP_SPINCOUNT": "50"}) == "50"  # the user's choice wins
+    assert _spin({"OMP_WAIT_POLICY": "ACTIVE"}) == "None"  # a chosen policy is left alone
+    assert _spin({}, torch_first=True) == "None"  # too late: the runtime has loaded
 
 
 def test_requested_threads_come_from_omp_num_threads(monkeypatch):
