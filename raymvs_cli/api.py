@@ -106,6 +106,9 @@ def reconstruct(
     masks: _PathLike | None = None,
     fps: float = 2.0,
     max_frames: int = 200,
+    executor: str = "local",
+    ray_address: str | None = None,
+    cpus_per_task: int = 1,
 ) -> RunSummary:
     """Photos -> fused coloured point cloud ``out_ply``, as ``raymvs reconstruct`` does.
 
@@ -128,6 +131,11 @@ def reconstruct(
             ``progress(task, done, total)``.
         masks: folder of one mask per photo (as ``--masks``).
         fps, max_frames: with a video as ``images``: frames kept per second, at most so many.
+        executor: ``"local"`` (this process) or ``"ray"`` (one task per view on a Ray
+            cluster, the extra ``raymvs[ray]``; see :mod:`raymvs_cli.distributed`).
+        ray_address: with ``"ray"``: the cluster (None: ``RAY_ADDRESS``, else a local Ray
+            started for the run; a Ray already initialised in this process is used).
+        cpus_per_task: with ``"ray"`` on CPUs: CPUs (torch threads) per depth worker.
     Returns:
         the run's summary (points, views fused, timings, paths, the configuration used).
     Raises:
@@ -154,6 +162,10 @@ def reconstruct(
         raise ValueError("images is needed (a photo folder), unless mvsnet_scene is given")
     if device not in ("auto", "cpu", "cuda"):
         raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {device!r}")
+    if executor not in ("local", "ray"):
+        raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")
+    if not isinstance(cpus_per_task, int) or cpus_per_task < 1:
+        raise ValueError(f"cpus_per_task must be a positive int, got {cpus_per_task!r}")
     run_config = resolve_config(config, settings)
     work = _optional_path(work_dir, "work_dir")
     if work is None:
@@ -169,6 +181,9 @@ def reconstruct(
         masks_dir=_optional_path(masks, "masks"),
         fps=float(fps),
         max_frames=int(max_frames),
+        executor=executor,
+        ray_address=None if ray_address is None else str(ray_address),
+        cpus_per_task=cpus_per_task,
     )
     if display is None:
         return pipeline.reconstruct(images_dir, out, work, run_config, **kwargs)

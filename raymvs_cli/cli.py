@@ -15,6 +15,7 @@ import importlib
 import sys
 
 import click
+from rich.markup import escape
 
 from . import __version__
 from .console import console, setup_logging
@@ -124,12 +125,12 @@ def main(argv: list[str] | None = None) -> None:
     except RaymvsError as exc:
         if _state["debug"]:
             raise
-        console.print(f"[red]error:[/] {exc}", markup=True, highlight=False, soft_wrap=True)
+        console.print(f"[red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         sys.exit(1)
     except OSError as exc:
         if _state["debug"] or exc.errno not in (errno.ENOSPC, errno.EDQUOT):
             _unexpected(exc)
-        where = f"{exc.filename}: " if exc.filename else ""
+        where = escape(f"{exc.filename}: ") if exc.filename else ""
         console.print(
             f"[red]error:[/] {where}no space left on the device ({exc.strerror}); finished work "
             "is kept: free some space and rerun the command to resume",
@@ -145,7 +146,8 @@ def _unexpected(exc: Exception) -> None:
     if _state["debug"]:
         raise exc
     console.print(
-        f"[red]error:[/] {type(exc).__name__}: {exc} (rerun with --debug for the traceback)",
+        f"[red]error:[/] {type(exc).__name__}: {escape(str(exc))} (rerun with --debug for the "
+        "traceback)",
         highlight=False,
         soft_wrap=True,
     )

@@ -3,8 +3,10 @@
 :func:`infer_view` is a pure function of (reference view, source views, predictor, device): it
 resizes the photos so the long side is at most ``max_size`` (sources to the reference's network
 size, K adjusted exactly by :meth:`View.resized`), calls the predictor and returns its maps. A
-distributed engine can run it per view. :func:`run_depth` loops over the views, skipping those
-already on disk (resumable), and writes per view into ``depth_dir``::
+distributed engine can run it per view. :func:`compute_view` is one reference view's whole stage
+(infer, mask, write the maps and the cache record), the unit of work of every executor
+(:mod:`raymvs_cli.executors`); :func:`run_depth` loops over the views, skipping those already on
+disk (:func:`is_cached`, resumable), and writes per view into ``depth_dir``::
 
     {name}.pfm         depth (H, W) at the network resolution, float32
     {name}_conf.pfm    confidence in [0, 1]
@@ -222,7 +224,10 @@ def _record_path(depth_dir: Path, name: str) -> Path:
     return depth_dir / f"{name}.json"
 
 
-def _cached(depth_dir: Path, view: View, record: dict[str, Any]) -> bool:
+def is_cached(depth_dir: Path, view: View, record: dict[str, Any]) -> bool:
+    """Whether ``depth_dir`` holds the depth map of ``view`` made from the inputs of ``record``
+    (:func:`cache_record`): depth, confidence and record present, the record equal, the depth
+    map of the recorded size."""
     depth_pfm, conf_pfm = depth_paths(depth_dir, view.name)
     rec = _record_path(depth_dir, view.name)
     if not (depth_pfm.is_file() and conf_pfm.is_file() and rec.is_file()):
@@ -235,6 +240,67 @@ def _cached(depth_dir: Path, view: View, record: dict[str, Any]) -> bool:
         return False
     w, h = record["size"]
     return shape == (h, w)
+
+
+def view_mask(view: View, mask_file: str | os.PathLike | None) -> np.ndarray | None:
+    """The (height, width) bool mask of ``view`` read from ``mask_file`` (None: no mask).
+
+    Raises:
+        RaymvsError: unreadable mask, or not of the view's size.
+    """
+    if mask_file is None:
+        return None
+    mask = read_mask(mask_file)
+    if mask.shape != (view.height, view.width):
+        raise RaymvsError(
+            f"{mask_file}: mask is {mask.shape[1]}x{mask.shape[0]} but view "
+            f"{view.name} is {view.width}x{view.height}"
+        )
+    return mask
+
+
+def view_record(
+    view: View,
+    srcs: Sequence[View],
+    config: DepthConfig,
+    fingerprint: dict[str, Any] | None,
+    mask_file: str | os.PathLike | None = None,
+) -> dict[str, Any]:
+    """:func:`cache_record` of ``view`` (its mask, if any, read from ``mask_file``): the
+    identity under which its depth map is cached, the same for every executor."""
+    mask = view_mask(view, mask_file)
+    digest = None if mask is None else mask_digest(mask)
+    return cache_record(view, srcs, config.max_size, fingerprint, digest)
+
+
+def compute_view(
+    view: View,
+    srcs: Sequence[View],
+    predictor: Predictor,
+    depth_dir: str | os.PathLike,
+    config: DepthConfig,
+    record: dict[str, Any],
+    device: str = "cpu",
+    mask: np.ndarray | None = None,
+) -> float:
+    """Infer the depth of ``view`` from ``srcs`` (:func:`infer_view`) and write it to
+    ``depth_dir`` (:func:`write_maps`, depth PFM last, then the cache ``record``), all
+    atomically; with ``mask`` ((height, width) bool at the view's size, :func:`view_mask`) no
+    depth outside it. One reference view's whole depth stage, as every executor runs it.
+
+    Returns:
+        the seconds it took.
+    """
+    depth_dir = Path(depth_dir)
+    t0 = time.perf_counter()
+    _record_path(depth_dir, view.name).unlink(missing_ok=True)
+    maps = infer_view(view, srcs, predictor, device, config.max_size)
+    if mask is not None:
+        h, w = maps["depth"].shape
+        maps = mask_maps(maps, resize_mask(mask, w, h))
+    write_maps(depth_dir, view.name, depth_view(view, maps["depth"]), maps, config.save_png)
+    atomic_write_text(_record_path(depth_dir, view.name), json.dumps(record, indent=1))
+    return time.perf_counter() - t0
 
 
 @dataclass
@@ -296,30 +362,18 @@ def run_depth(
             progress(task, i + 1, len(views))
             continue
         src_views = [views[j] for j in srcs]
-        mask = None
-        if masks and view.name in masks:
-            mask = read_mask(masks[view.name])
-            if mask.shape != (view.height, view.width):
-                raise RaymvsError(
-                    f"{masks[view.name]}: mask is {mask.shape[1]}x{mask.shape[0]} but view "
-                    f"{view.name} is {view.width}x{view.height}"
-                )
+        mask = view_mask(view, masks.get(view.name) if masks else None)
         digest = None if mask is None else mask_digest(mask)
         record = cache_record(view, src_views, config.max_size, fingerprint, digest)
-        if not overwrite and _cached(depth_dir, view, record):
+        if not overwrite and is_cached(depth_dir, view, record):
             stats.cached.append(view.name)
         else:
-            t0 = time.perf_counter()
-            _record_path(depth_dir, view.name).unlink(missing_ok=True)
-            maps = infer_view(view, src_views, predictor, device, config.max_size)
-            if mask is not None:
-                h, w = maps["depth"].shape
-                maps = mask_maps(maps, resize_mask(mask, w, h))
-            write_maps(depth_dir, view.name, depth_view(view, maps["depth"]), maps, config.save_png)
-            atomic_write_text(_record_path(depth_dir, view.name), json.dumps(record, indent=1))
-            stats.seconds[view.name] = time.perf_counter() - t0
+            seconds = compute_view(
+                view, src_views, predictor, depth_dir, config, record, device, mask
+            )
+            stats.seconds[view.name] = seconds
             stats.computed.append(view.name)
-            log.debug("depth %s: %.2f s", view.name, stats.seconds[view.name])
+            log.debug("depth %s: %.2f s", view.name, seconds)
         progress(task, i + 1, len(views))
     if stats.cached:
         log.info("depth: %d view(s) reused from %s", len(stats.cached), depth_dir)

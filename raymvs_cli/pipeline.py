@@ -33,7 +33,6 @@ import os
 import tempfile
 import time
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -43,13 +42,13 @@ import cv2
 import numpy as np
 
 from .config import ReconstructConfig
-from .depth import Predictor, load_depth, network_size, run_depth
+from .depth import Predictor
 from .depth_range import with_depth_ranges
 from .errors import RaymvsError
-from .filtering import filter_view, mask_to_rgb
-from .fusion import depth_to_points, fuse_views
+from .executors import EXECUTORS, LocalExecutor, ViewWork, supplied_predictor
+from .fusion import fuse_views
 from .io.atomic import atomic_write_text
-from .io.images import IMAGE_EXTENSIONS, list_images, read_image, write_image
+from .io.images import IMAGE_EXTENSIONS, list_images
 from .io.lock import folder_lock
 from .io.mvsnet import write_pair
 from .masks import VIEW_MASKS, check_masks, view_masks_of_photos
@@ -433,6 +432,9 @@ def reconstruct(
     masks_dir: str | os.PathLike | None = None,
     fps: float = 2.0,
     max_frames: int = 200,
+    executor: str = "local",
+    ray_address: str | None = None,
+    cpus_per_task: int = 1,
 ) -> RunSummary:
     """Photos (or cameras) -> fused coloured point cloud ``out_ply``.
 
@@ -453,12 +455,20 @@ def reconstruct(
         masks_dir: one mask per photo (:mod:`raymvs_cli.masks`): masked pixels get no SfM
             features and no depth, so they are never fused.
         fps, max_frames: frames taken from a video (:func:`raymvs_cli.video.extract_frames`).
+        executor: where the per-view depth and filter tasks run (:mod:`raymvs_cli.executors`):
+            "local" (this process) or "ray" (a Ray cluster, the extra ``raymvs[ray]``; the
+            work folder must be on storage every node sees).
+        ray_address: with "ray": the cluster to join (None: ``RAY_ADDRESS``, else a Ray
+            instance started for the run on this machine; an initialised Ray is used as is).
+        cpus_per_task: with "ray": CPUs per depth worker (its torch threads) on a cluster
+            without GPUs.
     Raises:
-        RaymvsError: bad input (bad masks included) or unwritable output (checked before the
-            long work).
+        RaymvsError: bad input (bad masks included), unwritable output or an executor that
+            cannot run (checked before the long work).
     """
     from .video import MIN_FRAMES, check_video, is_video
 
+    runner = make_executor(executor, ray_address, cpus_per_task)
     out_ply, work_dir = Path(out_ply), Path(work_dir)
     check_writable(out_ply, "output point cloud")
     check_writable(work_dir, "work folder", is_dir=True)
@@ -502,7 +512,23 @@ def reconstruct(
             photo_masks,
             masks_dir,
             (video, fps, max_frames),
+            runner,
         )
+
+
+def make_executor(name: str, ray_address: str | None = None, cpus_per_task: int = 1):
+    """The executor called ``name`` (see :data:`raymvs_cli.executors.EXECUTORS`).
+
+    Raises:
+        RaymvsError: an unknown name, or "ray" without Ray installed (the extra's name).
+    """
+    if name == "local":
+        return LocalExecutor()
+    if name == "ray":
+        from .distributed import RayExecutor
+
+        return RayExecutor(ray_address, cpus_per_task)
+    raise RaymvsError(f"unknown executor {name!r}; expected one of {', '.join(EXECUTORS)}")
 
 
 def _reconstruct(
@@ -520,16 +546,33 @@ def _reconstruct(
     photo_masks: dict[str, Path] | None = None,
     masks_dir=None,
     clip: tuple[Path | None, float, int] = (None, 2.0, 200),
+    runner=None,
 ) -> RunSummary:
     """:func:`reconstruct` with the work folder locked."""
     timer = _Timer()
     video, fps, max_frames = clip
-    dev = resolve_device(device)
+    runner = LocalExecutor() if runner is None else runner
+    local = isinstance(runner, LocalExecutor)
+    # SfM runs here; the depth tasks run here too, or on a cluster's workers, which choose
+    # their device from the request (a GPU on the workers, none here: "cuda" is theirs)
+    dev = resolve_device(device if local or device != "cuda" else "auto")
+    task_device = dev if local else device
     fingerprint: dict[str, Any] = {"predictor": "supplied by the caller"}
-    if predictor is None:
-        with timer("load weights"):
-            options = predictor_options(config)
-            predictor = default_predictor(weights, dev, **options)
+    if predictor is not None:
+        make_predictor = functools.partial(supplied_predictor, predictor)
+    else:
+        options = predictor_options(config)
+        if local:
+            with timer("load weights"):
+                predictor = default_predictor(weights, dev, **options)
+            make_predictor = functools.partial(supplied_predictor, predictor)
+        else:  # each worker loads the weights once; a bad file is an error before any work
+            from .weights import read_weights_file
+
+            if weights is not None:
+                read_weights_file(weights)
+                weights = Path(weights).resolve()  # the workers' current folder is not ours
+            make_predictor = functools.partial(default_predictor, weights, **options)
         fingerprint = {"weights_sha256": weights_digest(weights), **options}
     work_dir.mkdir(parents=True, exist_ok=True)
     sfm_inputs = None
@@ -561,24 +604,19 @@ def _reconstruct(
         i: [j for j, _ in p[: config.view_selection.num_src]] for i, p in prepared.pairs.items()
     }
     checks = {i: [j for j, _ in p[: ranked_neighbours(config)]] for i, p in prepared.pairs.items()}
-    depth_dir = work_dir / "depth"
-    with timer("depth"):
-        stats = run_depth(
-            views,
-            sources,
-            predictor,
-            depth_dir,
-            config.depth,
-            dev,
-            overwrite,
-            progress,
-            fingerprint,
-            prepared.masks or None,
-        )
-    with_depth = {v.name for v in views} - set(stats.skipped)
-    points_per_view, clouds = _filter_and_lift(
-        views, sources, checks, with_depth, depth_dir, work_dir / "masks", config, timer, progress
+    work = ViewWork(
+        views,
+        sources,
+        checks,
+        work_dir / "depth",
+        work_dir / "masks",
+        config,
+        fingerprint,
+        prepared.masks or None,
+        overwrite,
     )
+    result = runner.run(work, make_predictor, task_device, progress, timer)
+    stats, points_per_view, clouds = result.stats, result.points_per_view, result.clouds
     with timer("fusion"):
         n_points = fuse_views(clouds, out_ply, config.fusion)
     log.info("wrote %s: %d points from %d views", out_ply, n_points, len(clouds))
@@ -675,51 +713,3 @@ def _report(work_dir, prepared, images_dir, points_per_view, cloud_ply, lines) -
     except (RaymvsError, ValueError, cv2.error) as exc:
         log.warning("no report.png: %s", exc)
         return None
-
-
-def _filter_and_lift(
-    views, sources, checks, with_depth, depth_dir, mask_dir, config, timer, progress
-):
-    """Filter every depth map against its checking views and lift the kept pixels to points;
-    a pixel needs min(min_consistent, number of depth sources) agreeing views."""
-    depth_views = [
-        v.resized(*network_size(v.width, v.height, config.depth.max_size)) for v in views
-    ]
-    loader = functools.lru_cache(maxsize=2 * ranked_neighbours(config) + 4)(
-        lambda i: load_depth(depth_dir, views[i].name)
-    )
-    points_per_view: dict[str, int] = {}
-    clouds = []
-    todo = [i for i, v in enumerate(views) if v.name in with_depth]
-    task = "filtering + fusion"
-    progress(task, 0, len(todo))
-    # each photo (the colours) is decoded in a thread while the view before it is filtered
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        photo = pool.submit(read_image, views[todo[0]].image_path) if todo else None
-        for k, i in enumerate(todo):
-            current = photo
-            if k + 1 < len(todo):
-                photo = pool.submit(read_image, views[todo[k + 1]].image_path)
-            ref = depth_views[i]
-            srcs = [j for j in checks.get(i, []) if views[j].name in with_depth]
-            n_sources = sum(views[j].name in with_depth for j in sources.get(i, []))
-            required = min(config.filter.min_consistent, max(n_sources, 1))
-            with timer("filter"):
-                filtered = filter_view(i, depth_views, srcs, loader, config.filter, required)
-            write_image(mask_dir / f"{ref.name}_mask.png", mask_to_rgb(filtered.mask))
-            with timer("fusion"):
-                image = current.result()
-                if image.shape[:2] != (ref.height, ref.width):
-                    image = cv2.resize(image, (ref.width, ref.height), interpolation=cv2.INTER_AREA)
-                cloud = depth_to_points(
-                    filtered.depth,
-                    filtered.mask,
-                    image,
-                    ref.K,
-                    ref.cam_from_world,
-                    normals=config.fusion.normals,
-                )
-            points_per_view[ref.name] = len(cloud)
-            clouds.append(cloud)
-            progress(task, k + 1, len(todo))
-    return points_per_view, clouds

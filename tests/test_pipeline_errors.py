@@ -77,6 +77,11 @@ def test_missing_and_empty_folders(tmp_path, capsys, fake_weights):
     )
     assert_one_line_error(code, err, "empty", "no images found")
     assert not (tmp_path / "o.ply").exists()
+    # brackets in a message are text, not console markup
+    code, _, err = run_cli(
+        ["reconstruct", str(tmp_path / "a[red]"), str(tmp_path / "o.ply")], capsys
+    )
+    assert_one_line_error(code, err, "a[red]", "image folder not found")
 
 
 def test_too_few_images(tmp_path, capsys, fake_weights):

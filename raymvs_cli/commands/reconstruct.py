@@ -70,6 +70,27 @@ def default_work_dir(out_ply: Path) -> Path:
     type=click.IntRange(3),
     help="IMAGES is a video: keep at most this many frames, evenly spread (default 200).",
 )
+@click.option(
+    "--executor",
+    type=click.Choice(["local", "ray"]),
+    default="local",
+    show_default=True,
+    help="Where the per-view depth and filter tasks run: this process, or a Ray cluster "
+    "(pip install 'raymvs[ray]'; the work folder must be on storage all nodes share).",
+)
+@click.option(
+    "--ray-address",
+    metavar="ADDR",
+    help="With --executor ray: the cluster to join (default: $RAY_ADDRESS, else a Ray "
+    "instance started for the run on this machine).",
+)
+@click.option(
+    "--cpus-per-task",
+    type=click.IntRange(1),
+    default=1,
+    show_default=True,
+    help="With --executor ray on CPUs: CPUs (torch threads) per depth worker.",
+)
 def command(
     paths: tuple[str, ...],
     work: Path | None,
@@ -86,6 +107,9 @@ def command(
     masks_dir: Path | None,
     fps: float | None,
     max_frames: int | None,
+    executor: str,
+    ray_address: str | None,
+    cpus_per_task: int,
 ) -> None:
     """Reconstruct a coloured point cloud OUT.ply from the photos in IMAGES.
 
@@ -93,7 +117,8 @@ def command(
     keeps the geometrically consistent depths and fuses them. Finished steps are cached in the
     work folder: rerunning after an interruption resumes. IMAGES may be a video (.mp4, .mov,
     ...): its sharpest frames (--fps per second, at most --max-frames) become the photos.
-    Every run writes a contact sheet, WORK/report.png.
+    Every run writes a contact sheet, WORK/report.png. With --executor ray the depth maps and
+    the filtering run as one task per photo on a Ray cluster.
     """
     from ..pipeline import reconstruct
 
@@ -116,6 +141,8 @@ def command(
     clip = images is not None and is_video(images)
     if (fps is not None or max_frames is not None) and not clip:
         raise click.UsageError("--fps and --max-frames apply to a video (IMAGES is a video file)")
+    if executor != "ray" and ray_address is not None:
+        raise click.UsageError("--ray-address applies to --executor ray")
     config = build_config(preset_name, settings, max_size=max_size, num_src=num_src)
     if mesh_out is not None:
         from .mesh import check_mesh_output
@@ -138,6 +165,9 @@ def command(
             masks_dir=masks_dir,
             fps=2.0 if fps is None else fps,
             max_frames=200 if max_frames is None else max_frames,
+            executor=executor,
+            ray_address=ray_address,
+            cpus_per_task=cpus_per_task,
         )
 
     table = Table(title="raymvs reconstruct", show_header=False)
