@@ -19,7 +19,7 @@ Steps:
    all runs to ``--out`` (default ``benchmarks/results/ab_<script>.json``).
 
 Only the benchmark scripts of this folder are supported (their JSON has ``rows[*].median_s``
-or ``timings_s``).
+or ``run.timings_s``).
 """
 
 from __future__ import annotations
@@ -112,12 +112,13 @@ def stage_times(result: dict[str, Any]) -> list[tuple[str, dict[str, float]]]:
             for r in result["rows"]
             if "median_s" in r
         ]
-    if "timings_s" in result:
-        times = dict(result["timings_s"])
-        times["total"] = result.get("total_s", sum(times.values()))
-        times["depth per view"] = result.get("depth_s_per_view", float("nan"))
-        return [(Path(result.get("scene", "run")).name, times)]
-    raise SystemExit("the benchmark's JSON has neither rows[*].median_s nor timings_s")
+    run = result.get("run", result)  # bench_pipeline: {"run": {"timings_s": ...}}
+    if "timings_s" in run:
+        times = dict(run["timings_s"])
+        times["total"] = run.get("total_s", sum(times.values()))
+        times["depth per view"] = run.get("depth_s_per_view", float("nan"))
+        return [(Path(run.get("scene", "run")).name, times)]
+    raise SystemExit("the benchmark's JSON has neither rows[*].median_s nor (run.)timings_s")
 
 
 def main() -> None:
