@@ -101,9 +101,10 @@ def estimate_depth_ranges(
         RaymvsError: no view has any sparse point in front of it.
     """
     ranges: list[tuple[float, float] | None] = []
+    seen = points.points_by_view(len(views))
     for i, view in enumerate(views):
         z_all, inside = _camera_depths(view, points.xyz)
-        observed = z_all[points.points_of_view(i)]
+        observed = z_all[seen[i]]
         observed = observed[observed > 0]
         candidates = (
             ("observed points", observed),

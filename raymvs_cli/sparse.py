@@ -74,6 +74,15 @@ class SparsePoints:
         """(n,) indices of the points observed by ``view``."""
         return np.unique(self.obs_point[self.obs_view == view])
 
+    def points_by_view(self, num_views: int) -> list[np.ndarray]:
+        """``[points_of_view(i) for i in range(num_views)]`` from one sort of the observations
+        (linear in the observations overall, where the calls one by one scan them all per
+        view)."""
+        order = np.lexsort((self.obs_point, self.obs_view))
+        views, points = self.obs_view[order], self.obs_point[order]
+        bounds = np.searchsorted(views, np.arange(num_views + 1))
+        return [np.unique(points[bounds[i] : bounds[i + 1]]) for i in range(num_views)]
+
     def track(self, point: int) -> np.ndarray:
         """(k,) view indices observing ``point``."""
         return self.obs_view[self.obs_point == point]

@@ -122,3 +122,12 @@ def test_no_points_at_all_is_an_error():
     views = [View("a", None, K, np.eye(4), 100, 100)]
     with pytest.raises(RaymvsError, match="depth range"):
         estimate_depth_ranges(views, SparsePoints.empty(), CFG)
+
+
+def test_points_by_view_is_points_of_view_for_every_view():
+    rng = np.random.default_rng(0)
+    sp = SparsePoints(rng.random((50, 3)), rng.integers(0, 50, 400), rng.integers(0, 6, 400))
+    grouped = sp.points_by_view(8)  # views 6 and 7 observe nothing
+    assert len(grouped) == 8 and grouped[6].size == 0 and grouped[7].size == 0
+    for i in range(8):
+        np.testing.assert_array_equal(grouped[i], sp.points_of_view(i))
