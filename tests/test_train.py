@@ -503,3 +503,16 @@ def test_shipped_default_weights_load_strictly_and_run():
     assert torch.isfinite(out["depth"]).all()
     assert (out["depth"] >= out["ray_start"] - 1e-4).all()
     assert (out["depth"] <= out["ray_end"] + 1e-4).all()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a GPU")
+def test_train_on_a_missing_gpu_fails_before_any_work(tmp_path, capsys):
+    from raymvs_cli.cli import main
+
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--generate", "2", "--device", "cuda", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert exc.value.code == 1
+    assert "no CUDA GPU" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()  # nothing rendered, nothing written

@@ -170,6 +170,9 @@ def command(
             model_cfg = model_cfg.with_settings(model_options)
         except ValueError as exc:
             raise RaymvsError(str(exc)) from None
+        from ..weights import resolve_device
+
+        resolve_device(train_cfg.device)  # no GPU for --device cuda: say so before any work
         out_dir = Path(out_dir or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
         data_root = data_root or (Path(data_cfg["root"]) if "root" in data_cfg else None)
         layout = "dtu" if dataset == "dtu" else "mvsnet"
