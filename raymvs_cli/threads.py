@@ -10,8 +10,8 @@ Two settings decide how raymvs shares a machine with other work:
    descheduled thread. Measured here (640x512, default preset, 2 threads, beside a second torch
    program): 58x the time alone with the default spin, 2.0x with no spin at all
    (``OMP_WAIT_POLICY=PASSIVE``, which costs ~10 % alone: every region starts with a
-   wake-up), 2.1x with a short spin of ``GOMP_SPINCOUNT=1000`` turns, which costs nothing
-   measurable alone (benchmarks/RESULTS.md, session 15). The runtime reads the setting once, when
+   wake-up), 2.1x with a short spin of ``GOMP_SPINCOUNT=1000`` turns, which cost ~3 % alone (2.86
+   against 2.78 s; benchmarks/RESULTS.md, session 15). The runtime reads the setting once, when
    it loads with torch, so :func:`short_spin` runs when ``raymvs_cli`` is imported - before
    torch - unless the user chose a policy or a spin count (theirs win) or torch was loaded first.
 2. The thread count: torch's default (the usable cores), ``OMP_NUM_THREADS`` when the user sets
