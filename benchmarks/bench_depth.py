@@ -155,6 +155,19 @@ def now() -> float:
     return time.perf_counter()
 
 
+def timed(spent: dict[str, float], stage: str, fn):
+    """``fn`` wrapped to add the seconds of each call to ``spent[stage]``."""
+
+    def run(*args, **kwargs):
+        t = now()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            spent[stage] += now() - t
+
+    return run
+
+
 def staged_forward(model, images, K, cam_from_world, depth_min, depth_max, ray_chunk: int):
     """``predict_full_image`` for all pixels (no gate, stride 1), timed by stage: the model's
     ``extract_features`` and ``coarse_stage`` calls are timed where they run, the ray stage is
@@ -167,19 +180,8 @@ def staged_forward(model, images, K, cam_from_world, depth_min, depth_max, ray_c
     from raymvs_cli.models.sparse_rays import predict_full_image
 
     spent = {"features": 0.0, "coarse": 0.0}
-
-    def timed(stage, method):
-        def run(*args, **kwargs):
-            t = now()
-            try:
-                return method(*args, **kwargs)
-            finally:
-                spent[stage] += now() - t
-
-        return run
-
-    model.extract_features = timed("features", model.extract_features)
-    model.coarse_stage = timed("coarse", model.coarse_stage)
+    model.extract_features = timed(spent, "features", model.extract_features)
+    model.coarse_stage = timed(spent, "coarse", model.coarse_stage)
     try:
         t0 = now()
         maps = predict_full_image(
@@ -338,22 +340,11 @@ def staged_predict(model, images, K, cam_from_world, depth_min, depth_max, optio
     import raymvs_cli.inference as inference
 
     spent = {"features": 0.0, "coarse": 0.0, "ray": 0.0, "ncc": 0.0}
-
-    def timed(stage, fn):
-        def run(*args, **kwargs):
-            t = now()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                spent[stage] += now() - t
-
-        return run
-
-    model.extract_features = timed("features", model.extract_features)
-    model.coarse_stage = timed("coarse", model.coarse_stage)
-    model.ray_stage = timed("ray", model.ray_stage)
+    model.extract_features = timed(spent, "features", model.extract_features)
+    model.coarse_stage = timed(spent, "coarse", model.coarse_stage)
+    model.ray_stage = timed(spent, "ray", model.ray_stage)
     ncc = inference.ncc_refine
-    inference.ncc_refine = timed("ncc", ncc)
+    inference.ncc_refine = timed(spent, "ncc", ncc)
     try:
         t0 = now()
         out = inference.predict_depth(
