@@ -78,11 +78,15 @@ DEPTH_KEYS = {"coarse": "coarse_depth", "final": "depth", "sdf": "depth_sdf"}
 
 
 def depth_keys(maps: dict[str, Any]) -> dict[str, str]:
-    """Metric name -> map key of ``predict_depth``'s output: DEPTH_KEYS, and with the NCC
-    refinement "final" = the network's depth and "photo" = the refined one."""
-    if "depth_network" not in maps:
-        return DEPTH_KEYS
-    return {**DEPTH_KEYS, "final": "depth_network", "photo": "depth"}
+    """Metric name -> map key of ``predict_depth``'s output: DEPTH_KEYS; with the NCC
+    refinement "final" = the network's depth and "photo" = the refined one; with weights that
+    have the photo search also "field" = the ray field's depth before its gate."""
+    keys = dict(DEPTH_KEYS)
+    if "depth_network" in maps:
+        keys.update(final="depth_network", photo="depth")
+    if "depth_field" in maps:
+        keys["field"] = "depth_field"
+    return keys
 
 
 # options whose default differs in --quick smoke mode: name -> (default, quick default)

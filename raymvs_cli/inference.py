@@ -32,6 +32,10 @@ OUTPUT_KEYS = {
     "depth_network": "depth_network",
     "ncc_score": "ncc_score",
     "ncc_refined": "ncc_refined",
+    "depth_field": "depth_field",
+    "depth_photo": "depth_photo",
+    "photo_gate": "photo_gate",
+    "photo_score": "photo_score",
 }
 """Name in :func:`predict_depth`'s result -> key of the model's output."""
 
@@ -89,7 +93,9 @@ def predict_depth(
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
     "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W); with the NCC refinement
     also "depth_network" (the depth before refinement), "ncc_score" (best NCC) and
-    "ncc_refined" (bool, where the refined depth was taken).
+    "ncc_refined" (bool, where the refined depth was taken); with weights that have the photo
+    search (``ModelConfig.photo_search``) "depth_field" (the ray field's own depth),
+    "depth_photo", "photo_score" and "photo_gate" (models/photo_search.py).
     """
     model.eval()
     dev = torch.device(device) if device is not None else next(model.parameters()).device

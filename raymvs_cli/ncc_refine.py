@@ -30,9 +30,15 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import torch
-import torch.nn.functional as F
 
 from .geometry import pixel_grid, relative_projection
+from .models.photo_search import (  # noqa: F401 - _box, _mean_of_best, _window_count re-exported
+    _box,
+    _mean_of_best,
+    _window_count,
+    ncc_profile_dense,
+    parabola_peak,
+)
 from .models.ray_ncc import grey_images
 
 
@@ -84,56 +90,6 @@ class NccOptions:
         return asdict(self)
 
 
-BAND_ROWS = 64
-"""Rows of the reference image scored at a time: one band's warps and window sums (about 3 MB at
-640 px wide with 4 sources) stay in the CPU's cache, which makes the search ~2x faster than
-whole-image passes. Each band is cropped to the columns of its pixels to refine (plus the
-windows' radius); bands with none are skipped."""
-
-
-def _box(x: torch.Tensor, radius: int, inv_count: torch.Tensor) -> torch.Tensor:
-    """Mean over the (2r+1)^2 window of (..., H, W), borders averaged over the pixels inside
-    (``inv_count``: (H, W) 1 / pixels inside each window, :func:`_window_count`). Separable sums
-    of shifted slices, added in a fixed order: exact to float32 rounding, the same on a band of
-    rows as on the whole image for the band's inner rows, and on the CPU faster than avg_pool2d
-    without padded pixels."""
-    H, W = x.shape[-2:]
-    k = 2 * radius + 1
-    p = F.pad(x, (radius, radius, radius, radius))
-    rows = p[..., :W] + p[..., 1 : W + 1]
-    for i in range(2, k):
-        rows += p[..., i : i + W]
-    out = rows[..., :H, :] + rows[..., 1 : H + 1, :]
-    for i in range(2, k):
-        out += rows[..., i : i + H, :]
-    return out.mul_(inv_count)
-
-
-def _mean_of_best(x: torch.Tensor, top: int) -> torch.Tensor:
-    """Mean of the ``top`` largest of (S, ...) over dim 0 (the same numbers as ``topk``; for the
-    default top 2 a running max / second max, several times faster than ``topk`` over a short
-    first axis)."""
-    S = x.shape[0]
-    if top >= S:
-        return x.mean(0)
-    if top != 2:
-        return x.topk(top, 0).values.mean(0)
-    first, second = torch.maximum(x[0], x[1]), torch.minimum(x[0], x[1])
-    for j in range(2, S):
-        second = torch.maximum(second, torch.minimum(first, x[j]))
-        first = torch.maximum(first, x[j])
-    return (first + second) * 0.5
-
-
-def _window_count(H: int, W: int, radius: int, device: torch.device) -> torch.Tensor:
-    """(H, W) number of image pixels in each pixel's (2r+1)^2 window."""
-    ys = torch.arange(H, device=device)
-    xs = torch.arange(W, device=device)
-    ny = (ys + radius).clamp(max=H - 1) - (ys - radius).clamp(min=0) + 1
-    nx = (xs + radius).clamp(max=W - 1) - (xs - radius).clamp(min=0) + 1
-    return (ny[:, None] * nx[None, :]).float()
-
-
 def ncc_refine(
     images: torch.Tensor,
     K: torch.Tensor,
@@ -173,83 +129,30 @@ def ncc_refine(
     step_map = torch.where(torch.isfinite(step_map), step_map, torch.zeros_like(step_map))
 
     grey = grey_images(images.float())
-    ref, src = grey[:1], grey[1:]  # (1, 1, H, W), (S, 1, H, W)
-    S = src.shape[0]
-    r = options.radius
-    inv_count = _window_count(H, W, r, dev).reciprocal()
-    mean_r = _box(ref, r, inv_count)[0, 0]
-    std_r = (_box(ref * ref, r, inv_count)[0, 0] - mean_r.square()).clamp(min=0).sqrt()
-
-    # source pixel ~ A [u, v, 1] d + b, composed in float64
-    Kd, Td = K.double().to(dev), cam_from_world.double().to(dev)
-    A, b = relative_projection(Kd[:1].expand(S, 3, 3), Td[:1].expand(S, 4, 4), Kd[1:], Td[1:])
-    A, b = A.float(), b.float().view(S, 3, 1, 1)
-    uv = pixel_grid(H, W, dev).permute(2, 0, 1)  # (2, H, W)
-    pix = torch.cat([uv, torch.ones_like(uv[:1])])  # (3, H, W)
-    rays = (A @ pix.reshape(3, H * W)).reshape(S, 3, H, W)
-    scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], device=dev)
-
+    S = V - 1
     n = options.samples
     half = torch.full((H, W), float(options.half_range), device=dev)
     if options.range_px > 0:
         # pixels one coarse interval moves the projection, in the most sensitive source
+        Kd, Td = K.double().to(dev), cam_from_world.double().to(dev)
+        A, b = relative_projection(Kd[:1].expand(S, 3, 3), Td[:1].expand(S, 4, 4), Kd[1:], Td[1:])
+        A, b = A.float(), b.float().view(S, 3, 1, 1)
+        uv = pixel_grid(H, W, dev).permute(2, 0, 1)  # (2, H, W)
+        pix = torch.cat([uv, torch.ones_like(uv[:1])])  # (3, H, W)
+        rays = (A @ pix.reshape(3, H * W)).reshape(S, 3, H, W)
         q0 = rays * d_safe + b
         z0 = q0[:, 2:].clamp(min=1e-6)
         duv = (rays[:, :2] * z0 - q0[:, :2] * rays[:, 2:]) / z0.square()
         ppi = torch.hypot(duv[:, 0], duv[:, 1]).amax(0) * step_map
         half = (options.range_px / ppi.clamp(min=1e-6)).clamp(options.min_range, options.half_range)
-    offsets = torch.linspace(-1.0, 1.0, n, device=dev).tolist()
     span = half * step_map  # depth change from offset -1 to 0 (or 0 to +1)
-    top = min(options.top, S)
-    min_var = 0.25 * options.min_std**2
+    o = options
+    scores, std_r = ncc_profile_dense(
+        grey, K, cam_from_world, d_safe, span, valid, n, o.radius, o.top, o.min_std
+    )
 
-    scores = torch.full((n, H, W), -1.0, device=dev)
-    band = BAND_ROWS if dev.type == "cpu" else H  # a GPU wants few, large kernels
-    for y0 in range(0, H, band):
-        y1 = min(H, y0 + band)
-        cols = valid[y0:y1].any(0).nonzero()
-        if len(cols) == 0:
-            continue
-        # the band's rows and the columns of its pixels to refine, with the windows' halo
-        x0, x1 = int(cols[0]), int(cols[-1]) + 1
-        ya, yb, xa, xb = max(0, y0 - r), min(H, y1 + r), max(0, x0 - r), min(W, x1 + r)
-        inner = (slice(y0 - ya, y1 - ya), slice(x0 - xa, x1 - xa))
-        box_ref, box_rays = ref[..., ya:yb, xa:xb], rays[..., ya:yb, xa:xb]
-        box_inv = inv_count[ya:yb, xa:xb]
-        box_d, box_span = d_safe[ya:yb, xa:xb], span[ya:yb, xa:xb]
-        mr, sr = mean_r[y0:y1, x0:x1], std_r[y0:y1, x0:x1]
-        for k, t in enumerate(offsets):
-            # every pixel warped at its own depth d + t * span: the windows follow the surface
-            # the network predicted
-            q = box_rays * (box_d + t * box_span) + b  # (S, 3, h, w)
-            z = q[:, 2]
-            grid = (q[:, :2] / z.clamp(min=1e-6).unsqueeze(1)).permute(0, 2, 3, 1) * scale - 1
-            warped = F.grid_sample(
-                src, grid, mode="bilinear", padding_mode="zeros", align_corners=True
-            )
-            g = grid[:, inner[0], inner[1]]
-            inside = (
-                (g[..., 0].abs() <= 1) & (g[..., 1].abs() <= 1) & (z[:, inner[0], inner[1]] > 0)
-            )
-            stats = _box(torch.cat([warped, warped.square(), warped * box_ref], 1), r, box_inv)
-            stats = stats[:, :, inner[0], inner[1]]
-            mean_w = stats[:, 0]
-            var_w = (stats[:, 1] - mean_w.square()).clamp(min=0)
-            cov = stats[:, 2] - mean_w * mr
-            ncc = cov / (sr * var_w.sqrt()).clamp(min=1e-6)
-            ncc = torch.where(inside & (var_w > min_var), ncc, -1.0)
-            scores[k, y0:y1, x0:x1] = _mean_of_best(ncc, top)
-
-    best, kb = scores.max(0)
-    kc = kb.clamp(1, n - 2)
-    c0 = scores.gather(0, (kc - 1)[None])[0]
-    c1 = scores.gather(0, kc[None])[0]
-    c2 = scores.gather(0, (kc + 1)[None])[0]
-    curvature = c0 - 2 * c1 + c2
-    frac = torch.where(
-        curvature < -1e-6, 0.5 * (c0 - c2) / curvature.clamp(max=-1e-6), torch.zeros_like(c1)
-    ).clamp(-0.5, 0.5)
-    offset = (-1.0 + (kc.float() + frac) * (2.0 / (n - 1))) * half
+    best, t, kb = (x.reshape(H, W) for x in parabola_peak(scores.reshape(n, H * W)))
+    offset = t * half
     accepted = (
         valid
         & (kb > 0)

@@ -85,7 +85,7 @@ def test_refinement_leaves_textureless_masked_and_invalid_pixels_alone():
 def test_bands_and_masks_do_not_change_the_result(monkeypatch):
     """Scoring in row bands cropped to the pixels to refine is the whole-image computation, bit
     for bit, and a mask only selects pixels: the others' scores do not depend on it."""
-    import raymvs_cli.ncc_refine as module
+    import raymvs_cli.models.photo_search as photo_search
 
     images = torch.cat([scene()[0], scene()[0][1:2].flip(-1)])  # a 4th view, to use top-2 of 3
     Ks = torch.as_tensor(np.stack([K] * 4), dtype=torch.float32)
@@ -96,10 +96,10 @@ def test_bands_and_masks_do_not_change_the_result(monkeypatch):
     mask = torch.zeros(H, W, dtype=torch.bool)
     mask[5:40, 20:70] = True
     mask[70:90, 100:120] = True
-    monkeypatch.setattr(module, "BAND_ROWS", 16)
+    monkeypatch.setattr(photo_search, "BAND_ROWS", 16)
     banded = ncc_refine(images, Ks, T, start, interval, NccOptions(), mask)
     all_pixels = ncc_refine(images, Ks, T, start, interval, NccOptions())
-    monkeypatch.setattr(module, "BAND_ROWS", H)
+    monkeypatch.setattr(photo_search, "BAND_ROWS", H)
     whole = ncc_refine(images, Ks, T, start, interval, NccOptions(), mask)
     for a, b in zip(banded, whole, strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)

@@ -217,7 +217,14 @@ def test_train_config_round_trips_through_json():
         loss=LossWeights(sdf=0.3, coarse=0.0),
     )
     saved = json.loads(json.dumps(cfg.to_dict()))
-    assert saved["loss"] == {"sdf": 0.3, "position": 0.8, "relational": 0.1, "coarse": 0.0}
+    assert saved["loss"] == {
+        "sdf": 0.3,
+        "position": 0.8,
+        "relational": 0.1,
+        "coarse": 0.0,
+        "photo": 1.0,
+        "photo_scale": 0.1,
+    }
     assert saved["crop"] == [128, 160]
     again = TrainConfig.from_dict(saved)
     assert again == cfg

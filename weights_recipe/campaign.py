@@ -82,10 +82,11 @@ def main() -> None:
 
     def on_step(r: dict) -> None:
         if r["step"] % 25 == 0:
+            field = f" field {r['err_field_int']:.3f}" if "err_field_int" in r else ""
             log.info(
-                "step %d/%d loss %.4f err coarse %.3f final %.3f int (%.2f it/s)",
+                "step %d/%d loss %.4f err coarse %.3f final %.3f%s int (%.2f it/s)",
                 r["step"], r["total_steps"], r["total"], r["err_coarse_int"],
-                r["err_final_int"], r["it_s"],
+                r["err_final_int"], field, r["it_s"],
             )  # fmt: skip
         if deadline is not None and time.time() > deadline:
             raise TimeUp

@@ -61,6 +61,19 @@ class ModelConfig(Settings):
     (models/ray_ncc.py), one parameter-free channel."""
     ncc_radius: int = 2
     """Window radius (pixels) of that NCC: (2r+1)^2 pixels."""
+    photo_search: bool = False
+    """Not in the paper: the depth is the ray field's blended with an NCC search along the ray
+    by a learned gate (models/photo_search.py)."""
+    photo_half_range: float = 4.0
+    """That search spans the coarse depth +- this many coarse intervals."""
+    photo_samples: int = 33
+    """Depths tried by the search (odd: the coarse depth is one of them)."""
+    photo_radius: int = 3
+    """NCC window radius of the search, pixels ((2r+1)^2 window)."""
+    photo_top: int = 2
+    """Sources averaged per depth (the best-scoring ones)."""
+    photo_min_std: float = 0.01
+    """Reference windows flatter than this (grey levels in [0, 1]) score -1."""
 
     def __post_init__(self) -> None:
         if self.ray_model not in RAY_MODELS:
@@ -73,6 +86,10 @@ class ModelConfig(Settings):
             raise ValueError(f"num_depth must be a positive multiple of 4, got {self.num_depth}")
         if self.num_samples < 2:
             raise ValueError(f"num_samples must be >= 2, got {self.num_samples}")
+        if self.photo_samples < 3 or self.photo_samples % 2 == 0:
+            raise ValueError(f"photo_samples must be odd and >= 3, got {self.photo_samples}")
+        if not self.photo_half_range > 0 or self.photo_radius < 1 or self.photo_top < 1:
+            raise ValueError("photo_half_range must be > 0, photo_radius and photo_top >= 1")
         if not (self.use_image_feature or self.use_volume_feature):
             raise ValueError("at least one of use_image_feature / use_volume_feature must be on")
 

@@ -1,6 +1,6 @@
 """Multi-task losses of RayMVSNet (paper eq. 7-9) plus an end-to-end coarse depth loss.
 
-L = w_s L_s + w_l L_l + w_sl L_sl + w_c L_coarse
+L = w_s L_s + w_l L_l + w_sl L_sl + w_c L_coarse + w_p L_photo
 - L_s: sum over the K samples of the L1 error of the normalised SDF. Ground truth, with
   x_k = (k + 1/2) / K and p = (d_gt - start) / (end - start): s_k = (x_k - p) / max_k |x_k - p|,
   positive beyond the surface.
@@ -11,6 +11,11 @@ L = w_s L_s + w_l L_l + w_sl L_sl + w_c L_coarse
   relu(s_a * s_b), which is zero exactly when the indicator is zero and grows with the violation.
 - L_coarse: the authors froze a separately trained coarse network; we train the coarse stage end to
   end with a smooth-L1 loss on the coarse depth in units of the coarse hypothesis interval.
+- L_photo (with ``photo_search``, models/photo_search.py): a robust error of the gated depth,
+  log(1 + |d - d_gt| / (c i)), i the coarse interval, c = ``photo_scale``, which teaches the
+  gate when to take the photometric depth. Its gradient falls off as 1 / error, so rays where
+  one of the two depths is precise dominate (an L1 loss weighs the rays where both are far off
+  as much and learned to average the two, which is precise nowhere).
 Rays / pixels without GT depth (gt <= 0) are masked out everywhere.
 """
 
@@ -37,6 +42,10 @@ class LossWeights(Settings):
     """w_sl: sign-consistency hinge around the predicted zero crossing."""
     coarse: float = 0.2
     """Weight of the coarse depth loss (smooth L1 in coarse intervals); not in the paper."""
+    photo: float = 1.0
+    """Weight of the gated depth's robust error (``photo_search`` only)."""
+    photo_scale: float = 0.1
+    """c of L_photo, in coarse intervals (0.1: about 1.4 mm on the benchmark scenes)."""
 
 
 def gt_position(gt_depth: torch.Tensor, start: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
@@ -70,11 +79,13 @@ def raymvsnet_loss(
     Args:
         out: model output evaluated on rays (``rays=`` given): "l", "ray_start", "ray_end",
             optional "sdf" (B, R, K: absent without the SDF head, then the SDF terms are 0);
+            with "depth_field" (photo_search) also "depth" and "interval" (B, R);
             and "coarse_depth" (B, h, w).
         gt_ray_depth: (B, R) GT depth of the rays (0 = none).
         gt_coarse_depth: (B, h, w) GT depth at the 1/4-resolution pixel centres (0 = none).
         coarse_interval: (B,) or (B, h, w) hypothesis interval for the coarse loss.
-    Returns: dict with "total" and each term ("sdf", "position", "relational", "coarse").
+    Returns: dict with "total" and each term ("sdf", "position", "relational", "coarse",
+    "photo").
     """
     w = weights or LossWeights()
     zero = out["l"].new_zeros(())
@@ -107,11 +118,17 @@ def raymvsnet_loss(
         F.smooth_l1_loss(err, torch.zeros_like(err), reduction="none") * cvalid
     ).sum()
     terms["coarse"] = terms["coarse"] / cvalid.sum().clamp(min=1)
+    terms["photo"] = zero
+    if "depth_field" in out:  # the gated depth of photo_search
+        scale = w.photo_scale * out["interval"].clamp(min=1e-12)
+        err_p = torch.log1p((out["depth"] - gt_ray_depth).abs() / scale)
+        terms["photo"] = (err_p * valid).sum() / n_valid
     terms["total"] = (
         w.sdf * terms["sdf"]
         + w.position * terms["position"]
         + w.relational * terms["relational"]
         + w.coarse * terms["coarse"]
+        + w.photo * terms["photo"]
     )
     terms["in_range"] = in_range.float().sum() / n_valid
     return terms

@@ -103,7 +103,8 @@ def mlp_cf(
 
 
 class RayField(nn.Module):
-    """forward(point_features (F, K, M)) -> {"sdf": (M, K) | None, "l": (M,)}."""
+    """forward(point_features (F, K, M)) -> {"sdf": (M, K) | None, "l": (M,), "ray_feature":
+    c_K (H, M)}."""
 
     def __init__(
         self,
@@ -145,7 +146,7 @@ class RayField(nn.Module):
             per_point = (w_f @ point_features.reshape(F_, K * M)).reshape(-1, K, M)
             pre = per_point + per_ray.unsqueeze(1) + w_x.view(-1, 1, 1) * x.view(1, K, 1)
             sdf = torch.tanh(mlp_cf(self.mlp_s, None, first=pre)[0].float()).transpose(0, 1)
-        return {"sdf": sdf, "l": l}
+        return {"sdf": sdf, "l": l, "ray_feature": c_K}
 
 
 def normalized_positions(K: int, like: torch.Tensor) -> torch.Tensor:

@@ -11,6 +11,9 @@ Steps (paper section 3), reference view at index 0 of V views:
    F_p = [mean(F^A), var(F^A), F^A_ref, F^V_p] (eq. 3).
 5. RayField: LSTM along the ray, MLP_s -> normalised SDF per point, MLP_l -> zero crossing l;
    depth = start + l (end - start).
+6. Not in the paper, with ``photo_search``: an NCC search of the photos along the ray around the
+   coarse depth, and a learned gate on the ray feature c_K and the search's profile that blends
+   the ray field's depth with the photometric one (models/photo_search.py).
 
 Inputs are padded internally to a multiple of 16 pixels and outputs cropped back, so any image
 size works. :meth:`RayMVSNet.forward` is the model as the paper describes it: the coarse stage on
@@ -39,6 +42,7 @@ from .cost_volume import (
 )
 from .epipolar_transformer import EpipolarTransformer, view_summary
 from .feature_unet import FeatureUNet
+from .photo_search import PhotoGate, mask_flat, ncc_profile_rays, profile_summary
 from .ray_field import RayField, normalized_positions, sdf_zero_crossing
 from .ray_ncc import grey_images, ray_ncc
 
@@ -103,6 +107,7 @@ class RayMVSNet(nn.Module):
             cfg.ray_model,
             cfg.use_sdf_head,
         )
+        self.photo_gate = PhotoGate(cfg.lstm_hidden, cfg.mlp_hidden) if cfg.photo_search else None
 
     def load_without_ncc(self, state: dict[str, torch.Tensor]) -> None:
         """Load the weights of a model without ``use_ncc_feature`` into this one (which has
@@ -124,6 +129,19 @@ class RayMVSNet(nn.Module):
             grown[key] = torch.cat([value[:, :at], zero, value[:, at:]], 1)
         self.load_state_dict(grown, strict=True)
 
+    def load_without_photo_gate(self, state: dict[str, torch.Tensor]) -> None:
+        """Load the weights of a model without ``photo_search`` into this one (which has it):
+        everything but the new gate, which keeps its initial weights."""
+        try:
+            missing, unexpected = self.load_state_dict(state, strict=False)
+        except RuntimeError as exc:  # a tensor of another shape
+            raise ValueError(
+                f"load_without_photo_gate: {str(exc).splitlines()[-1].strip()} (does not fit)"
+            ) from None
+        if unexpected or any(not k.startswith("photo_gate.") for k in missing):
+            bad = unexpected or [k for k in missing if not k.startswith("photo_gate.")]
+            raise ValueError(f"load_without_photo_gate: {bad[0]} does not fit")
+
     @staticmethod
     def _geometry(x: torch.Tensor):
         """Context for geometric computations (plane-sweep warps and variance, ray points and
@@ -136,11 +154,12 @@ class RayMVSNet(nn.Module):
     # ------------------------------------------------------------------ stages
     def extract_features(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
         """images (B, V, 3, H, W), H and W multiples of 16 -> "full" (B, V, C, H, W), "quarter"
-        (B, V, C_v, H/4, W/4), and with ``use_ncc_feature`` "grey" (B, V, 1, H, W)."""
+        (B, V, C_v, H/4, W/4), and with ``use_ncc_feature`` or ``photo_search`` "grey"
+        (B, V, 1, H, W)."""
         B, V = images.shape[:2]
         out = self.feature_net(images.flatten(0, 1))
         feats = {k: v.unflatten(0, (B, V)) for k, v in out.items()}
-        if self.config.use_ncc_feature:
+        if self.config.use_ncc_feature or self.config.photo_search:
             feats["grey"] = grey_images(images.float())
         return feats
 
@@ -192,6 +211,8 @@ class RayMVSNet(nn.Module):
         center: torch.Tensor | None = None,
         depth_spacing: str | None = None,
         grey: torch.Tensor | None = None,
+        photo: dict[str, torch.Tensor] | None = None,
+        keep_ray_feature: bool = False,
     ) -> dict[str, torch.Tensor]:
         """Ray-based 1D implicit field for the reference rays through pixels ``uv``.
 
@@ -207,10 +228,17 @@ class RayMVSNet(nn.Module):
                 the coarse stage is still poor).
             depth_spacing: the spacing ``coarse`` was computed with (see :meth:`spacing`).
             grey: (B, V, 1, H, W) grey images ("grey" of :meth:`extract_features`), needed with
-                ``use_ncc_feature``.
-        Returns (each (B, R) unless noted): "depth" (from l), "depth_sdf" (zero crossing of the
-        SDF), "l", "sdf" (B, R, K) or absent, "ray_start", "ray_end", "coarse_depth",
-        "coarse_confidence", "interval", "confidence".
+                ``use_ncc_feature`` and ``photo_search``.
+            photo: with ``photo_search``, optionally the search's summary of these rays
+                (:func:`~raymvs_cli.models.photo_search.profile_summary` of the dense profile,
+                as inference computes it for all pixels at once); None: computed here.
+            keep_ray_feature: also return "ray_feature", c_K (B, R, C), for inference that
+                fills in pixels between rays (models/sparse_rays.py).
+        Returns (each (B, R) unless noted): "depth" (from l; with ``photo_search`` blended
+        with the photometric depth), "depth_sdf" (zero crossing of the SDF), "l", "sdf"
+        (B, R, K) or absent, "ray_start", "ray_end", "coarse_depth", "coarse_confidence",
+        "interval", "confidence"; with ``photo_search`` also "depth_field" (the ray field's
+        own depth), "depth_photo", "photo_score" and "photo_gate".
         """
         cfg = self.config
         B, V, C, H, W = full.shape
@@ -296,7 +324,77 @@ class RayMVSNet(nn.Module):
             out["depth_sdf"] = out["depth"]
             agree = torch.ones_like(l)
         out["confidence"] = conf_c.clamp(0, 1) * agree
+        if self.photo_gate is not None:
+            if photo is None:
+                if grey is None:
+                    raise ValueError("photo_search: ray_stage needs the grey images")
+                with self._geometry(full):
+                    photo = self.photo_summary(
+                        grey, K, cam_from_world, coarse, depth_min, depth_max, uv, spacing
+                    )
+            self._blend_photo(out, field["ray_feature"], photo, d_coarse, interval)
+        if keep_ray_feature:
+            out["ray_feature"] = field["ray_feature"].reshape(-1, B, R).permute(1, 2, 0)
         return out
+
+    def photo_summary(
+        self,
+        grey: torch.Tensor,
+        K: torch.Tensor,
+        cam_from_world: torch.Tensor,
+        coarse: dict[str, torch.Tensor],
+        depth_min: torch.Tensor,
+        depth_max: torch.Tensor,
+        uv: torch.Tensor,
+        depth_spacing: str | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """The NCC search's summary (models/photo_search.py, steps 1-2) for the rays through
+        ``uv`` (B, R, 2): its windows follow the upsampled coarse depth map."""
+        cfg = self.config
+        D = coarse["hypotheses"].shape[1]
+        spacing = self.spacing(depth_spacing)
+        depth_map = coarse["depth"].detach().float().unsqueeze(1)
+
+        def window_depth(pix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            d = sample_map(depth_map, pix)[:, 0]
+            step = hypothesis_interval(d, depth_min, depth_max, D, spacing)
+            return d, cfg.photo_half_range * step
+
+        scores, std_r = ncc_profile_rays(
+            grey,
+            K,
+            cam_from_world,
+            uv,
+            window_depth,
+            cfg.photo_samples,
+            cfg.photo_radius,
+            cfg.photo_top,
+            cfg.photo_min_std,
+        )
+        return profile_summary(mask_flat(scores, std_r, cfg.photo_min_std), std_r)
+
+    def _blend_photo(
+        self,
+        out: dict[str, torch.Tensor],
+        ray_feature: torch.Tensor,
+        photo: dict[str, torch.Tensor],
+        d_coarse: torch.Tensor,
+        interval: torch.Tensor,
+    ) -> None:
+        """Step 6: depth = d_field + g (d_photo - d_field), g from :class:`PhotoGate`."""
+        B, R = d_coarse.shape
+        span = self.config.photo_half_range * interval
+        d_field = out["depth"]
+        d_photo = d_coarse + photo["t"].to(d_coarse.dtype) * span
+        gap = ((d_photo - d_field) / span.clamp(min=1e-12)).clamp(-2, 2)
+        summary = torch.cat([photo["features"].float(), gap.unsqueeze(1).float()], 1)
+        g = self.photo_gate(ray_feature, summary.permute(1, 0, 2).reshape(summary.shape[1], -1))
+        g = g.reshape(B, R) * (photo["score"] > -1).to(g.dtype)  # nothing seen: the field
+        out["depth_field"] = d_field
+        out["depth_photo"] = d_photo
+        out["photo_score"] = photo["score"]
+        out["photo_gate"] = g
+        out["depth"] = d_field + g * (d_photo - d_field)
 
     def _fetch_ray_features(
         self,

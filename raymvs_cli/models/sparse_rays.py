@@ -13,6 +13,8 @@ depth map costs a fraction of the ray stage:
    correction (final - coarse depth) of their refined neighbours, and the coarse confidence times
    the interpolated ratio final / coarse confidence (<= 1, so the gate's guarantee holds).
 3. Chunks: the rays run ``ray_chunk`` at a time, so memory stays bounded at any resolution.
+4. With ``photo_search``, the NCC profiles of all the rays come from whole-image warps and box
+   filters (:func:`photo_summary_dense`), the same numbers as the per-ray search of the model.
 
 With ``min_confidence = 0`` and ``ray_stride = 1`` the result equals ``RayMVSNet.forward`` on
 every pixel (to float rounding of the chunked matmuls).
@@ -26,6 +28,7 @@ import torch.nn.functional as F
 from ..geometry import pixel_grid
 from .cost_volume import hypothesis_interval
 from .feature_cache import FeatureCache, extract_per_view
+from .photo_search import mask_flat, ncc_profile_dense, profile_summary
 from .raymvsnet import RayMVSNet, ray_maps, sample_map
 
 
@@ -89,8 +92,20 @@ def predict_full_image(
             keep = gate & grid.reshape(-1)
         todo = keep.nonzero().squeeze(1)
         uv_all = uv_all[:, todo]
+    photo = None
+    if model.config.photo_search:  # every pixel's search that a ray stage or its fill reads
+        photo = pixel_photo_summary(
+            model, feats["grey"], K, cam_from_world, coarse, depth_min, depth_max, spacing, H, W,
+            None if todo is None else gate,
+        )  # fmt: skip
+    fill_gate = photo is not None and ray_stride > 1
     chunks: dict[str, list[torch.Tensor]] = {}
     for s in range(0, uv_all.shape[1], ray_chunk):
+        part_photo = None
+        if photo is not None:
+            at = slice(s, s + ray_chunk)
+            rows = todo[at] if todo is not None else torch.arange(H * W)[at]
+            part_photo = {k: v[..., rows.to(v.device)] for k, v in photo.items()}
         part = model.ray_stage(
             feats["full"],
             K,
@@ -101,10 +116,13 @@ def predict_full_image(
             uv_all[:, s : s + ray_chunk],
             depth_spacing=spacing,
             grey=feats.get("grey"),
+            photo=part_photo,
+            keep_ray_feature=fill_gate,
         )
         for k, v in part.items():
             chunks.setdefault(k, []).append(v)
     results = {k: torch.cat(v, 1) for k, v in chunks.items()} if chunks else {}
+    ray_feature = results.pop("ray_feature", None)
     if todo is not None:
         D = coarse["hypotheses"].shape[1]
         results = scatter_refined(
@@ -112,9 +130,130 @@ def predict_full_image(
         )
         if ray_stride > 1:
             results = interpolate_refined(results, keep, gate, ray_stride, H, W)
+        if fill_gate and ray_feature is not None:
+            results = gate_filled_pixels(model, results, ray_feature, todo, keep, gate,
+                                         ray_stride, H, W, photo)  # fmt: skip
     results["coarse_depth_full"] = results.pop("coarse_depth")
     results["coarse_confidence_full"] = results.pop("coarse_confidence")
     out.update(ray_maps(results, H, W))
+    return out
+
+
+def photo_summary_dense(
+    model: RayMVSNet,
+    grey: torch.Tensor,
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    coarse: dict[str, torch.Tensor],
+    depth_min: torch.Tensor,
+    depth_max: torch.Tensor,
+    spacing: str,
+    wanted: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """``model.photo_summary`` of every pixel of the (padded) reference images grey (B, V, 1,
+    H, W), from whole-image warps (:func:`ncc_profile_dense`): "t", "score" (B, H*W),
+    "features" (B, F, H*W); ``wanted`` (B, H*W) bool: only these pixels (the others score -1)."""
+    cfg = model.config
+    B, V, _, H, W = grey.shape
+    D = coarse["hypotheses"].shape[1]
+    uv = pixel_grid(H, W, grey.device, torch.float32).reshape(1, H * W, 2).expand(B, -1, -1)
+    d = sample_map(coarse["depth"].detach().float().unsqueeze(1), uv)[:, 0]  # (B, H*W)
+    span = cfg.photo_half_range * hypothesis_interval(d, depth_min, depth_max, D, spacing)
+    parts = []
+    for b in range(B):
+        valid = torch.ones(H, W, dtype=torch.bool, device=grey.device)
+        if wanted is not None:
+            valid = wanted[b].reshape(H, W)
+        scores, std_r = ncc_profile_dense(
+            grey[b],
+            K[b],
+            cam_from_world[b],
+            d[b].reshape(H, W),
+            span[b].reshape(H, W),
+            valid,
+            cfg.photo_samples,
+            cfg.photo_radius,
+            cfg.photo_top,
+            cfg.photo_min_std,
+        )
+        scores, std_r = scores.reshape(1, -1, H * W), std_r.reshape(1, H * W)
+        parts.append(profile_summary(mask_flat(scores, std_r, cfg.photo_min_std), std_r))
+    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+
+def pixel_photo_summary(
+    model: RayMVSNet,
+    grey: torch.Tensor,
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    coarse: dict[str, torch.Tensor],
+    depth_min: torch.Tensor,
+    depth_max: torch.Tensor,
+    spacing: str,
+    H: int,
+    W: int,
+    wanted: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """:func:`photo_summary_dense` on the padded images, read at the H x W image's pixels in
+    row-major order ((B, ..., H*W)); ``wanted`` (H*W,) bool: only these pixels are searched."""
+    B, _, _, Hp, Wp = grey.shape
+    dev = grey.device
+    pixels = torch.arange(H * W, device=dev)
+    at = (pixels // W) * Wp + pixels % W  # the padded image's flat index of each pixel
+    mask = None
+    if wanted is not None:
+        mask = torch.zeros(B, Hp * Wp, dtype=torch.bool, device=dev)
+        mask[:, at[wanted.to(dev)]] = True
+    dense = photo_summary_dense(
+        model, grey, K, cam_from_world, coarse, depth_min, depth_max, spacing, mask
+    )
+    return {k: v[..., at] for k, v in dense.items()}
+
+
+def gate_filled_pixels(
+    model: RayMVSNet,
+    res: dict[str, torch.Tensor],
+    ray_feature: torch.Tensor,
+    todo: torch.Tensor,
+    refined: torch.Tensor,
+    gate: torch.Tensor,
+    stride: int,
+    H: int,
+    W: int,
+    photo: dict[str, torch.Tensor],
+) -> dict[str, torch.Tensor]:
+    """With ``photo_search`` and a ray stride: the pixels that :func:`interpolate_refined`
+    filled get the photo gate too, from their own search (``photo``, (B, ..., H*W)) and the
+    ray feature c_K interpolated (bilinearly, as the depth correction) from the refined grid
+    pixels ``todo`` (``ray_feature`` (B, len(todo), C)); their field depth is the interpolated
+    one. Pixels without a refined neighbour keep the coarse values."""
+    B, _, C = ray_feature.shape
+    Hg, Wg = -(-H // stride), -(-W // stride)
+    feat = ray_feature.new_zeros(B, C + 1, H * W)
+    feat[:, 0, todo] = 1.0
+    feat[:, 1:, todo] = ray_feature.transpose(1, 2).float()
+    grid = feat.reshape(B, C + 1, H, W)[:, :, ::stride, ::stride]
+    size = ((Hg - 1) * stride + 1, (Wg - 1) * stride + 1)
+    up = F.interpolate(grid, size=size, mode="bilinear", align_corners=True)
+    up = F.pad(up, (0, max(0, W - size[1]), 0, max(0, H - size[0])), mode="replicate")
+    up = up[:, :, :H, :W].reshape(B, C + 1, H * W)
+    fill = (gate & ~refined & (up[:, 0] > 1e-6).all(0)).nonzero().squeeze(1)
+    if len(fill) == 0:
+        return res
+    c_k = up[:, 1:, fill] / up[:, :1, fill]  # (B, C, M)
+    d_field = res["depth_field"][:, fill].float()
+    part = {"depth": d_field}
+    model._blend_photo(
+        part,
+        c_k.permute(1, 0, 2).reshape(C, -1),
+        {k: v[..., fill] for k, v in photo.items()},
+        res["coarse_depth"][:, fill].float(),
+        res["interval"][:, fill].float(),
+    )
+    out = dict(res)
+    for key in ("depth", "depth_field", "depth_photo", "photo_score", "photo_gate"):
+        out[key] = res[key].clone()
+        out[key][:, fill] = part[key].to(out[key].dtype)
     return out
 
 
@@ -139,22 +278,23 @@ def interpolate_refined(
     ratio = torch.where(
         conf_c > 0, res["confidence"].float() / conf_c.clamp(min=1e-12), torch.ones_like(conf_c)
     ).clamp(0, 1)
-    fields = [res["depth"].float() - coarse, res["depth_sdf"].float() - coarse, ratio]
+    keys = ["depth", "depth_sdf", *(["depth_field"] if "depth_field" in res else [])]
+    fields = [*(res[k].float() - coarse for k in keys), ratio]
+    n = len(fields) + 1
     w = refined.to(coarse.dtype).expand(B, -1)
-    stack = torch.stack([w, *[torch.nan_to_num(f) * w for f in fields]], 1)  # (B, 4, H*W)
-    stack = stack.reshape(B, 4, H, W)[:, :, ::stride, ::stride]  # (B, 4, Hg, Wg)
+    stack = torch.stack([w, *[torch.nan_to_num(f) * w for f in fields]], 1)  # (B, n, H*W)
+    stack = stack.reshape(B, n, H, W)[:, :, ::stride, ::stride]  # (B, n, Hg, Wg)
     size = ((Hg - 1) * stride + 1, (Wg - 1) * stride + 1)
     up = F.interpolate(stack, size=size, mode="bilinear", align_corners=True)
     up = F.pad(up, (0, max(0, W - size[1]), 0, max(0, H - size[0])), mode="replicate")
-    up = up[:, :, :H, :W].reshape(B, 4, H * W)
+    up = up[:, :, :H, :W].reshape(B, n, H * W)
     den = up[:, 0]
     fill = (gate & ~refined)[None] & (den > 1e-6)  # (B, H*W)
     den = den.clamp(min=1e-6)
     out = dict(res)
     for key, num, base in (
-        ("depth", up[:, 1], coarse),
-        ("depth_sdf", up[:, 2], coarse),
-        ("confidence", up[:, 3], conf_c),
+        *((k, up[:, 1 + i], coarse) for i, k in enumerate(keys)),
+        ("confidence", up[:, n - 1], conf_c),
     ):
         value = base + num / den if key != "confidence" else base * (num / den).clamp(0, 1)
         out[key] = torch.where(fill, value.to(res[key].dtype), res[key])
@@ -191,6 +331,8 @@ def scatter_refined(
     base.update(l=nan, ray_start=nan, ray_end=nan)
     if cfg.use_sdf_head:
         base["sdf"] = d_c.new_full((B, HW, cfg.num_samples), float("nan"))
+    if cfg.photo_search:
+        base.update(depth_field=d_c, depth_photo=nan, photo_score=nan, photo_gate=nan)
     out = {k: v.clone() for k, v in base.items()}
     for k, v in refined.items():
         out[k] = out[k].to(v.dtype)

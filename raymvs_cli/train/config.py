@@ -20,6 +20,7 @@ logger = logging.getLogger(__name__)
 FREEZABLE: dict[str, tuple[str, ...]] = {
     "features": ("feature_net",),
     "coarse": ("cost_volume", "unet3d"),
+    "ray": ("epipolar_transformer", "ray_field"),
 }
 """Parts of RayMVSNet that ``TrainConfig.freeze`` can keep fixed -> their submodules."""
 
@@ -100,7 +101,8 @@ class TrainConfig(Settings):
     run instead of a random initialisation: a second training phase. The schedule, optimizer
     and step count start afresh."""
     freeze: tuple[str, ...] = ()
-    """Parts kept fixed: ``"features"`` (2D U-Net), ``"coarse"`` (cost volume + 3D U-Net). The
+    """Parts kept fixed: ``"features"`` (2D U-Net), ``"coarse"`` (cost volume + 3D U-Net),
+    ``"ray"`` (epipolar transformer + ray field: with all three only the photo gate learns). The
     paper's authors trained the ray stage on a fixed coarse stage; with both frozen a step
     back-propagates through the ray stage only (which is most of a step's time anyway: with
     both frozen, 2048 rays per sample took 1.7 s per step, the whole network with 1024 1.6 s)."""

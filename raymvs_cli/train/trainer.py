@@ -83,6 +83,8 @@ class Trainer:
             try:
                 if model_cfg.use_ncc_feature and not init["model_config"].get("use_ncc_feature"):
                     self.model.load_without_ncc(init["model"])  # a new, zero-weighted input
+                elif model_cfg.photo_search and not init["model_config"].get("photo_search"):
+                    self.model.load_without_photo_gate(init["model"])  # a new, learned gate
                 else:
                     self.model.load_state_dict(init["model"], strict=True)
             except (RuntimeError, ValueError) as exc:
@@ -90,7 +92,8 @@ class Trainer:
                 raise RaymvsError(
                     f"{cfg.init_from}: weights do not match the model config ({first})"
                 ) from None
-        self.frozen = [getattr(self.model, name) for part in cfg.freeze for name in FREEZABLE[part]]
+        parts = [getattr(self.model, name) for part in cfg.freeze for name in FREEZABLE[part]]
+        self.frozen = [module for module in parts if module is not None]
         for module in self.frozen:
             module.requires_grad_(False)
         trainable = [p for p in self.model.parameters() if p.requires_grad]
@@ -156,7 +159,9 @@ class Trainer:
             frozen = set(cfg.freeze)
             with torch.set_grad_enabled(torch.is_grad_enabled() and "features" not in frozen):
                 feats = m.extract_features(images)
-            with torch.set_grad_enabled(torch.is_grad_enabled() and frozen != set(FREEZABLE)):
+            with torch.set_grad_enabled(
+                torch.is_grad_enabled() and not {"features", "coarse"} <= frozen
+            ):
                 coarse = m.coarse_stage(feats["quarter"], K, T, dmin, dmax)
         gt = batch["depth"]
         B, H, W = gt.shape
@@ -239,6 +244,9 @@ class Trainer:
         res = {k: float(v.detach()) for k, v in terms.items()}
         res["err_final_int"] = float(err_f)
         res["err_coarse_int"] = float(err_c)
+        if "depth_field" in out:
+            res["err_field_int"] = float(((out["depth_field"] - gt_rays).abs() / iv)[valid].mean())
+            res["gate_mean"] = float(out["photo_gate"].detach()[valid].mean())
         return res
 
     @torch.no_grad()
@@ -259,12 +267,15 @@ class Trainer:
         self.model.eval()
         n = min(self.cfg.val_samples, len(self.val_set))
         idx = np.linspace(0, len(self.val_set) - 1, n).round().astype(int)
-        per: dict[str, list[dict[str, float]]] = {"coarse": [], "final": [], "sdf": []}
+        keys = [("coarse", "coarse_depth"), ("final", "depth"), ("sdf", "depth_sdf")]
+        if self.model_cfg.photo_search:  # the ray field's own depth, before the photo gate
+            keys.append(("field", "depth_field"))
+        per: dict[str, list[dict[str, float]]] = {name: [] for name, _ in keys}
         for i in idx:
             item = self.val_set[int(i)]
             batch = _to({k: v[None] for k, v in item.items()}, self.device)
             out, gt_rays, _, interval = self._forward(batch, False, self.cfg.val_rays)
-            for name, key in (("coarse", "coarse_depth"), ("final", "depth"), ("sdf", "depth_sdf")):
+            for name, key in keys:
                 m = depth_metrics(
                     out[key], gt_rays, interval=interval, abs_thresholds=self.cfg.val_abs_thresholds
                 )

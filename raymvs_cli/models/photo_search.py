@@ -1,0 +1,315 @@
+"""Photometric search along each ray, and the learned gate that uses it (not in the paper).
+
+RayMVSNet's ray stage learns where the surface crosses each ray from features; the photos
+themselves often say it more precisely. With ``ModelConfig.photo_search`` the network's depth is
+one step that holds both:
+
+1. **NCC profile** (parameter-free, the same on any domain). For each reference pixel p with the
+   (upsampled) coarse depth d(p) and coarse interval i(p), ``n`` depths d(p) + t h i(p) are tried,
+   t evenly spaced in [-1, 1], h = ``photo_half_range`` intervals. At each t every pixel q of p's
+   (2r+1)^2 window is lifted to its own depth d(q) + t h i(q), so the window follows the coarse
+   surface (shifted by t) instead of a fronto-parallel plane, and projected into each source; the
+   score of a source is the normalised cross-correlation (NCC, invariant to gain and bias) of the
+   grey levels of the reference window and the source pixels there; the score at t is the mean of
+   the ``top`` best sources (occlusion-robust). A source that does not see p, or a flat window,
+   scores -1.
+2. **Summary** (:func:`profile_summary`): the best t with a parabola through its neighbours gives
+   the photometric depth d_ncc; the peak score, how much it stands out from the rest of the
+   profile, the profile's mean and curvature, whether the peak sits at an end of the search, and
+   the reference window's texture say how far to believe it.
+3. **Gate** (:class:`PhotoGate`): g = sigmoid(MLP([c_K, summary, (d_ncc - d_field) / (h i)])),
+   with c_K the ray feature of the LSTM (eq. 4); the depth is d_field + g (d_ncc - d_field), d_field
+   the ray field's own depth (eq. 6). The network thus learns when the photos are to be trusted
+   (texture, a distinct peak, agreement with the learned field) and when its features are.
+
+Two implementations of step 1 compute the same numbers: :func:`ncc_profile_rays` for a few
+rays (training, any batch), and :func:`ncc_profile_dense` for every pixel of an image, which
+warps whole source images per t and sums windows with separable box filters, in bands of rows
+that stay in the CPU cache (inference; also the NCC refinement of raymvs_cli/ncc_refine.py).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..geometry import pixel_grid, relative_projection
+from .ray_field import mlp
+
+BAND_ROWS = 64
+"""Rows of the reference image scored at a time by :func:`ncc_profile_dense`: one band's warps
+and window sums (about 3 MB at 640 px wide with 4 sources) stay in the CPU's cache, which makes
+the search ~2x faster than whole-image passes. Each band is cropped to the columns of its pixels
+to score (plus the windows' radius); bands with none are skipped."""
+
+SUMMARY_FEATURES = 7
+"""Channels of :func:`profile_summary`'s features."""
+
+
+def _box(x: torch.Tensor, radius: int, inv_count: torch.Tensor) -> torch.Tensor:
+    """Mean over the (2r+1)^2 window of (..., H, W), borders averaged over the pixels inside
+    (``inv_count``: (H, W) 1 / pixels inside each window, :func:`_window_count`). Separable sums
+    of shifted slices, added in a fixed order: exact to float32 rounding, the same on a band of
+    rows as on the whole image for the band's inner rows, and on the CPU faster than avg_pool2d
+    without padded pixels."""
+    H, W = x.shape[-2:]
+    k = 2 * radius + 1
+    p = F.pad(x, (radius, radius, radius, radius))
+    rows = p[..., :W] + p[..., 1 : W + 1]
+    for i in range(2, k):
+        rows += p[..., i : i + W]
+    out = rows[..., :H, :] + rows[..., 1 : H + 1, :]
+    for i in range(2, k):
+        out += rows[..., i : i + H, :]
+    return out.mul_(inv_count)
+
+
+def _mean_of_best(x: torch.Tensor, top: int) -> torch.Tensor:
+    """Mean of the ``top`` largest of (S, ...) over dim 0 (the same numbers as ``topk``; for the
+    default top 2 a running max / second max, several times faster than ``topk`` over a short
+    first axis)."""
+    S = x.shape[0]
+    if top >= S:
+        return x.mean(0)
+    if top != 2:
+        return x.topk(top, 0).values.mean(0)
+    first, second = torch.maximum(x[0], x[1]), torch.minimum(x[0], x[1])
+    for j in range(2, S):
+        second = torch.maximum(second, torch.minimum(first, x[j]))
+        first = torch.maximum(first, x[j])
+    return (first + second) * 0.5
+
+
+def _window_count(H: int, W: int, radius: int, device: torch.device) -> torch.Tensor:
+    """(H, W) number of image pixels in each pixel's (2r+1)^2 window."""
+    ys = torch.arange(H, device=device)
+    xs = torch.arange(W, device=device)
+    ny = (ys + radius).clamp(max=H - 1) - (ys - radius).clamp(min=0) + 1
+    nx = (xs + radius).clamp(max=W - 1) - (xs - radius).clamp(min=0) + 1
+    return (ny[:, None] * nx[None, :]).float()
+
+
+def ncc_profile_dense(
+    grey: torch.Tensor,
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    depth: torch.Tensor,
+    span: torch.Tensor,
+    valid: torch.Tensor,
+    samples: int,
+    radius: int,
+    top: int,
+    min_std: float,
+    scores_out: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """NCC profile of every pixel of the reference image (step 1 of the module docstring).
+
+    Args:
+        grey: (V, 1, H, W) grey images in [0, 1], reference first.
+        K: (V, 3, 3) in their pixels; cam_from_world: (V, 4, 4).
+        depth: (H, W) finite positive centre depth of each pixel (its windows' surface).
+        span: (H, W) depth change from t = 0 to t = 1 at each pixel (h times its interval).
+        valid: (H, W) bool, the pixels to score (the others score -1; the scores of the valid
+            ones do not depend on it).
+        samples: n, the depths tried; radius, top, min_std: window radius, sources averaged,
+            flattest reference window scored.
+        scores_out: optional (n, H, W) float32 tensor to write the scores into.
+    Returns: scores (n, H, W) float32 at t = linspace(-1, 1, n), and the reference windows'
+    standard deviation (H, W) (:func:`mask_flat` sets the flat windows' scores to -1).
+    """
+    V, _, H, W = grey.shape
+    dev = grey.device
+    ref, src = grey[:1].float(), grey[1:].float()  # (1, 1, H, W), (S, 1, H, W)
+    S = V - 1
+    r = radius
+    inv_count = _window_count(H, W, r, dev).reciprocal()
+    mean_r = _box(ref, r, inv_count)[0, 0]
+    std_r = (_box(ref * ref, r, inv_count)[0, 0] - mean_r.square()).clamp(min=0).sqrt()
+
+    # source pixel ~ A [u, v, 1] d + b, composed in float64
+    Kd, Td = K.double().to(dev), cam_from_world.double().to(dev)
+    A, b = relative_projection(Kd[:1].expand(S, 3, 3), Td[:1].expand(S, 4, 4), Kd[1:], Td[1:])
+    A, b = A.float(), b.float().view(S, 3, 1, 1)
+    uv = pixel_grid(H, W, dev).permute(2, 0, 1)  # (2, H, W)
+    pix = torch.cat([uv, torch.ones_like(uv[:1])])  # (3, H, W)
+    rays = (A @ pix.reshape(3, H * W)).reshape(S, 3, H, W)
+    scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], device=dev)
+    depth, span = depth.float(), span.float()
+
+    offsets = torch.linspace(-1.0, 1.0, samples, device=dev).tolist()
+    top = min(top, S)
+    min_var = 0.25 * min_std**2
+    if scores_out is None:
+        scores = torch.full((samples, H, W), -1.0, device=dev)
+    else:
+        scores = scores_out.fill_(-1.0)
+    band = BAND_ROWS if dev.type == "cpu" else H  # a GPU wants few, large kernels
+    for y0 in range(0, H, band):
+        y1 = min(H, y0 + band)
+        cols = valid[y0:y1].any(0).nonzero()
+        if len(cols) == 0:
+            continue
+        # the band's rows and the columns of its pixels to score, with the windows' halo
+        x0, x1 = int(cols[0]), int(cols[-1]) + 1
+        ya, yb, xa, xb = max(0, y0 - r), min(H, y1 + r), max(0, x0 - r), min(W, x1 + r)
+        inner = (slice(y0 - ya, y1 - ya), slice(x0 - xa, x1 - xa))
+        box_ref, box_rays = ref[..., ya:yb, xa:xb], rays[..., ya:yb, xa:xb]
+        box_inv = inv_count[ya:yb, xa:xb]
+        box_d, box_span = depth[ya:yb, xa:xb], span[ya:yb, xa:xb]
+        mr, sr = mean_r[y0:y1, x0:x1], std_r[y0:y1, x0:x1]
+        for k, t in enumerate(offsets):
+            # every pixel warped at its own depth d + t * span: the windows follow the surface
+            q = box_rays * (box_d + t * box_span) + b  # (S, 3, h, w)
+            z = q[:, 2]
+            grid = (q[:, :2] / z.clamp(min=1e-6).unsqueeze(1)).permute(0, 2, 3, 1) * scale - 1
+            warped = F.grid_sample(
+                src, grid, mode="bilinear", padding_mode="zeros", align_corners=True
+            )
+            g = grid[:, inner[0], inner[1]]
+            inside = (
+                (g[..., 0].abs() <= 1) & (g[..., 1].abs() <= 1) & (z[:, inner[0], inner[1]] > 0)
+            )
+            stats = _box(torch.cat([warped, warped.square(), warped * box_ref], 1), r, box_inv)
+            stats = stats[:, :, inner[0], inner[1]]
+            mean_w = stats[:, 0]
+            var_w = (stats[:, 1] - mean_w.square()).clamp(min=0)
+            cov = stats[:, 2] - mean_w * mr
+            ncc = cov / (sr * var_w.sqrt()).clamp(min=1e-6)
+            ncc = torch.where(inside & (var_w > min_var), ncc, -1.0)
+            scores[k, y0:y1, x0:x1] = _mean_of_best(ncc, top)
+    scores.masked_fill_(~valid.unsqueeze(0), -1.0)
+    return scores, std_r
+
+
+def ncc_profile_rays(
+    grey: torch.Tensor,
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    uv: torch.Tensor,
+    window_depth,
+    samples: int,
+    radius: int,
+    top: int,
+    min_std: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The NCC profile of :func:`ncc_profile_dense` for a few rays (the same numbers, to float
+    rounding, at each ray's pixel).
+
+    Args:
+        grey: (B, V, 1, H, W); K (B, V, 3, 3); cam_from_world (B, V, 4, 4).
+        uv: (B, R, 2) integer reference pixels.
+        window_depth: callable (B, N, 2) pixels -> ((B, N) centre depth, (B, N) span), the
+            dense maps of :func:`ncc_profile_dense` read at any pixels.
+        samples, radius, top, min_std: as :func:`ncc_profile_dense`.
+    Returns: scores (B, n, R) and the reference windows' standard deviation (B, R).
+    """
+    B, V, _, H, W = grey.shape
+    S = V - 1
+    R = uv.shape[1]
+    dev = uv.device
+    o = torch.arange(-radius, radius + 1, device=dev, dtype=torch.float32)
+    offsets = torch.stack(torch.meshgrid(o, o, indexing="xy"), -1).reshape(-1, 2)  # (P, 2)
+    P = offsets.shape[0]
+    pix = uv.float()[:, :, None] + offsets  # (B, R, P, 2)
+    inimg = (pix[..., 0] >= 0) & (pix[..., 0] <= W - 1) & (pix[..., 1] >= 0)
+    inimg &= pix[..., 1] <= H - 1
+    w = inimg.float()
+    count = w.sum(-1)  # (B, R)
+    scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], device=dev)
+
+    def sample(img: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+        """img (B, 1, H, W), xy (B, ..., 2) pixels -> (B, ...) bilinear, zeros outside."""
+        grid = (xy * scale - 1).reshape(xy.shape[0], -1, 1, 2)
+        out = F.grid_sample(img, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        return out.reshape(xy.shape[:-1])
+
+    g = grey.float()
+    ref = sample(g[:, 0], pix) * w  # (B, R, P)
+    mean_r = ref.sum(-1) / count
+    std_r = (ref.square().sum(-1) / count - mean_r.square()).clamp(min=0).sqrt()
+    d, span = window_depth(pix.reshape(B, R * P, 2))
+    d, span = d.reshape(B, 1, R, P).float(), span.reshape(B, 1, R, P).float()
+    t = torch.linspace(-1.0, 1.0, samples, device=dev).view(1, samples, 1, 1)
+    depth_t = d + t * span  # (B, n, R, P)
+
+    Kd, Td = K.double(), cam_from_world.double()
+    pix1 = torch.cat([pix, torch.ones_like(pix[..., :1])], -1)  # (B, R, P, 3)
+    centre = (radius * (2 * radius + 1) + radius) if P > 1 else 0  # index of offset (0, 0)
+    min_var = 0.25 * min_std**2
+    per_source = []
+    for s in range(1, V):
+        A, b = relative_projection(Kd[:, 0], Td[:, 0], Kd[:, s], Td[:, s])
+        A, b = A.float(), b.float()
+        rays = pix1 @ A.transpose(1, 2)[:, None]  # (B, R, P, 3) per unit depth
+        q = rays[:, None] * depth_t.unsqueeze(-1) + b[:, None, None, None]  # (B, n, R, P, 3)
+        z = q[..., 2]
+        xy = q[..., :2] / z.clamp(min=1e-6).unsqueeze(-1)
+        src = sample(g[:, s], xy) * w[:, None]  # (B, n, R, P)
+        mean_w = src.sum(-1) / count[:, None]
+        var_w = (src.square().sum(-1) / count[:, None] - mean_w.square()).clamp(min=0)
+        cov = (src * ref[:, None]).sum(-1) / count[:, None] - mean_w * mean_r[:, None]
+        ncc = cov / (std_r[:, None] * var_w.sqrt()).clamp(min=1e-6)
+        c_xy, c_z = xy[..., centre, :], z[..., centre]
+        gx, gy = c_xy[..., 0] * scale[0] - 1, c_xy[..., 1] * scale[1] - 1
+        inside = (gx.abs() <= 1) & (gy.abs() <= 1) & (c_z > 0)
+        per_source.append(torch.where(inside & (var_w > min_var), ncc, -1.0))
+    return _mean_of_best(torch.stack(per_source, 0), min(top, S)), std_r  # (B, n, R), (B, R)
+
+
+def mask_flat(scores: torch.Tensor, std_r: torch.Tensor, min_std: float) -> torch.Tensor:
+    """Profiles (..., n, R) clamped to [-1, 1], and -1 where the reference window is flatter
+    than ``min_std`` (its NCC is noise)."""
+    flat = ~(std_r >= min_std)
+    return scores.clamp(-1, 1).masked_fill(flat.unsqueeze(-2), -1.0)
+
+
+def parabola_peak(scores: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Peak of profiles (..., n, R) over dim -2: best score (..., R), sub-sample position t in
+    [-1, 1] (a parabola through the best sample and its neighbours), and the best index."""
+    n = scores.shape[-2]
+    best, kb = scores.max(-2)
+    kc = kb.clamp(1, n - 2)
+    c0 = scores.gather(-2, (kc - 1).unsqueeze(-2)).squeeze(-2)
+    c1 = scores.gather(-2, kc.unsqueeze(-2)).squeeze(-2)
+    c2 = scores.gather(-2, (kc + 1).unsqueeze(-2)).squeeze(-2)
+    curvature = c0 - 2 * c1 + c2
+    frac = torch.where(
+        curvature < -1e-6, 0.5 * (c0 - c2) / curvature.clamp(max=-1e-6), torch.zeros_like(c1)
+    ).clamp(-0.5, 0.5)
+    t = -1.0 + (kc.float() + frac) * (2.0 / (n - 1))
+    return best, t, kb
+
+
+def profile_summary(scores: torch.Tensor, std_r: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Step 2 of the module docstring for profiles (B, n, R) and window deviations (B, R):
+    "t" (B, R) the peak's position in [-1, 1], "score" (B, R) the peak score, and "features"
+    (B, SUMMARY_FEATURES, R): peak score, its margin over the best score two or more samples
+    away, the profile's mean, its curvature at the peak, peak at an end (0/1), log texture, |t|."""
+    n = scores.shape[-2]
+    best, t, kb = parabola_peak(scores)
+    k = torch.arange(n, device=scores.device).view(1, n, 1)
+    far = (k - kb.unsqueeze(1)).abs() >= 2
+    second = torch.where(far, scores, torch.full_like(scores, -1.0)).amax(1)
+    kc = kb.clamp(1, n - 2)
+    c0 = scores.gather(1, (kc - 1).unsqueeze(1)).squeeze(1)
+    c2 = scores.gather(1, (kc + 1).unsqueeze(1)).squeeze(1)
+    curvature = (2 * best - c0 - c2).clamp(min=0)
+    at_end = ((kb == 0) | (kb == n - 1)).float()
+    texture = torch.log10(std_r.float().clamp(min=1e-3)) + 2  # 0 at std 0.01, 1 at 0.1
+    feats = torch.stack(
+        [best, best - second, scores.mean(1), curvature, at_end, texture, t.abs()], 1
+    )
+    return {"t": t, "score": best, "features": feats}
+
+
+class PhotoGate(nn.Module):
+    """Step 3 of the module docstring: forward(c_K (H, M), features (F_s + 1, M)) -> g (M,)."""
+
+    def __init__(self, ray_feature: int, mlp_hidden: int = 32):
+        super().__init__()
+        self.mlp = mlp(ray_feature + SUMMARY_FEATURES + 1, mlp_hidden, 1, layers=3)
+
+    def forward(self, ray_feature: torch.Tensor, summary: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([ray_feature.float(), summary.float()], 0).transpose(0, 1)  # (M, F)
+        return torch.sigmoid(self.mlp(x)[:, 0])
