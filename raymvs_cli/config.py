@@ -41,14 +41,42 @@ class SfMConfig(Settings):
     """Images are downscaled to this long side for SIFT extraction (COLMAP's default is 3200)."""
     max_num_features: int = 8192
     """SIFT features per image (COLMAP default)."""
-    exhaustive_max_images: int = 100
-    """Exhaustive matching up to this many images, sequential matching beyond."""
-    guided_matching: bool | None = True
-    """Re-match each verified pair guided by its epipolar geometry (COLMAP's guided matching):
-    more matches on wide baselines and dark, low-contrast photos, for up to twice the matching
-    time. True: always; False: never; None (auto): match without it first and, only when
-    mapping leaves images unregistered, match again with it and map again (the model
-    registering more images is kept)."""
+    pairing: str = "auto"
+    """Which image pairs are matched: ``exhaustive`` (all), ``retrieval`` (each photo with its
+    ``retrieval_neighbors`` most similar photos by a visual vocabulary built from the photos'
+    own SIFT descriptors, plus its ``retrieval_sequential`` next photos in name order),
+    ``sequential`` (COLMAP's, ``sequential_overlap``), or ``auto``: exhaustive below
+    ``retrieval_min_images`` photos, retrieval up to ``exhaustive_max_images``, sequential
+    beyond."""
+    exhaustive_max_images: int = 1000
+    """``auto`` pairing: unordered matching (exhaustive, or retrieval from
+    ``retrieval_min_images`` photos) up to this many images, sequential matching beyond (a
+    video's frames are matched sequentially: ``reconstruct`` sets 0 for a clip)."""
+    retrieval_min_images: int = 60
+    """``auto`` pairing: retrieval from this many photos on, exhaustive below: with 25
+    neighbours retrieval saves little on smaller sets (49 views: 827 of 1,176 pairs) and drops
+    the widest baselines, which pin the focal length (there GT reprojection 1.53 px instead of
+    1.17 px, centre and rotation errors unchanged)."""
+    retrieval_neighbors: int = 25
+    """Retrieval: most similar photos each photo is matched with."""
+    retrieval_sequential: int = 5
+    """Retrieval: each photo is also matched with this many next photos in name order."""
+    retrieval_words: int = 1024
+    """Retrieval: visual words (k-means centres over a sample of the photos' descriptors)."""
+    guided_matching: bool | None = None
+    """Re-match pairs guided by their verified epipolar geometry (COLMAP's guided matching):
+    more matches on wide baselines and dark, low-contrast photos, for about 10x the matching
+    time of a pair. True: every pair, always; False: never; None (auto): match without it
+    first and, only when mapping leaves images unregistered, match again with it (the pairs
+    of ``guided_scope``) and map again (the model registering more images is kept)."""
+    guided_scope: str = "unregistered"
+    """Auto guided matching: which pairs the guided pass re-matches. ``unregistered``: the
+    verified pairs that involve an image the first model left out (guidance needs a verified
+    geometry, so other pairs would not change), plus pairs with fewer than
+    ``guided_weak_inliers`` inliers; ``all``: every pair."""
+    guided_weak_inliers: int = 0
+    """Auto guided matching with scope ``unregistered``: verified pairs of registered images
+    with fewer inliers than this are re-matched guided too (0: none)."""
     sequential_overlap: int = 20
     """Sequential matching: match each image with this many following images (plus quadratic)."""
     camera_mode: str = "auto"
@@ -76,6 +104,20 @@ class SfMConfig(Settings):
             raise ValueError(f"SfMConfig.max_image_size must be >= 64, got {self.max_image_size}")
         if self.min_registered < 2:
             raise ValueError("SfMConfig.min_registered must be >= 2")
+        for name, value, valid in (
+            ("pairing", self.pairing, ("auto", "exhaustive", "retrieval", "sequential")),
+            ("guided_scope", self.guided_scope, ("unregistered", "all")),
+        ):
+            if value not in valid:
+                raise ValueError(
+                    f"SfMConfig.{name} must be one of {', '.join(valid)}, got {value!r}"
+                )
+        if self.retrieval_neighbors < 1 or self.retrieval_sequential < 0:
+            raise ValueError(
+                "SfMConfig: retrieval_neighbors must be >= 1, retrieval_sequential >= 0"
+            )
+        if self.retrieval_words < 2:
+            raise ValueError(f"SfMConfig.retrieval_words must be >= 2, got {self.retrieval_words}")
 
 
 @dataclass(frozen=True)

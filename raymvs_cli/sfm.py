@@ -7,10 +7,14 @@ The only module that imports pycolmap. Steps of :func:`run_sfm` (each cached in 
 2. SIFT features on the CPU, images capped at ``max_image_size`` (``database.db``); with
    masks (``--masks``), none where a photo's mask is zero (COLMAP reads ``masks/NAME.png`` for
    photo ``NAME``, written here in COLMAP's pixel order).
-3. Matching: exhaustive up to ``exhaustive_max_images`` photos, sequential beyond; COLMAP's
-   guided matching on, off, or auto (``guided_matching``; ``matches.done`` records which ran).
+3. Matching (``pairing``): exhaustive below ``retrieval_min_images`` photos; up to
+   ``exhaustive_max_images`` each photo with its most similar photos by image retrieval
+   (:mod:`raymvs_cli.retrieval`, a visual vocabulary of the photos' own descriptors; the pairs
+   in ``match_pairs.txt``); sequential beyond. COLMAP's guided matching on, off, or auto
+   (``guided_matching``; ``matches.done`` records the pairing and which pairs ran guided).
 4. Incremental mapping; the model with the most registered images is kept (``sparse/``). In
-   auto mode, when images stay unregistered, steps 3-4 run again with guided matching.
+   auto mode, when images stay unregistered, the verified pairs of those images are matched
+   again with guided matching (``guided_scope``; ``guided_pairs.txt``) and step 4 runs again.
    With ``seed >= 0`` steps 2-4 are reproducible: images are numbered in name order, every
    pair's RANSAC is seeded and the mapper runs on one thread.
 5. Undistortion to PINHOLE cameras (``dense/images``, ``dense/sparse``), so depth inference
@@ -43,6 +47,7 @@ from .io.atomic import atomic_write_text
 from .io.images import IMAGE_EXTENSIONS, exif_orientation, read_image, write_upright_copy
 from .masks import file_digest, photo_mask, write_mask, write_view_mask
 from .progress import ProgressFn, no_progress
+from .retrieval import retrieval_pairs
 from .signals import reclaim
 from .sparse import SparsePoints
 from .threads import colmap_threads
@@ -549,25 +554,14 @@ def run_sfm(
             _extract(database, images_dir, good, config, dev, mask_dir)
             atomic_write_text(features_done, "\n".join(good) + "\n")
             progress(f"SfM: extracting features ({len(good)} images)", 1, 1)
-        guided = config.guided_matching is True
-        if matches_done.is_file():
-            guided = matches_done.read_text().strip() == "guided"
-        else:
-            _match_and_record(database, matches_done, len(good), config, dev, guided, progress)
-        retry = config.guided_matching is None and not guided  # auto: guided if needed
+        record = _read_json(matches_done) if matches_done.is_file() else None
+        if not isinstance(record, dict) or record.get("guided") not in _GUIDED_RECORDS:
+            guided = config.guided_matching is True
+            record = _match_and_record(database, sfm_dir, good, config, dev, guided, progress)
+        retry = config.guided_matching is None and record["guided"] == "none"  # auto
         rec = _map(database, images_dir, sfm_dir, config, len(good), progress, not retry)
         if retry and (rec is None or _num_registered(rec) < len(good)):
-            log.info(
-                "SfM registered %d of %d images; matching again with guided matching",
-                0 if rec is None else _num_registered(rec),
-                len(good),
-            )
-            _match_and_record(database, matches_done, len(good), config, dev, True, progress)
-            again = _map(database, images_dir, sfm_dir, config, len(good), progress, rec is None)
-            if again is not None and (
-                rec is None or _num_registered(again) >= _num_registered(rec)
-            ):
-                rec = again
+            rec = _guided_pass(database, images_dir, sfm_dir, good, config, dev, rec, progress)
         reg = sorted(img.name for img in rec.images.values() if _call(img.has_pose))
         if len(reg) < config.min_registered:
             raise RaymvsError(
@@ -679,18 +673,75 @@ def _extract(
     )
 
 
+_GUIDED_RECORDS = ("none", "all", "unregistered")  # matches.done: which pairs ran guided
+
+
+def _pairing(config: SfMConfig, names: list[str]) -> str:
+    """The pairing of the first matching pass: ``exhaustive``, ``retrieval`` or
+    ``sequential`` (``config.pairing``, resolved when ``auto``; retrieval falls back when a
+    name cannot go into COLMAP's pair list)."""
+    n, mode = len(names), config.pairing
+    if mode == "auto":
+        if n > config.exhaustive_max_images:
+            mode = "sequential"
+        else:
+            mode = "retrieval" if n >= config.retrieval_min_images else "exhaustive"
+    if mode == "retrieval" and not _listable(names):
+        mode = "exhaustive" if n <= config.exhaustive_max_images else "sequential"
+        log.warning("image names with spaces cannot go into a pair list: %s matching", mode)
+    return mode
+
+
+def _listable(names: list[str]) -> bool:
+    """Whether COLMAP's pair-list reader (one ``NAME1 NAME2`` per line, ``#`` comments) can
+    name these images."""
+    return not any(any(c.isspace() for c in n) or n.startswith("#") for n in names)
+
+
+def _write_pairs(path: Path, names: list[str], pairs: list[tuple[int, int]]) -> Path:
+    atomic_write_text(path, "".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+    return path
+
+
+def _image_ids(database: Path) -> dict[str, int]:
+    db = pycolmap.Database.open(str(database))
+    try:
+        return {img.name: int(img.image_id) for img in db.read_all_images()}
+    finally:
+        db.close()
+
+
+def _retrieval_pairs(database: Path, names: list[str], config: SfMConfig) -> list[tuple[int, int]]:
+    """Retrieval pairs (:func:`retrieval.retrieval_pairs`) of ``names`` (indices into it) from
+    the SIFT descriptors in the database."""
+    ids = _image_ids(database)
+    db = pycolmap.Database.open(str(database))
+    try:
+        pairs, _ = retrieval_pairs(
+            len(names),
+            lambda i: np.asarray(db.read_descriptors(ids[names[i]]).data),
+            config.retrieval_neighbors,
+            config.retrieval_sequential,
+            num_words=config.retrieval_words,
+            seed=max(config.seed, 0),
+        )
+    finally:
+        db.close()
+    return pairs
+
+
 def _match_and_record(
     database: Path,
-    done: Path,
-    num_images: int,
+    sfm_dir: Path,
+    names: list[str],
     config: SfMConfig,
     dev,
     guided: bool,
     progress: ProgressFn,
-) -> None:
-    """Match all pairs afresh (earlier matches are cleared) and record how in ``done``."""
-    task = "SfM: matching" + (" (guided)" if guided else "")
-    progress(task, 0, None)
+) -> dict:
+    """Match afresh (earlier matches are cleared) the pairs of :func:`_pairing`, guided or not,
+    and record how in ``matches.done``; returns the record."""
+    done = sfm_dir / "matches.done"
     done.unlink(missing_ok=True)
     db = pycolmap.Database.open(str(database))
     try:
@@ -698,12 +749,123 @@ def _match_and_record(
         db.clear_two_view_geometries()
     finally:
         db.close()
-    _match(database, num_images, config, dev, guided)
-    atomic_write_text(done, ("guided" if guided else "unguided") + "\n")
+    mode = _pairing(config, names)
+    pairs_path = None
+    if mode == "retrieval":
+        task = f"SfM: selecting pairs by retrieval ({len(names)} images)"
+        progress(task, 0, None)
+        pairs = _retrieval_pairs(database, names, config)
+        pairs_path = _write_pairs(sfm_dir / "match_pairs.txt", names, pairs)
+        progress(task, 1, 1)
+        log.info("SfM: %d retrieval pairs of %d images", len(pairs), len(names))
+    task = "SfM: matching" + (" (guided)" if guided else "")
+    progress(task, 0, None)
+    _match(database, mode, config, dev, guided, pairs_path)
+    record = {"pairing": mode, "guided": "all" if guided else "none"}
+    atomic_write_text(done, json.dumps(record) + "\n")
     progress(task, 1, 1)
+    return record
 
 
-def _match(database: Path, num_images: int, config: SfMConfig, dev, guided: bool) -> None:
+def guided_pairs(
+    database: str | os.PathLike,
+    registered: set[str],
+    weak_inliers: int = 0,
+) -> list[tuple[str, str]]:
+    """The pairs the auto guided pass re-matches (``guided_scope="unregistered"``): verified
+    pairs (at least one inlier) that involve an image not in ``registered``, plus verified
+    pairs with fewer than ``weak_inliers`` inliers. Guided matching starts from a pair's
+    verified geometry, so an unverified pair would come out as it is.
+
+    Returns:
+        ``(name1, name2)`` sorted, in the database's order within a pair.
+    """
+    db = pycolmap.Database.open(str(database))
+    try:
+        name_of = {int(img.image_id): img.name for img in db.read_all_images()}
+        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+    finally:
+        db.close()
+    out = []
+    for pair_id, count in zip(pair_ids, inliers, strict=True):
+        if count <= 0:
+            continue
+        a, b = (name_of[int(i)] for i in pycolmap.pair_id_to_image_pair(pair_id))
+        if a not in registered or b not in registered or count < weak_inliers:
+            out.append((a, b))
+    return sorted(out)
+
+
+def _guided_pass(
+    database: Path,
+    images_dir: Path,
+    sfm_dir: Path,
+    names: list[str],
+    config: SfMConfig,
+    dev,
+    rec,
+    progress: ProgressFn,
+):
+    """Auto guided matching after a first model ``rec`` (None: no model) left images out:
+    re-match guided the pairs of ``config.guided_scope``, map again, and return the model
+    registering more images (an error when there is none)."""
+    registered = (
+        set() if rec is None else {im.name for im in rec.images.values() if _call(im.has_pose)}
+    )
+    done = sfm_dir / "matches.done"
+    scope = config.guided_scope
+    if scope == "unregistered" and not _listable(names):
+        log.warning("image names with spaces cannot go into a pair list: all pairs run guided")
+        scope = "all"
+    if scope == "all":
+        pairs = None
+    else:
+        pairs = guided_pairs(database, registered, config.guided_weak_inliers)
+    log.info(
+        "SfM registered %d of %d images; matching again with guided matching (%s)",
+        len(registered),
+        len(names),
+        "all pairs" if pairs is None else f"{len(pairs)} pairs",
+    )
+    if pairs is None:
+        _match_and_record(database, sfm_dir, names, config, dev, True, progress)
+    elif pairs:
+        record = _read_json(done) or {}
+        done.unlink(missing_ok=True)  # interrupted from here on: the next run matches afresh
+        ids = _image_ids(database)
+        db = pycolmap.Database.open(str(database))
+        try:  # COLMAP skips a pair already matched and verified: drop them first
+            for a, b in pairs:
+                db.delete_matches(ids[a], ids[b])
+                db.delete_two_view_geometry(ids[a], ids[b])
+        finally:
+            db.close()
+        path = sfm_dir / "guided_pairs.txt"
+        atomic_write_text(path, "".join(f"{a} {b}\n" for a, b in pairs))
+        task = f"SfM: matching (guided, {len(pairs)} pairs)"
+        progress(task, 0, None)
+        _match(database, "pairs", config, dev, True, path)
+        record.update(guided="unregistered", guided_pairs=len(pairs))
+        atomic_write_text(done, json.dumps(record) + "\n")
+        progress(task, 1, 1)
+    else:  # nothing guidance could change: the first model stands
+        if rec is None:
+            _no_model_error(images_dir, sfm_dir)
+        record = _read_json(done) or {}
+        record.update(guided="unregistered", guided_pairs=0)
+        atomic_write_text(done, json.dumps(record) + "\n")
+        return rec
+    again = _map(database, images_dir, sfm_dir, config, len(names), progress, rec is None)
+    if again is not None and (rec is None or _num_registered(again) >= _num_registered(rec)):
+        return again
+    return rec
+
+
+def _match(
+    database: Path, mode: str, config: SfMConfig, dev, guided: bool, pairs_path: Path | None
+) -> None:
+    """One COLMAP matching pass: ``exhaustive``, ``sequential``, or ``retrieval`` / ``pairs``
+    (the pair list at ``pairs_path``)."""
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = colmap_threads(config.num_threads)
     matching.use_gpu = dev == pycolmap.Device.cuda
@@ -711,24 +873,25 @@ def _match(database: Path, num_images: int, config: SfMConfig, dev, guided: bool
     verification = pycolmap.TwoViewGeometryOptions()
     if config.seed >= 0:  # each pair's RANSAC seeded: the same matches whatever the threads
         verification.ransac.random_seed = config.seed
-    if num_images <= config.exhaustive_max_images:
-        pycolmap.match_exhaustive(
-            str(database),
-            matching_options=matching,
-            verification_options=verification,
-            device=dev,
-        )
-    else:
+    common = dict(matching_options=matching, verification_options=verification, device=dev)
+    if mode == "exhaustive":
+        pycolmap.match_exhaustive(str(database), **common)
+    elif mode == "sequential":
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = config.sequential_overlap
         pairing.quadratic_overlap = True
-        pycolmap.match_sequential(
-            str(database),
-            matching_options=matching,
-            pairing_options=pairing,
-            verification_options=verification,
-            device=dev,
-        )
+        pycolmap.match_sequential(str(database), pairing_options=pairing, **common)
+    else:
+        pairing = pycolmap.ImportedPairingOptions()
+        pairing.match_list_path = str(pairs_path)
+        pycolmap.match_image_pairs(str(database), pairing_options=pairing, **common)
+
+
+def _no_model_error(images_dir: Path, sfm_dir: Path):
+    raise RaymvsError(
+        f"{images_dir}: SfM registered no images (no initial image pair found; are the "
+        f"photos overlapping and textured? COLMAP log: {sfm_dir})"
+    )
 
 
 def _map(
@@ -777,10 +940,7 @@ def _map(
     if not models:
         if not required:
             return None
-        raise RaymvsError(
-            f"{images_dir}: SfM registered no images (no initial image pair found; are the "
-            f"photos overlapping and textured? COLMAP log: {sfm_dir})"
-        )
+        _no_model_error(images_dir, sfm_dir)
     best = max(models.values(), key=_num_registered)
     progress(task, num_images, num_images)
     log.info(

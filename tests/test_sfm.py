@@ -1,3 +1,4 @@
+import json
 import shutil
 
 import numpy as np
@@ -11,7 +12,7 @@ from raymvs_cli.config import SfMConfig
 from raymvs_cli.errors import RaymvsError
 from raymvs_cli.io.images import read_image, write_image
 
-CFG = SfMConfig(num_threads=1)
+CFG = SfMConfig(num_threads=1, guided_matching=True)  # every pair guided, as before issue 24
 AUTO = SfMConfig(num_threads=1, guided_matching=None)
 
 
@@ -58,7 +59,8 @@ def test_registers_all_and_matches_gt_centres(photos, sfm_run):
         X = result.points.xyz[result.points.points_of_view(i)]
         assert ((X @ v.R.T + v.t)[:, 2] > 0).mean() > 0.99
     assert list((work / "sfm").glob("colmap.log.*"))  # COLMAP's log is in the work folder
-    assert (work / "sfm" / "matches.done").read_text().strip() == "guided"  # the default
+    done = json.loads((work / "sfm" / "matches.done").read_text())
+    assert done == {"pairing": "exhaustive", "guided": "all"}  # 8 photos: exhaustive
 
 
 def test_cached_sfm_is_reused(photos, sfm_run, monkeypatch):
@@ -111,15 +113,27 @@ def test_load_colmap_model_errors(photos, sfm_run, tmp_path):
         sfm.load_colmap_model(result.model_dir, tmp_path)
 
 
+class MatchCalls(list):
+    def __init__(self):
+        super().__init__()
+        self.pairs = []
+
+    def clear(self):
+        super().clear()
+        self.pairs.clear()
+
+
 @pytest.fixture
 def match_calls(monkeypatch):
-    """The ``guided`` flag of every matching pass ``run_sfm`` runs (matching still runs)."""
-    calls = []
+    """The ``guided`` flag of every matching pass ``run_sfm`` runs (matching still runs); the
+    pair list of each pass that had one in ``calls.pairs``."""
+    calls = MatchCalls()
     real = sfm._match
 
-    def recording(database, num_images, config, dev, guided):
+    def recording(database, mode, config, dev, guided, pairs_path):
         calls.append(guided)
-        return real(database, num_images, config, dev, guided)
+        calls.pairs.append(None if pairs_path is None else pairs_path.read_text().splitlines())
+        return real(database, mode, config, dev, guided, pairs_path)
 
     monkeypatch.setattr(sfm, "_match", recording)
     return calls
@@ -132,24 +146,44 @@ def test_unmatchable_images_are_an_error(tmp_path, match_calls):
         write_image(tmp_path / "img" / f"{i}.png", rng.integers(0, 255, (64, 64, 3), np.uint8))
     with pytest.raises(RaymvsError, match="SfM registered"):
         sfm.run_sfm(tmp_path / "img", tmp_path / "work", AUTO)
-    assert calls == [False, True]  # no model without guided matching: tried with it too
+    # no model, and no verified pair that guided matching could start from: not tried
+    assert calls == [False]
+    with pytest.raises(RaymvsError, match="SfM registered"):
+        sfm.run_sfm(tmp_path / "img", tmp_path / "w_all", AUTO.with_overrides(guided_scope="all"))
+    assert calls == [False, False, True]  # scope "all": every pair matched again, guided
 
 
 def test_guided_matching_retried_when_images_stay_unregistered(photos, tmp_path, match_calls):
-    """Auto mode: an image that cannot register makes SfM match again with guided matching;
-    a resumed run reuses those matches and does not retry."""
+    """Auto mode: an image that cannot register makes SfM match again with guided matching,
+    only the pairs of its scope; a resumed run reuses those matches and does not retry."""
     images, _ = photos
     shutil.copytree(images, tmp_path / "images")
     h, w = read_image(next((tmp_path / "images").iterdir())).shape[:2]
     noise = np.random.default_rng(1).integers(0, 255, (h, w, 3), np.uint8)
     write_image(tmp_path / "images" / "zz_noise.png", noise)
     calls = match_calls
-    result = sfm.run_sfm(tmp_path / "images", tmp_path / "work", AUTO)
+    # the noise image has no verified pair: guidance could not change a thing, no second pass
+    result = sfm.run_sfm(tmp_path / "images", tmp_path / "work0", AUTO)
+    assert calls == [False] and result.unregistered == ["zz_noise.png"]
+    done = json.loads((tmp_path / "work0" / "sfm" / "matches.done").read_text())
+    assert done["guided"] == "unregistered" and done["guided_pairs"] == 0
+    # every verified pair "weak": the guided pass re-matches exactly the verified pairs
+    calls.clear()
+    weak = AUTO.with_overrides(guided_weak_inliers=10**9)
+    result = sfm.run_sfm(tmp_path / "images", tmp_path / "work", weak)
     assert calls == [False, True]
     assert result.unregistered == ["zz_noise.png"] and len(result.views) == 8
-    assert (tmp_path / "work" / "sfm" / "matches.done").read_text().strip() == "guided"
+    verified = sfm.guided_pairs(tmp_path / "work0" / "sfm" / "database.db", set(), 0)
+    assert len(verified) >= 7 and not any("zz_noise" in a + b for a, b in verified)
+    assert sorted(tuple(line.split()) for line in calls.pairs[1]) == verified
+    done = json.loads((tmp_path / "work" / "sfm" / "matches.done").read_text())
+    assert done == {
+        "pairing": "exhaustive",
+        "guided": "unregistered",
+        "guided_pairs": len(verified),
+    }
     (tmp_path / "work" / "sfm" / "sfm.json").unlink()  # interrupted after matching
-    again = sfm.run_sfm(tmp_path / "images", tmp_path / "work", AUTO)
+    again = sfm.run_sfm(tmp_path / "images", tmp_path / "work", weak)
     assert calls == [False, True] and len(again.views) == 8
     # all photos registering: auto matches once, unguided; explicit settings match once
     calls.clear()
@@ -161,6 +195,20 @@ def test_guided_matching_retried_when_images_stay_unregistered(photos, tmp_path,
             tmp_path / "images", tmp_path / f"w{flag}", CFG.with_overrides(guided_matching=flag)
         )
         assert calls == [flag]
+
+
+def test_guided_pairs_are_the_verified_pairs_of_unregistered_images(photos, sfm_run):
+    _, gt_views = photos
+    work, _ = sfm_run
+    database = work / "sfm" / "database.db"
+    names = [f"{v.name}.png" for v in gt_views]
+    every = sfm.guided_pairs(database, set(), 0)  # nothing registered: every verified pair
+    assert len(every) >= len(names) - 1
+    left_out = names[3]
+    pairs = sfm.guided_pairs(database, set(names) - {left_out}, 0)
+    assert pairs and pairs == [p for p in every if left_out in p]
+    assert sfm.guided_pairs(database, set(names), 0) == []  # all registered: none
+    assert sfm.guided_pairs(database, set(names), 10**9) == every  # all weak
 
 
 def test_collect_images(tmp_path):
@@ -248,11 +296,18 @@ def test_other_sfm_options_rerun_sfm(photos, sfm_run, tmp_path, monkeypatch):
 
     monkeypatch.setattr(pycolmap, "extract_features", counting)
     # the thread count does not change the result: the cache is reused
-    sfm.run_sfm(images, tmp_path, SfMConfig(num_threads=2))
+    sfm.run_sfm(images, tmp_path, CFG.with_overrides(num_threads=2))
     assert calls == []
-    again = sfm.run_sfm(images, tmp_path, SfMConfig(num_threads=1, max_num_features=2048))
+    again = sfm.run_sfm(images, tmp_path, CFG.with_overrides(max_num_features=2048))
     assert calls == [1] and len(again.views) == 8
     assert '"max_num_features": 2048' in (tmp_path / "sfm" / "options.json").read_text()
+    # a matching option (guided matching) is part of the identity too: no stale matches
+    scoped = CFG.with_overrides(max_num_features=2048, guided_matching=None)
+    sfm.run_sfm(images, tmp_path, scoped)
+    assert (
+        calls == [1, 1]
+        and '"guided_matching": null' in (tmp_path / "sfm" / "options.json").read_text()
+    )
 
 
 def test_seeded_sfm_is_reproducible_with_threads(photos, sfm_run, tmp_path):
