@@ -508,8 +508,12 @@ def test_shipped_default_weights_load_strictly_and_run():
     with torch.inference_mode():
         out = model(images, K, T, torch.tensor([3.0]), torch.tensor([8.0]))
     assert torch.isfinite(out["depth"]).all()
-    assert (out["depth"] >= out["ray_start"] - 1e-4).all()
-    assert (out["depth"] <= out["ray_end"] + 1e-4).all()
+    field = out.get("depth_field", out["depth"])  # the ray field's depth, before a photo gate
+    assert (field >= out["ray_start"] - 1e-4).all()
+    assert (field <= out["ray_end"] + 1e-4).all()
+    if model.config.photo_search:  # the gated depth: inside the photometric search's span
+        span = model.config.photo_half_range * out["interval"]
+        assert ((out["depth"] - out["coarse_depth_full"]).abs() <= span + 1e-4).all()
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a GPU")

@@ -1,10 +1,11 @@
-"""The network campaign: resumable training stages on top of the shipped weights.
+"""The network campaign: resumable training stages on top of the recipe's weights.
 
     .venv/bin/python weights_recipe/campaign.py STAGE [--work DIR] [--max-minutes M]
 
 Each stage (``campaign.toml``) renders the recipe's training and validation scenes if they are
 not on disk yet (``recipe.toml`` [data], the same seeds: the benchmark scenes stay unseen), then
-trains from the shipped weights (or an earlier stage's ``best.pt``) in ``WORK/STAGE/``. A stage
+trains from the recipe's weights (``RECIPE_EXPORT``) or an earlier stage's ``best.pt`` in
+``WORK/STAGE/``. A stage
 resumes from its ``last.pt``: stop it at any time (Ctrl-C, SIGTERM, or ``--max-minutes``) and run
 the same command again. ``--max-minutes`` ends a sitting cleanly (checkpoint written) so that a
 stage can span sessions; the CPU time of every sitting is added up in ``WORK/STAGE/timings.json``.
@@ -32,9 +33,11 @@ from recipe import render  # noqa: E402
 from raymvs_cli.models.config import ModelConfig  # noqa: E402
 from raymvs_cli.signals import Interrupted, handle_stop_signals  # noqa: E402
 from raymvs_cli.train import TrainConfig, Trainer, build_datasets  # noqa: E402
-from raymvs_cli.weights import DEFAULT_WEIGHTS  # noqa: E402
 
 log = logging.getLogger("campaign")
+RECIPE_EXPORT = HERE / "campaign" / "recipe_export.pt"
+"""The recipe's weights (``recipe.py``, phases 1-2; shipped until session 16), where stage 1
+starts: kept here so that the campaign does not depend on what ships now."""
 
 
 def render_data(work: Path) -> tuple[Path, Path]:
@@ -66,8 +69,8 @@ def main() -> None:
     conf = tomllib.loads((HERE / "campaign.toml").read_text())[args.stage]
     t0 = time.time()
     train_root, val_root = render_data(args.work)
-    init = conf.get("init_from", "shipped")
-    init_path = DEFAULT_WEIGHTS if init == "shipped" else args.work / init / "best.pt"
+    init = conf.get("init_from", "recipe")
+    init_path = RECIPE_EXPORT if init == "recipe" else args.work / init / "best.pt"
     cfg = TrainConfig.from_dict({**conf["train"], "init_from": str(init_path)})
     model_cfg = ModelConfig.from_dict(conf.get("model", {}))
     run = args.work / args.stage
