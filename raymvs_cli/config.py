@@ -63,12 +63,15 @@ class SfMConfig(Settings):
     """Retrieval: each photo is also matched with this many next photos in name order."""
     retrieval_words: int = 1024
     """Retrieval: visual words (k-means centres over a sample of the photos' descriptors)."""
-    guided_matching: bool | None = None
+    guided_matching: bool | None = True
     """Re-match pairs guided by their verified epipolar geometry (COLMAP's guided matching):
     more matches on wide baselines and dark, low-contrast photos, for about 10x the matching
     time of a pair. True: every pair, always; False: never; None (auto): match without it
     first and, only when mapping leaves images unregistered, match again with it (the pairs
-    of ``guided_scope``) and map again (the model registering more images is kept)."""
+    of ``guided_scope``) and map again (the model registering more images is kept). True
+    stays the default: auto registered every view of a held-out 49-view scene 1.8x faster, but
+    its fewer sparse points narrowed the views' depth ranges and the fused cloud's completeness
+    fell from 1.58-1.81 to 2.74 mm (benchmarks/RESULTS.md, session 16)."""
     guided_scope: str = "unregistered"
     """Auto guided matching: which pairs the guided pass re-matches. ``unregistered``: the
     verified pairs that involve an image the first model left out (guidance needs a verified
