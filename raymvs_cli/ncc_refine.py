@@ -31,13 +31,13 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from .geometry import pixel_grid, relative_projection
 from .models.photo_search import (  # noqa: F401 - _box, _mean_of_best, _window_count re-exported
     _box,
     _mean_of_best,
     _window_count,
     ncc_profile_dense,
     parabola_peak,
+    source_rays,
 )
 from .models.ray_ncc import grey_images
 
@@ -129,17 +129,11 @@ def ncc_refine(
     step_map = torch.where(torch.isfinite(step_map), step_map, torch.zeros_like(step_map))
 
     grey = grey_images(images.float())
-    S = V - 1
     n = options.samples
     half = torch.full((H, W), float(options.half_range), device=dev)
     if options.range_px > 0:
         # pixels one coarse interval moves the projection, in the most sensitive source
-        Kd, Td = K.double().to(dev), cam_from_world.double().to(dev)
-        A, b = relative_projection(Kd[:1].expand(S, 3, 3), Td[:1].expand(S, 4, 4), Kd[1:], Td[1:])
-        A, b = A.float(), b.float().view(S, 3, 1, 1)
-        uv = pixel_grid(H, W, dev).permute(2, 0, 1)  # (2, H, W)
-        pix = torch.cat([uv, torch.ones_like(uv[:1])])  # (3, H, W)
-        rays = (A @ pix.reshape(3, H * W)).reshape(S, 3, H, W)
+        rays, b = source_rays(K, cam_from_world, H, W, dev)
         q0 = rays * d_safe + b
         z0 = q0[:, 2:].clamp(min=1e-6)
         duv = (rays[:, :2] * z0 - q0[:, :2] * rays[:, 2:]) / z0.square()

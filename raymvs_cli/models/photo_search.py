@@ -90,6 +90,21 @@ def _window_count(H: int, W: int, radius: int, device: torch.device) -> torch.Te
     return (ny[:, None] * nx[None, :]).float()
 
 
+def source_rays(
+    K: torch.Tensor, cam_from_world: torch.Tensor, H: int, W: int, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each reference pixel lands in each source: source pixel ~ rays * d + b at depth d
+    (homogeneous), rays (S, 3, H, W), b (S, 3, 1, 1); composed in float64, returned float32.
+    K (V, 3, 3), cam_from_world (V, 4, 4), reference first."""
+    S = K.shape[0] - 1
+    Kd, Td = K.double().to(device), cam_from_world.double().to(device)
+    A, b = relative_projection(Kd[:1].expand(S, 3, 3), Td[:1].expand(S, 4, 4), Kd[1:], Td[1:])
+    A, b = A.float(), b.float().view(S, 3, 1, 1)
+    uv = pixel_grid(H, W, device).permute(2, 0, 1)  # (2, H, W)
+    pix = torch.cat([uv, torch.ones_like(uv[:1])])  # (3, H, W)
+    return (A @ pix.reshape(3, H * W)).reshape(S, 3, H, W), b
+
+
 def ncc_profile_dense(
     grey: torch.Tensor,
     K: torch.Tensor,
@@ -127,13 +142,7 @@ def ncc_profile_dense(
     mean_r = _box(ref, r, inv_count)[0, 0]
     std_r = (_box(ref * ref, r, inv_count)[0, 0] - mean_r.square()).clamp(min=0).sqrt()
 
-    # source pixel ~ A [u, v, 1] d + b, composed in float64
-    Kd, Td = K.double().to(dev), cam_from_world.double().to(dev)
-    A, b = relative_projection(Kd[:1].expand(S, 3, 3), Td[:1].expand(S, 4, 4), Kd[1:], Td[1:])
-    A, b = A.float(), b.float().view(S, 3, 1, 1)
-    uv = pixel_grid(H, W, dev).permute(2, 0, 1)  # (2, H, W)
-    pix = torch.cat([uv, torch.ones_like(uv[:1])])  # (3, H, W)
-    rays = (A @ pix.reshape(3, H * W)).reshape(S, 3, H, W)
+    rays, b = source_rays(K, cam_from_world, H, W, dev)
     scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], device=dev)
     depth, span = depth.float(), span.float()
 

@@ -351,27 +351,39 @@ class RayMVSNet(nn.Module):
         """The NCC search's summary (models/photo_search.py, steps 1-2) for the rays through
         ``uv`` (B, R, 2): its windows follow the upsampled coarse depth map."""
         cfg = self.config
-        D = coarse["hypotheses"].shape[1]
-        spacing = self.spacing(depth_spacing)
-        depth_map = coarse["depth"].detach().float().unsqueeze(1)
-
-        def window_depth(pix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            d = sample_map(depth_map, pix)[:, 0]
-            step = hypothesis_interval(d, depth_min, depth_max, D, spacing)
-            return d, cfg.photo_half_range * step
-
         scores, std_r = ncc_profile_rays(
             grey,
             K,
             cam_from_world,
             uv,
-            window_depth,
+            self.photo_windows(coarse, depth_min, depth_max, depth_spacing),
             cfg.photo_samples,
             cfg.photo_radius,
             cfg.photo_top,
             cfg.photo_min_std,
         )
         return profile_summary(mask_flat(scores, std_r, cfg.photo_min_std), std_r)
+
+    def photo_windows(
+        self,
+        coarse: dict[str, torch.Tensor],
+        depth_min: torch.Tensor,
+        depth_max: torch.Tensor,
+        depth_spacing: str | None = None,
+    ):
+        """The search's windows: a function of pixels (B, N, 2) -> their centre depth, the
+        upsampled coarse depth, and the span of the search there, ``photo_half_range`` coarse
+        intervals, each (B, N)."""
+        D = coarse["hypotheses"].shape[1]
+        spacing = self.spacing(depth_spacing)
+        depth_map = coarse["depth"].detach().float().unsqueeze(1)
+        half = self.config.photo_half_range
+
+        def window_depth(pix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            d = sample_map(depth_map, pix)[:, 0]
+            return d, half * hypothesis_interval(d, depth_min, depth_max, D, spacing)
+
+        return window_depth
 
     def _blend_photo(
         self,

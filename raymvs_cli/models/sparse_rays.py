@@ -14,7 +14,7 @@ depth map costs a fraction of the ray stage:
    the interpolated ratio final / coarse confidence (<= 1, so the gate's guarantee holds).
 3. Chunks: the rays run ``ray_chunk`` at a time, so memory stays bounded at any resolution.
 4. With ``photo_search``, the NCC profiles of all the rays come from whole-image warps and box
-   filters (:func:`photo_summary_dense`), the same numbers as the per-ray search of the model.
+   filters (:func:`pixel_photo_summary`), the same numbers as the per-ray search of the model.
 
 With ``min_confidence = 0`` and ``ray_stride = 1`` the result equals ``RayMVSNet.forward`` on
 every pixel (to float rounding of the chunked matmuls).
@@ -139,48 +139,6 @@ def predict_full_image(
     return out
 
 
-def photo_summary_dense(
-    model: RayMVSNet,
-    grey: torch.Tensor,
-    K: torch.Tensor,
-    cam_from_world: torch.Tensor,
-    coarse: dict[str, torch.Tensor],
-    depth_min: torch.Tensor,
-    depth_max: torch.Tensor,
-    spacing: str,
-    wanted: torch.Tensor | None = None,
-) -> dict[str, torch.Tensor]:
-    """``model.photo_summary`` of every pixel of the (padded) reference images grey (B, V, 1,
-    H, W), from whole-image warps (:func:`ncc_profile_dense`): "t", "score" (B, H*W),
-    "features" (B, F, H*W); ``wanted`` (B, H*W) bool: only these pixels (the others score -1)."""
-    cfg = model.config
-    B, V, _, H, W = grey.shape
-    D = coarse["hypotheses"].shape[1]
-    uv = pixel_grid(H, W, grey.device, torch.float32).reshape(1, H * W, 2).expand(B, -1, -1)
-    d = sample_map(coarse["depth"].detach().float().unsqueeze(1), uv)[:, 0]  # (B, H*W)
-    span = cfg.photo_half_range * hypothesis_interval(d, depth_min, depth_max, D, spacing)
-    parts = []
-    for b in range(B):
-        valid = torch.ones(H, W, dtype=torch.bool, device=grey.device)
-        if wanted is not None:
-            valid = wanted[b].reshape(H, W)
-        scores, std_r = ncc_profile_dense(
-            grey[b],
-            K[b],
-            cam_from_world[b],
-            d[b].reshape(H, W),
-            span[b].reshape(H, W),
-            valid,
-            cfg.photo_samples,
-            cfg.photo_radius,
-            cfg.photo_top,
-            cfg.photo_min_std,
-        )
-        scores, std_r = scores.reshape(1, -1, H * W), std_r.reshape(1, H * W)
-        parts.append(profile_summary(mask_flat(scores, std_r, cfg.photo_min_std), std_r))
-    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
-
-
 def pixel_photo_summary(
     model: RayMVSNet,
     grey: torch.Tensor,
@@ -194,20 +152,38 @@ def pixel_photo_summary(
     W: int,
     wanted: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """:func:`photo_summary_dense` on the padded images, read at the H x W image's pixels in
-    row-major order ((B, ..., H*W)); ``wanted`` (H*W,) bool: only these pixels are searched."""
+    """``model.photo_summary`` of every pixel of the H x W image, from whole-image warps of the
+    padded images grey (B, V, 1, Hp, Wp) (:func:`ncc_profile_dense`): "t", "score" (B, H*W),
+    "features" (B, F, H*W) in row-major order; ``wanted`` (H*W,) bool: only these pixels are
+    searched (the others score -1)."""
+    cfg = model.config
     B, _, _, Hp, Wp = grey.shape
     dev = grey.device
+    uv = pixel_grid(Hp, Wp, dev, torch.float32).reshape(1, Hp * Wp, 2).expand(B, -1, -1)
+    d, span = model.photo_windows(coarse, depth_min, depth_max, spacing)(uv)  # (B, Hp*Wp)
     pixels = torch.arange(H * W, device=dev)
     at = (pixels // W) * Wp + pixels % W  # the padded image's flat index of each pixel
-    mask = None
+    valid = torch.ones(Hp * Wp, dtype=torch.bool, device=dev)
     if wanted is not None:
-        mask = torch.zeros(B, Hp * Wp, dtype=torch.bool, device=dev)
-        mask[:, at[wanted.to(dev)]] = True
-    dense = photo_summary_dense(
-        model, grey, K, cam_from_world, coarse, depth_min, depth_max, spacing, mask
-    )
-    return {k: v[..., at] for k, v in dense.items()}
+        valid = torch.zeros_like(valid)
+        valid[at[wanted.to(dev)]] = True
+    parts = []
+    for b in range(B):
+        scores, std_r = ncc_profile_dense(
+            grey[b],
+            K[b],
+            cam_from_world[b],
+            d[b].reshape(Hp, Wp),
+            span[b].reshape(Hp, Wp),
+            valid.reshape(Hp, Wp),
+            cfg.photo_samples,
+            cfg.photo_radius,
+            cfg.photo_top,
+            cfg.photo_min_std,
+        )
+        scores, std_r = scores.reshape(1, -1, Hp * Wp)[..., at], std_r.reshape(1, -1)[:, at]
+        parts.append(profile_summary(mask_flat(scores, std_r, cfg.photo_min_std), std_r))
+    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
 
 def gate_filled_pixels(
