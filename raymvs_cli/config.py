@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from .models.config import DEPTH_SPACINGS
-from .ncc_refine import NccOptions
+from .ncc_refine import NCC_FROM, NccOptions
 from .settings import Settings, parse_setting, parse_value
 
 _CAMERA_MODES = ("auto", "per_image", "per_folder", "single")
@@ -161,7 +161,9 @@ class DepthRangeConfig(Settings):
     high_percentile: float = 99.0
     """Upper percentile of the observed point depths."""
     padding: float = 0.1
-    """Each end is pushed out by this fraction of the (percentile) range."""
+    """Each end is pushed out by this fraction of the (percentile) range..."""
+    near_padding: float = 0.1
+    """...the near end by this fraction."""
     min_relative_padding: float = 0.02
     """...and by at least this fraction of the median depth (flat, fronto-parallel scenes)."""
     clamp_mads: float = 6.0
@@ -180,8 +182,10 @@ class DepthRangeConfig(Settings):
     def __post_init__(self) -> None:
         if not 0 <= self.low_percentile < self.high_percentile <= 100:
             raise ValueError("DepthRangeConfig: need 0 <= low_percentile < high_percentile <= 100")
-        if self.padding < 0 or self.min_relative_padding < 0 or self.clamp_mads <= 0:
-            raise ValueError("DepthRangeConfig: padding must be >= 0 and clamp_mads > 0")
+        if min(self.padding, self.near_padding, self.min_relative_padding) < 0:
+            raise ValueError("DepthRangeConfig: paddings must be >= 0")
+        if self.clamp_mads <= 0:
+            raise ValueError("DepthRangeConfig: clamp_mads must be > 0")
         if self.min_clamp_ratio < 1 or self.min_ratio < 1:
             raise ValueError("DepthRangeConfig: min_clamp_ratio and min_ratio must be >= 1")
 
@@ -211,6 +215,11 @@ class DepthConfig(Settings):
     """Refine the network's depth by a normalised cross-correlation search along each ray
     (raymvs_cli/ncc_refine.py): where the photos show texture and agree, the depth moves to the
     best-matching offset; elsewhere it stays the network's."""
+    ncc_from: str = "field"
+    """NCC refinement: where it searches. "network": around the network's final depth;
+    "field": around the ray field's own depth, and with weights that have the photo search the
+    network then stops at the ray field (its photo search and gate are skipped: the
+    refinement takes their place)."""
     ncc_range: float = NccOptions.half_range
     """NCC refinement: search the network's depth +- at most this many coarse intervals
     (exactly so many with ``ncc_range_px = 0``)."""
@@ -234,6 +243,10 @@ class DepthConfig(Settings):
             raise ValueError(
                 f"DepthConfig.depth_spacing must be one of {', '.join(DEPTH_SPACINGS)}, "
                 f"got {self.depth_spacing!r}"
+            )
+        if self.ncc_from not in NCC_FROM:
+            raise ValueError(
+                f"DepthConfig.ncc_from must be one of {', '.join(NCC_FROM)}, got {self.ncc_from!r}"
             )
         if self.max_size < 16:
             raise ValueError(f"DepthConfig.max_size must be >= 16, got {self.max_size}")

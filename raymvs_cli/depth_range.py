@@ -75,8 +75,10 @@ def robust_depth_range(
     if hi < config.min_ratio * lo:
         grow = np.sqrt(config.min_ratio * lo / hi)
         lo, hi = lo / grow, hi * grow
-    pad = max(config.padding * (hi - lo), config.min_relative_padding * m)
-    return max(lo - pad, 0.5 * lo), hi + pad
+    floor = config.min_relative_padding * m
+    near = max(config.near_padding * (hi - lo), floor)
+    far = max(config.padding * (hi - lo), floor)
+    return max(lo - near, 0.5 * lo), hi + far
 
 
 def _camera_depths(view: View, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -18,7 +18,7 @@ from .models.cost_volume import hypothesis_interval
 from .models.feature_cache import FeatureCache
 from .models.raymvsnet import RayMVSNet
 from .models.sparse_rays import predict_full_image
-from .ncc_refine import NccOptions, ncc_refine
+from .ncc_refine import NCC_FROM, NccOptions, ncc_refine
 
 OUTPUT_KEYS = {
     "depth": "depth",
@@ -73,6 +73,7 @@ def predict_depth(
     feature_cache: FeatureCache | None = None,
     ncc: NccOptions | dict[str, Any] | None = None,
     depth_spacing: str | None = None,
+    ncc_from: str = "network",
 ) -> dict[str, np.ndarray]:
     """Depth of the reference view (index 0).
 
@@ -90,6 +91,11 @@ def predict_depth(
             None: the network's depth as it is.
         depth_spacing: spacing of the coarse depth planes, "depth" or "inverse" (None: as the
             weights were trained).
+        ncc_from: where the NCC refinement starts (:data:`~raymvs_cli.ncc_refine.NCC_FROM`):
+            "network", the network's depth; "field", the ray field's own depth: with weights
+            that have the photo search, the network then stops at the ray field (no photo
+            search, no gate: the refinement takes their place) and "depth_network" is the
+            field's depth. Without the photo search both are the same.
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
     "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W); with the NCC refinement
     also "depth_network" (the depth before refinement), "ncc_score" (best NCC) and
@@ -114,6 +120,8 @@ def predict_depth(
     Tt = _as_tensor(cam_from_world).to(dev)[None]
     dmin = torch.tensor([float(depth_min)], device=dev)
     dmax = torch.tensor([float(depth_max)], device=dev)
+    if ncc_from not in NCC_FROM:
+        raise ValueError(f"ncc_from must be one of {', '.join(NCC_FROM)}, got {ncc_from!r}")
     with torch.inference_mode():
         out = predict_full_image(
             model,
@@ -128,6 +136,7 @@ def predict_depth(
             feature_cache=feature_cache,
             depth_spacing=depth_spacing,
             image_digests=digests,
+            use_photo=ncc is None or ncc_from != "field",
         )
         if ncc is not None:
             options = ncc

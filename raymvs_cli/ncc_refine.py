@@ -41,6 +41,10 @@ from .models.photo_search import (  # noqa: F401 - _box, _mean_of_best, _window_
 )
 from .models.ray_ncc import grey_images
 
+NCC_FROM = ("network", "field")
+"""Where the depth stage's NCC refinement starts (``raymvs_cli.inference.predict_depth``'s
+``ncc_from``): the network's final depth, or its ray field's depth (before the photo gate)."""
+
 
 @dataclass(frozen=True)
 class NccOptions:

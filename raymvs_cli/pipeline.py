@@ -184,6 +184,7 @@ def predictor_options(config: ReconstructConfig) -> dict[str, Any]:
     ncc = config.depth.ncc_options()
     if ncc is not None:
         options["ncc"] = ncc.to_dict()
+        options["ncc_from"] = config.depth.ncc_from
     return options
 
 

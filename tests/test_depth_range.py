@@ -9,7 +9,7 @@ from raymvs_cli.types import View
 
 K = np.array([[100.0, 0, 49.5], [0, 100.0, 49.5], [0, 0, 1]])
 CFG = DepthRangeConfig()
-NARROW = DepthRangeConfig(min_ratio=1.0)  # no minimum width (the default)
+NARROW = DepthRangeConfig(min_ratio=1.0, near_padding=0.1)  # no minimum width (the default)
 WIDE = DepthRangeConfig(min_ratio=2.0)
 
 
@@ -25,6 +25,18 @@ def test_plain_range_and_padding():
     pad = 0.1 * (p99 - p1)
     assert lo == pytest.approx(p1 - pad, rel=1e-6)
     assert hi == pytest.approx(p99 + pad, rel=1e-6)
+
+
+def test_the_near_end_has_its_own_padding():
+    z = np.linspace(4.0, 6.0, 1001)
+    lo, hi = robust_depth_range(z, DepthRangeConfig(near_padding=0.4, padding=0.1))
+    assert lo == pytest.approx(4.02 - 0.4 * 1.96, rel=1e-6)
+    assert hi == pytest.approx(5.98 + 0.1 * 1.96, rel=1e-6)
+    # never below half the near percentile: depths stay positive
+    lo, _ = robust_depth_range(z, DepthRangeConfig(near_padding=5.0))
+    assert lo == pytest.approx(0.5 * 4.02, rel=1e-6)
+    with pytest.raises(ValueError, match="paddings"):
+        DepthRangeConfig(near_padding=-0.1)
 
 
 def test_background_outliers_do_not_blow_up_range():

@@ -140,3 +140,37 @@ def test_with_a_ray_stride_the_filled_pixels_are_gated_too():
         strided["depth_photo"] - strided["depth_field"]
     )
     torch.testing.assert_close(strided["depth"], blend)
+
+
+@pytest.mark.parametrize("stride, gated", [(1, False), (2, True)])
+def test_the_refinement_from_the_field_skips_the_photo_search(stride, gated):
+    """``ncc_from="field"``: the network stops at the ray field (whose depth does not depend on
+    the photo search) and the refinement searches around that depth."""
+    import numpy as np
+
+    from raymvs_cli.inference import predict_depth
+    from raymvs_cli.ncc_refine import NccOptions
+
+    torch.manual_seed(0)
+    model = photo_model(unet_base_channels=8, num_depth=16).eval()
+    images, Ks, T, gt = scene()
+    lo, hi = float(gt.min()) * 0.9, float(gt.max()) * 1.1
+    plain = predict_depth(model, images, Ks, T, lo, hi, ray_stride=stride)
+    # gated: half the pixels skip the ray stage (an untrained network's confidence is low)
+    gate = float(np.median(plain["coarse_confidence"])) if gated else 0.0
+    kw = dict(ray_stride=stride, min_confidence=gate)
+    plain = predict_depth(model, images, Ks, T, lo, hi, **kw)
+    field = predict_depth(model, images, Ks, T, lo, hi, ncc={}, ncc_from="field", **kw)
+    assert "photo_gate" not in field and "depth_field" not in field
+    np.testing.assert_allclose(field["depth_network"], plain["depth_field"], rtol=1e-6)
+    np.testing.assert_array_equal(field["confidence"], plain["confidence"])
+    took = field["ncc_refined"]
+    assert took.any() and not took.all()
+    np.testing.assert_array_equal(field["depth"][~took], field["depth_network"][~took])
+    reach = NccOptions().half_range * (hi - lo) / 15
+    assert np.abs(field["depth"] - field["depth_network"])[took].max() <= reach * (1 + 1e-4)
+    # from the network's final depth: the same search around the gated depth
+    final = predict_depth(model, images, Ks, T, lo, hi, ncc={}, **kw)
+    np.testing.assert_array_equal(final["depth_network"], plain["depth"])
+    with pytest.raises(ValueError, match="ncc_from"):
+        predict_depth(model, images, Ks, T, lo, hi, ncc={}, ncc_from="coarse")

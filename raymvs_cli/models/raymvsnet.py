@@ -213,6 +213,7 @@ class RayMVSNet(nn.Module):
         grey: torch.Tensor | None = None,
         photo: dict[str, torch.Tensor] | None = None,
         keep_ray_feature: bool = False,
+        use_photo: bool = True,
     ) -> dict[str, torch.Tensor]:
         """Ray-based 1D implicit field for the reference rays through pixels ``uv``.
 
@@ -234,6 +235,8 @@ class RayMVSNet(nn.Module):
                 as inference computes it for all pixels at once); None: computed here.
             keep_ray_feature: also return "ray_feature", c_K (B, R, C), for inference that
                 fills in pixels between rays (models/sparse_rays.py).
+            use_photo: False: stop at the ray field (step 5), as weights without the photo
+                search; its depth is "depth".
         Returns (each (B, R) unless noted): "depth" (from l; with ``photo_search`` blended
         with the photometric depth), "depth_sdf" (zero crossing of the SDF), "l", "sdf"
         (B, R, K) or absent, "ray_start", "ray_end", "coarse_depth", "coarse_confidence",
@@ -324,7 +327,7 @@ class RayMVSNet(nn.Module):
             out["depth_sdf"] = out["depth"]
             agree = torch.ones_like(l)
         out["confidence"] = conf_c.clamp(0, 1) * agree
-        if self.photo_gate is not None:
+        if self.photo_gate is not None and use_photo:
             if photo is None:
                 if grey is None:
                     raise ValueError("photo_search: ray_stage needs the grey images")

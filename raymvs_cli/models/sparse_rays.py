@@ -45,6 +45,7 @@ def predict_full_image(
     feature_cache: FeatureCache | None = None,
     depth_spacing: str | None = None,
     image_digests: list[str] | None = None,
+    use_photo: bool = True,
 ) -> dict[str, torch.Tensor]:
     """``model``'s depth of the reference view (index 0) at every pixel, with fewer rays.
 
@@ -63,6 +64,8 @@ def predict_full_image(
             so the result is the same bit for bit.
         image_digests: with ``feature_cache``, the views' identities for it (see
             ``FeatureCache.features``); None: digests of the padded images.
+        use_photo: False: with weights that have the photo search, skip it (and its gate): the
+            depth is the ray field's (``RayMVSNet.ray_stage``'s ``use_photo``).
     Returns: the keys of ``RayMVSNet.forward`` without ``rays``, as maps (B, H, W).
     """
     if ray_stride < 1:
@@ -93,12 +96,13 @@ def predict_full_image(
         todo = keep.nonzero().squeeze(1)
         uv_all = uv_all[:, todo]
     photo = None
-    if model.config.photo_search:  # every pixel's search that a ray stage or its fill reads
+    use_photo = use_photo and model.config.photo_search
+    if use_photo:  # every pixel's search that a ray stage or its fill reads
         photo = pixel_photo_summary(
             model, feats["grey"], K, cam_from_world, coarse, depth_min, depth_max, spacing, H, W,
             None if todo is None else gate,
         )  # fmt: skip
-    fill_gate = photo is not None and ray_stride > 1
+    fill_gate = use_photo and ray_stride > 1
     chunks: dict[str, list[torch.Tensor]] = {}
     for s in range(0, uv_all.shape[1], ray_chunk):
         part_photo = None
@@ -118,6 +122,7 @@ def predict_full_image(
             grey=feats.get("grey"),
             photo=part_photo,
             keep_ray_feature=fill_gate,
+            use_photo=use_photo,
         )
         for k, v in part.items():
             chunks.setdefault(k, []).append(v)
@@ -126,7 +131,7 @@ def predict_full_image(
     if todo is not None:
         D = coarse["hypotheses"].shape[1]
         results = scatter_refined(
-            model, results, todo, coarse_full, depth_min, depth_max, D, spacing
+            model, results, todo, coarse_full, depth_min, depth_max, D, spacing, use_photo
         )
         if ray_stride > 1:
             results = interpolate_refined(results, keep, gate, ray_stride, H, W)
@@ -286,10 +291,12 @@ def scatter_refined(
     depth_max: torch.Tensor,
     num_depth: int,
     spacing: str,
+    use_photo: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Full-image ray-stage outputs (B, H*W[, K]) from those of the refined pixels ``todo``:
     the others keep the coarse depth and confidence ``coarse_full`` (B, 2, H*W) and NaN ray
-    outputs; ``num_depth`` planes with ``spacing`` set their interval."""
+    outputs; ``num_depth`` planes with ``spacing`` set their interval; ``use_photo``: the
+    outputs include the photo search's."""
     cfg = model.config
     B, _, HW = coarse_full.shape
     d_c, conf_c = coarse_full.unbind(1)
@@ -307,7 +314,7 @@ def scatter_refined(
     base.update(l=nan, ray_start=nan, ray_end=nan)
     if cfg.use_sdf_head:
         base["sdf"] = d_c.new_full((B, HW, cfg.num_samples), float("nan"))
-    if cfg.photo_search:
+    if cfg.photo_search and use_photo:
         base.update(depth_field=d_c, depth_photo=nan, photo_score=nan, photo_gate=nan)
     out = {k: v.clone() for k, v in base.items()}
     for k, v in refined.items():
