@@ -22,9 +22,11 @@ Steps, per ``--views`` entry N:
 2. In a fresh subprocess (thread pools capped at ``--threads``, so its peak RSS is SfM's alone):
    ``raymvs_cli.sfm.run_sfm`` on the scene's ``images/`` into an emptied work folder under
    ``benchmarks/_data/runs/``, with the SfM options of the command line (the defaults of
-   ``SfMConfig`` otherwise). Stage times come from run_sfm's progress events: a stage lasts from
-   its first to its last event (extraction, retrieval, matching, guided matching, mapping,
-   undistortion; a stage that runs twice, such as mapping in auto guided mode, is summed).
+   ``SfMConfig`` otherwise; the photos undistorted to the depth stage's default size, 1600 px,
+   as ``reconstruct`` does: ``--set undistort_max_size=0`` for full size). Stage times come
+   from run_sfm's progress events: a stage lasts from its first to its last event
+   (extraction, retrieval, matching, guided matching, mapping, undistortion; a stage that runs
+   twice, such as mapping in auto guided mode, is summed).
 3. Accuracy of the registered cameras (COLMAP's model before undistortion, in the photos'
    pixels):
    - camera centres: the similarity (scale, rotation, translation) that best maps the SfM
@@ -211,10 +213,12 @@ class StageClock:
 
 def measure(args: argparse.Namespace) -> dict[str, Any]:
     """run_sfm on one scene with the options in ``args`` (the child process's work)."""
-    from raymvs_cli.config import SfMConfig
+    from raymvs_cli.config import DepthConfig, SfMConfig
     from raymvs_cli.sfm import run_sfm
 
-    config = SfMConfig(num_threads=args.threads).with_settings(sfm_settings(args))
+    # undistorted as reconstruct does: to the depth stage's size
+    base = SfMConfig(num_threads=args.threads, undistort_max_size=DepthConfig().max_size)
+    config = base.with_settings(sfm_settings(args))
     scene_dir = Path(args.scene)
     work = DATA_DIR / "runs" / f"bench_sfm_{scene_dir.name}"
     if work.exists():

@@ -41,6 +41,11 @@ class SfMConfig(Settings):
     """Images are downscaled to this long side for SIFT extraction (COLMAP's default is 3200)."""
     max_num_features: int = 8192
     """SIFT features per image (COLMAP default)."""
+    undistort_max_size: int = 0
+    """Long side of the undistorted photos the depth stage reads (COLMAP's undistorter scales
+    the cameras); 0: the photos' own size. ``reconstruct`` sets it to the depth stage's
+    ``max_size``, which never reads more pixels (undistorting 11 photos of 12 MP to full
+    size took 35 s)."""
     pairing: str = "auto"
     """Which image pairs are matched: ``exhaustive`` (all), ``retrieval`` (each photo with its
     ``retrieval_neighbors`` most similar photos by a visual vocabulary built from the photos'
@@ -70,8 +75,10 @@ class SfMConfig(Settings):
     first and, only when mapping leaves images unregistered, match again with it (the pairs
     of ``guided_scope``) and map again (the model registering more images is kept). True
     stays the default: auto registered every view of a held-out 49-view scene 1.8x faster, but
-    its fewer sparse points narrowed the views' depth ranges and the fused cloud's completeness
-    fell from 1.58-1.81 to 2.74 mm (benchmarks/RESULTS.md, session 16)."""
+    it triangulates half the sparse points, which narrows the views' depth ranges (use it with
+    ``padding=0.3`` and ``near_padding=0.4``: fused clouds from SfM 1.3 % worse on two scenes),
+    and on 11 photos of 12 MP it registered all 11 with wrong cameras (benchmarks/RESULTS.md,
+    sessions 16 and 17)."""
     guided_scope: str = "unregistered"
     """Auto guided matching: which pairs the guided pass re-matches. ``unregistered``: the
     verified pairs that involve an image the first model left out (guidance needs a verified
@@ -102,6 +109,10 @@ class SfMConfig(Settings):
             raise ValueError(
                 f"SfMConfig.camera_mode must be one of {', '.join(_CAMERA_MODES)}, "
                 f"got {self.camera_mode!r}"
+            )
+        if self.undistort_max_size < 0:
+            raise ValueError(
+                f"SfMConfig.undistort_max_size must be >= 0, got {self.undistort_max_size}"
             )
         if self.max_image_size < 64:
             raise ValueError(f"SfMConfig.max_image_size must be >= 64, got {self.max_image_size}")

@@ -14,8 +14,11 @@ Rule (scale-free: only ratios and percentiles of the view's own depths are used)
    surface from cutting the rest of the scene off.
 4. Optional minimum width (``min_ratio``, default off): a range narrower than
    ``depth_max / depth_min = min_ratio`` is widened to it, geometrically about its centre.
-5. Padding: each end moves out by ``max(0.1 (hi - lo), 0.02 m)``; ``lo`` never drops below
-   ``lo / 2`` (depths stay positive).
+5. Padding: the far end moves out by ``max(padding (hi - lo), 0.02 m)``, the near end by
+   ``max(near_padding (hi - lo), 0.02 m)`` (0.1 both by default); ``lo`` never drops below
+   ``lo / 2`` (depths stay positive). With fewer sparse points (e.g. SfM without guided
+   matching, ``guided_matching=none``) both percentiles move inwards: ``padding=0.3,
+   near_padding=0.4`` then keeps the views' geometry inside (benchmarks/RESULTS.md, session 17).
 
 Measured on held-out 49-view synthetic scenes from SfM (benchmarks/RESULTS.md, session 4): the
 previous rule (no near end from projected points, no floor) left 26.5 % of the GT geometry in

@@ -34,7 +34,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -301,7 +301,7 @@ def prepare_views(
             result = sfm.run_sfm(
                 images_dir,
                 work_dir,
-                config.sfm,
+                replace(config.sfm, undistort_max_size=config.depth.max_size),
                 overwrite,
                 device,
                 progress,

@@ -228,16 +228,39 @@ def _read_model(model_dir: Path):
         raise RaymvsError(f"{model_dir}: cannot read COLMAP model ({exc})") from exc
 
 
-def _undistort(model_dir: Path, images_dir: Path, out_dir: Path) -> Path:
-    """Undistort a model's images to PINHOLE; returns the undistorted model folder."""
+def _undistort(model_dir: Path, images_dir: Path, out_dir: Path, max_size: int = 0) -> Path:
+    """Undistort a model's images to PINHOLE, scaled to ``max_size`` on the long side when
+    they are larger (0: their own size); returns the undistorted model folder."""
     if out_dir.exists():
         shutil.rmtree(out_dir)
     tmp = out_dir.with_name(out_dir.name + ".partial")
     if tmp.exists():
         shutil.rmtree(tmp)
-    pycolmap.undistort_images(str(tmp), str(model_dir), str(images_dir), output_type="COLMAP")
+    options = pycolmap.UndistortCameraOptions()
+    if max_size > 0:
+        options.max_image_size = max_size
+    pycolmap.undistort_images(
+        str(tmp), str(model_dir), str(images_dir), output_type="COLMAP", undistort_options=options
+    )
     os.replace(tmp, out_dir)  # a half-undistorted folder never looks finished
     return out_dir / "sparse"
+
+
+def photo_sizes(work_dir: str | os.PathLike) -> dict[str, tuple[int, int]]:
+    """``{view name: (width, height)}`` of the photos of a work folder's SfM model (its cameras
+    before undistortion, which may also have scaled them: ``SfMConfig.undistort_max_size``);
+    {} when the folder has no SfM model."""
+    sparse = Path(work_dir) / "sfm" / "sparse"
+    if not (sparse / "images.bin").is_file() and not (sparse / "images.txt").is_file():
+        return {}
+    rec = _read_model(sparse)
+    return {
+        view_name(img.name): (
+            int(rec.cameras[img.camera_id].width),
+            int(rec.cameras[img.camera_id].height),
+        )
+        for img in rec.images.values()
+    }
 
 
 def views_from_reconstruction(
@@ -573,7 +596,7 @@ def run_sfm(
         sparse_dir.mkdir(exist_ok=True)
         rec.write(str(sparse_dir))
         progress("SfM: undistorting", 0, None)
-        _undistort(sparse_dir, images_dir, dense_dir)
+        _undistort(sparse_dir, images_dir, dense_dir, config.undistort_max_size)
         progress("SfM: undistorting", 1, 1)
     unregistered = sorted(set(good) - set(reg))
     if unregistered:

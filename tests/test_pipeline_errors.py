@@ -209,6 +209,8 @@ def test_photos_end_to_end_with_a_corrupt_image(tmp_path, capsys, monkeypatch):
     code, _, err = run_cli(argv, capsys)
     assert code == 0, err
     assert (depth_out / "00000003.pfm").is_file() and (depth_out / "00000003_conf.png").is_file()
+    # --ray is in the photo's pixels (320x256), the view was undistorted to the 160 px asked
+    assert (depth_out / "00000003_ray_160_128.png").is_file()
     code, _, err = run_cli(["depth", str(work), "--view", "nope"], capsys)
     assert_one_line_error(code, err, "no view named 'nope'")
     # `raymvs depth` on the photo folder reuses the SfM of the work folder given

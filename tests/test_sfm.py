@@ -426,3 +426,23 @@ def test_photos_with_an_exif_rotation_get_cameras_of_their_upright_pixels(photos
         angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
         assert angle < 3.0
     assert (tmp_path / "work" / "sfm" / "upright").is_dir()
+
+
+def test_photos_are_undistorted_to_the_size_the_depth_stage_reads(photos, sfm_run, tmp_path):
+    images, _ = photos
+    _, full = sfm_run
+    v0 = full.views[0]
+    long_side = max(v0.width, v0.height)
+    small = sfm.run_sfm(images, tmp_path, CFG.with_overrides(undistort_max_size=long_side // 2))
+    assert [v.name for v in small.views] == [v.name for v in full.views]
+    for a, b in zip(full.views, small.views, strict=True):
+        assert max(b.width, b.height) <= long_side // 2
+        assert read_image(b.image_path).shape[:2] == (b.height, b.width)
+        s = b.width / a.width
+        assert s == pytest.approx(0.5, abs=0.02)
+        # the same camera, scaled: focal length and principal point (pixel centres at integers)
+        assert b.K[0, 0] == pytest.approx(a.K[0, 0] * s, rel=0.02)
+        assert b.K[0, 2] == pytest.approx((a.K[0, 2] + 0.5) * s - 0.5, abs=1.0)
+        np.testing.assert_allclose(b.center, a.center, atol=1e-9 + 1e-6 * np.abs(a.center).max())
+    with pytest.raises(ValueError, match="undistort_max_size"):
+        SfMConfig(undistort_max_size=-1)

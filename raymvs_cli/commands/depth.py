@@ -194,6 +194,7 @@ def command(
         prepare_views,
         resolve_device,
     )
+    from ..sfm import photo_sizes
 
     if not source.exists():
         raise RaymvsError(f"{source}: not found")
@@ -220,6 +221,7 @@ def command(
     predictor = default_predictor(weights, dev, **predictor_options(config))
 
     if kind == "work":
+        work_dir = source
         prepared = load_prepared(source)
     else:
         work_dir = work if work is not None else source.with_name(source.name + "_work")
@@ -250,20 +252,20 @@ def command(
     gt = None
     if i in prepared.gt_depth_paths and prepared.gt_depth_paths[i].is_file():
         gt = read_pfm(prepared.gt_depth_paths[i])
+    # --ray is in the photo's pixels; SfM may have undistorted the photo to a smaller view
+    pw, ph = photo_sizes(work_dir).get(ref.name, (ref.width, ref.height)) if rays else (0, 0)
     for x, y in rays:
-        if not (-0.5 <= x < ref.width - 0.5 and -0.5 <= y < ref.height - 0.5):
-            raise RaymvsError(f"--ray {x:g},{y:g} is outside the {ref.width}x{ref.height} photo")
-        sx, sy = dv.width / ref.width, dv.height / ref.height
+        if not (-0.5 <= x < pw - 0.5 and -0.5 <= y < ph - 0.5):
+            raise RaymvsError(f"--ray {x:g},{y:g} is outside the {pw}x{ph} photo")
+        sx, sy = dv.width / pw, dv.height / ph  # depth-map pixels per photo pixel
         u0 = int(np.clip(round((x + 0.5) * sx - 0.5), 0, dv.width - 1))
         v0 = int(np.clip(round((y + 0.5) * sy - 0.5), 0, dv.height - 1))
         u, v = nearest_ray_pixel(maps, u0, v0)
         gt_value = None
         if gt is not None:  # at the plotted pixel's centre in the photo
             px, py = (u + 0.5) / sx - 0.5, (v + 0.5) / sy - 0.5
-            gy = int(
-                np.clip(round((py + 0.5) * gt.shape[0] / ref.height - 0.5), 0, gt.shape[0] - 1)
-            )
-            gx = int(np.clip(round((px + 0.5) * gt.shape[1] / ref.width - 0.5), 0, gt.shape[1] - 1))
+            gy = int(np.clip(round((py + 0.5) * gt.shape[0] / ph - 0.5), 0, gt.shape[0] - 1))
+            gx = int(np.clip(round((px + 0.5) * gt.shape[1] / pw - 0.5), 0, gt.shape[1] - 1))
             gt_value = float(gt[gy, gx])
         path = out_dir / f"{ref.name}_ray_{x:g}_{y:g}.png"
         title = f"{ref.name}: ray at pixel ({x:g}, {y:g})"
