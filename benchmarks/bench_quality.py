@@ -136,6 +136,7 @@ def evaluate_depth(
     ray_stride: int = 1,
     ncc: dict[str, Any] | None = None,
     depth_spacing: str | None = None,
+    ncc_from: str = "network",
 ):
     """Per reference view: depth_metrics of the coarse / final / SDF depth (and of the
     NCC-refined one with ``ncc``, :class:`~raymvs_cli.ncc_refine.NccOptions` fields), and the
@@ -169,6 +170,7 @@ def evaluate_depth(
             ray_stride=ray_stride,
             ncc=ncc,
             depth_spacing=depth_spacing,
+            ncc_from=ncc_from,
         )
         seconds = time.perf_counter() - t0
         gt = read_pfm(scene.gt_depth_paths[ref]).astype(np.float64)
@@ -413,6 +415,7 @@ def main() -> None:
                 config.depth.ray_stride,
                 ncc=options.get("ncc"),
                 depth_spacing=options.get("depth_spacing"),
+                ncc_from=options.get("ncc_from", "network"),
             )
             clouds.append({"seed": seed, **evaluate_clouds(model, scene_dir, config, modes)})
     depth = {

@@ -72,6 +72,7 @@ def evaluate_real(
     ray_stride: int = 1,
     ncc: dict[str, Any] | None = None,
     depth_spacing: str | None = None,
+    ncc_from: str = "network",
 ) -> list[dict[str, Any]]:
     """Per reference view: relative depth error at the view's sparse points."""
     from raymvs_cli.config import ViewSelectionConfig
@@ -103,6 +104,7 @@ def evaluate_real(
             ray_stride=ray_stride,
             ncc=ncc,
             depth_spacing=depth_spacing,
+            ncc_from=ncc_from,
         )
         seconds = time.perf_counter() - t0
         uv, z = sparse_points_in_view(xyz, visibility[ref], v)
@@ -172,6 +174,7 @@ def main() -> None:
 
     photo = DepthConfig().ncc_options() if args.photo else None
     photo = photo.to_dict() if photo else None
+    ncc_from = DepthConfig().ncc_from  # the refinement as the pipeline runs it
     spacing = None if args.spacing == "trained" else args.spacing
     keys = {**DEPTH_KEYS, "photo": "depth"} if photo else DEPTH_KEYS
 
@@ -191,10 +194,11 @@ def main() -> None:
                 stride,
                 photo,
                 spacing,
+                ncc_from,
             )
         real = {
             str(p): evaluate_real(
-                model, p, args.real_refs, args.depth_views, stride, photo, spacing
+                model, p, args.real_refs, args.depth_views, stride, photo, spacing, ncc_from
             )
             for p in args.real
         }
@@ -204,6 +208,7 @@ def main() -> None:
                 "ray_stride": stride,
                 "num_depth": model.config.num_depth,
                 "ncc": photo,
+                "ncc_from": ncc_from if photo else None,
                 "depth_spacing": spacing or model.config.depth_spacing,
                 "synthetic": {
                     k: merge_depth_metrics([v["metrics"][k] for v in synth]) for k in keys
