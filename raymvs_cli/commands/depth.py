@@ -4,7 +4,8 @@ SOURCE is a photo folder (SfM runs, or is reused, in a work folder), a ``raymvs 
 work folder, or an MVSNet scene. The depth settings are reconstruct's (the same preset and
 ``--set`` overrides, through ``pipeline.predictor_options``), so the depth map is the one
 reconstruct computes. Writes depth, coarse depth and confidence (PFM + PNG), with the NCC
-refinement (on by default) also the network's own depth (``NAME_network.pfm``/``.png``), and,
+refinement (on by default) also the depth it started from (``NAME_network.pfm``/``.png``; the
+ray field's with the default ``ncc_from=field``), and,
 per ``--ray X,Y``, a plot of the K SDF samples along the ray of the nearest pixel that ran the
 ray stage (with the default ray stride every 3rd pixel and row; ``--set ray_stride=1`` for every
 pixel).
@@ -99,7 +100,7 @@ def plot_ray(
     ax.axhline(0.0, color="grey", lw=0.8)
     lines = [
         ("depth", "tab:red", "-", "predicted depth"),
-        ("depth_network", "tab:brown", "-", "network depth (before the NCC refinement)"),
+        ("depth_network", "tab:brown", "-", "network depth (where the NCC refinement started)"),
         ("depth_sdf", "tab:purple", ":", "SDF zero crossing"),
         ("coarse_depth", "tab:orange", "--", "coarse depth"),
     ]
