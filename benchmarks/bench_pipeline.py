@@ -69,7 +69,7 @@ DEFAULTS = {
 
 
 # ---- shared with bench_quality.py -----------------------------------------------------------
-def synth_config(views: int, width: int, height: int, supersample: int = 2):
+def synth_config(views: int, width: int, height: int, supersample: int = 2, layout: str = "dtu"):
     """The DTU-like held-out scene settings: test textures, millimetres (scale 1)."""
     from raymvs_cli.synthetic.generate import SynthConfig
 
@@ -77,6 +77,7 @@ def synth_config(views: int, width: int, height: int, supersample: int = 2):
         views=views,
         width=width,
         height=height,
+        layout=layout,
         supersample=supersample,
         texture_split="test",
         scale_range=(1.0, 1.0),

@@ -60,7 +60,7 @@ from typing import Any
 
 import numpy as np
 from bench_depth import command_line, cpu_model, default_out, parse_size, thread_env, write_json
-from bench_pipeline import DATA_DIR, cached_scene
+from bench_pipeline import DATA_DIR, cached_scene, synth_config
 
 # progress task prefix -> stage name (first match wins)
 STAGES = (
@@ -271,20 +271,6 @@ def sfm_settings(args: argparse.Namespace) -> list[str]:
     }
     out += [f"{k}={v}" for k, v in named.items() if v is not None]
     return out + list(args.set or [])
-
-
-def synth_config(views: int, width: int, height: int, supersample: int, layout: str):
-    from raymvs_cli.synthetic.generate import SynthConfig
-
-    return SynthConfig(
-        views=views,
-        width=width,
-        height=height,
-        layout=layout,
-        supersample=supersample,
-        texture_split="test",
-        scale_range=(1.0, 1.0),
-    )
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
