@@ -137,11 +137,12 @@ def evaluate_depth(
     ncc: dict[str, Any] | None = None,
     depth_spacing: str | None = None,
     ncc_from: str = "network",
+    num_depth: int | None = None,
 ):
     """Per reference view: depth_metrics of the coarse / final / SDF depth (and of the
     NCC-refined one with ``ncc``, :class:`~raymvs_cli.ncc_refine.NccOptions` fields), and the
     time (every pixel refined; ``ray_stride`` > 1 as the presets; planes with
-    ``depth_spacing``)."""
+    ``depth_spacing``, ``num_depth`` of them)."""
     from raymvs_cli.depth import load_image, network_size
     from raymvs_cli.inference import predict_depth
     from raymvs_cli.io.pfm import read_pfm
@@ -171,6 +172,7 @@ def evaluate_depth(
             ncc=ncc,
             depth_spacing=depth_spacing,
             ncc_from=ncc_from,
+            num_depth=num_depth,
         )
         seconds = time.perf_counter() - t0
         gt = read_pfm(scene.gt_depth_paths[ref]).astype(np.float64)
@@ -402,7 +404,7 @@ def main() -> None:
     modes = MODES if args.cameras == "both" else ("gt_cameras",)
 
     depth_views, clouds = [], []
-    options = predictor_options(config)  # the reconstruction's refinement and plane spacing
+    options = predictor_options(config)  # the reconstruction's refinement and planes
     for seed in args.seeds:
         with console.status(f"seed {seed}: scene, depth maps, two reconstructions"):
             scene_dir = cached_scene(seed, cfg)
@@ -416,6 +418,7 @@ def main() -> None:
                 ncc=options.get("ncc"),
                 depth_spacing=options.get("depth_spacing"),
                 ncc_from=options.get("ncc_from", "network"),
+                num_depth=options.get("num_depth"),
             )
             clouds.append({"seed": seed, **evaluate_clouds(model, scene_dir, config, modes)})
     depth = {

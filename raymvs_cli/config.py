@@ -222,6 +222,10 @@ class DepthConfig(Settings):
     """Spacing of the coarse depth planes over a view's depth range at inference: "inverse"
     (uniform in 1/depth: near surfaces get finer intervals) or "depth" (uniform, as the shipped
     weights were trained)."""
+    depth_planes: int = 0
+    """Coarse depth planes at inference (a multiple of 4); 0: as many as the weights were
+    trained with (48 for the shipped ones). More planes make the coarse depth, and the ray
+    stage's samples around it, finer; the coarse stage's time grows with them."""
     ncc_refine: bool = True
     """Refine the network's depth by a normalised cross-correlation search along each ray
     (raymvs_cli/ncc_refine.py): where the photos show texture and agree, the depth moves to the
@@ -263,6 +267,11 @@ class DepthConfig(Settings):
             raise ValueError(f"DepthConfig.max_size must be >= 16, got {self.max_size}")
         if self.ray_stride < 1:
             raise ValueError(f"DepthConfig.ray_stride must be >= 1, got {self.ray_stride}")
+        if self.depth_planes < 0 or self.depth_planes % 4:
+            raise ValueError(
+                f"DepthConfig.depth_planes must be 0 or a positive multiple of 4, "
+                f"got {self.depth_planes}"
+            )
         try:
             self.ncc_options()
         except ValueError as exc:

@@ -74,6 +74,7 @@ def predict_depth(
     ncc: NccOptions | dict[str, Any] | None = None,
     depth_spacing: str | None = None,
     ncc_from: str = "network",
+    num_depth: int | None = None,
 ) -> dict[str, np.ndarray]:
     """Depth of the reference view (index 0).
 
@@ -96,6 +97,9 @@ def predict_depth(
             that have the photo search, the network then stops at the ray field (no photo
             search, no gate: the refinement takes their place) and "depth_network" is the
             field's depth. Without the photo search both are the same.
+        num_depth: coarse depth planes (None: as the weights were trained). The NCC
+            refinement's range stays in intervals of the trained number of planes, so it
+            searches as far in depth whatever ``num_depth``.
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
     "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W); with the NCC refinement
     also "depth_network" (the depth before refinement), "ncc_score" (best NCC) and
@@ -137,6 +141,7 @@ def predict_depth(
             depth_spacing=depth_spacing,
             image_digests=digests,
             use_photo=ncc is None or ncc_from != "field",
+            num_depth=num_depth,
         )
         if ncc is not None:
             options = ncc

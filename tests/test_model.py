@@ -338,6 +338,41 @@ def test_depth_spacing_is_an_inference_time_choice():
         model(images, K, T, dmin, dmax, depth_spacing="linear")
 
 
+def test_the_number_of_planes_is_an_inference_time_choice():
+    """More coarse planes at inference: the planes are finer, the ray stage samples +- the same
+    number of (finer) intervals, and the confidence stays the mass of the same depth span."""
+    from raymvs_cli.inference import predict_depth
+
+    torch.manual_seed(0)
+    model = RayMVSNet(ModelConfig(unet_base_channels=8, num_depth=16)).eval()
+    images, K, T, dmin, dmax = toy_batch(H=32, W=48)
+    with torch.no_grad():
+        quarter = model.extract_features(images)["quarter"]
+        trained = model.coarse_stage(quarter, K, T, dmin, dmax)
+        fine = model.coarse_stage(quarter, K, T, dmin, dmax, num_depth=32)
+    assert trained["hypotheses"].shape == (1, 16) and fine["hypotheses"].shape == (1, 32)
+    assert fine["prob"].shape[1] == 32 and fine["volume"].shape[2] == 32
+    # uniform logits: the confidence is the share of the planes in its window, 4 of 16 = 8 of 32
+    flat = torch.zeros(1, 32, 3, 3)
+    for D, window in ((16, 4), (32, 8)):
+        out = regress_depth(flat[:, :D], torch.arange(D, dtype=torch.float32)[None], window)
+        torch.testing.assert_close(out["confidence"], torch.full((1, 3, 3), 0.25))
+    model.unet3d.register_forward_hook(
+        lambda mod, args, out: {**out, "logits": torch.zeros_like(out["logits"])}
+    )
+    with torch.no_grad():
+        for D in (16, 32):
+            conf = model.coarse_stage(quarter, K, T, dmin, dmax, num_depth=D)["confidence"]
+            torch.testing.assert_close(conf, torch.full_like(conf, 0.25))
+    # the ray stage's span is +- sample_half_range intervals of the planes used (uniform: 4 / 31)
+    out = predict_depth(model, images[0], K[0], T[0], 3.0, 7.0, ray_stride=2, num_depth=32)
+    span = out["ray_end"] - out["ray_start"]
+    ok = np.isfinite(span) & (out["ray_start"] > 3 * 1e-3 + 1e-6)
+    np.testing.assert_allclose(span[ok], 2 * model.config.sample_half_range * 4 / 31, rtol=1e-4)
+    with pytest.raises(ValueError, match="num_depth"):
+        model(images, K, T, dmin, dmax, num_depth=30)
+
+
 def test_predict_depth_refines_in_intervals_of_the_chosen_spacing():
     from raymvs_cli.inference import predict_depth
 

@@ -100,6 +100,17 @@ def test_predictor_options_carry_the_depth_spacing():
     assert predictor_options(uniform)["depth_spacing"] == "depth"
 
 
+def test_predictor_options_carry_the_number_of_planes():
+    from raymvs_cli.pipeline import predictor_options
+
+    trained = preset("default").with_settings(["depth_planes=0"])
+    assert "num_depth" not in predictor_options(trained)  # as the weights were trained
+    assert predictor_options(trained.with_settings(["depth_planes=64"]))["num_depth"] == 64
+    for bad in ("depth_planes=30", "depth_planes=-4"):
+        with pytest.raises(ValueError, match="depth_planes"):
+            preset("default").with_settings([bad])
+
+
 def test_ncc_search_settings_reach_the_predictor():
     from raymvs_cli.pipeline import predictor_options
 

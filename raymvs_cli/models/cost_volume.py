@@ -169,13 +169,18 @@ class UNet3D(nn.Module):
         return {"features": feat, "logits": self.logits(feat).squeeze(1)}
 
 
-def regress_depth(logits: torch.Tensor, hypotheses: torch.Tensor) -> dict[str, torch.Tensor]:
+def regress_depth(
+    logits: torch.Tensor, hypotheses: torch.Tensor, window: int = 4
+) -> dict[str, torch.Tensor]:
     """Soft-argmax over depth.
 
     Args:
         logits: (B, D, h, w); hypotheses: (B, D).
-    Returns: "prob" (B, D, h, w), "depth", "confidence" (mass of the 4 hypotheses around the
-    expected index), "std" (standard deviation), each (B, h, w).
+        window: planes whose probability mass is the confidence (4, as in MVSNet; more when
+            the planes are finer than the network was trained with, so that the confidence
+            keeps measuring the mass within the same depth span).
+    Returns: "prob" (B, D, h, w), "depth", "confidence" (mass of the ``window`` hypotheses
+    around the expected index), "std" (standard deviation), each (B, h, w).
     """
     B, D, h, w = logits.shape
     prob = torch.softmax(logits.float(), dim=1)
@@ -183,10 +188,13 @@ def regress_depth(logits: torch.Tensor, hypotheses: torch.Tensor) -> dict[str, t
     depth = (prob * hyp).sum(1)
     var = (prob * (hyp - depth.unsqueeze(1)).square()).sum(1)
     idx = (prob * torch.arange(D, device=prob.device, dtype=prob.dtype).reshape(1, D, 1, 1)).sum(1)
-    # mass of hypotheses floor(idx)-1 .. floor(idx)+2 (4 planes), as in MVSNet
-    mass4 = 4.0 * F.avg_pool3d(F.pad(prob, (0, 0, 0, 0, 1, 2)).unsqueeze(1), (4, 1, 1), 1).squeeze(
-        1
-    )
+    # mass of hypotheses floor(idx) - (window/2 - 1) .. floor(idx) + window/2 (with 4 planes
+    # floor(idx)-1 .. floor(idx)+2, as in MVSNet)
+    if window < 1:
+        raise ValueError(f"regress_depth: window must be >= 1, got {window}")
+    below = (window - 1) // 2
+    padded = F.pad(prob, (0, 0, 0, 0, below, window - 1 - below)).unsqueeze(1)
+    mass = window * F.avg_pool3d(padded, (window, 1, 1), 1).squeeze(1)
     start = idx.floor().long().clamp(0, D - 1)
-    confidence = mass4.gather(1, start.unsqueeze(1)).squeeze(1)
+    confidence = mass.gather(1, start.unsqueeze(1)).squeeze(1)
     return {"prob": prob, "depth": depth, "confidence": confidence, "std": var.clamp(min=0).sqrt()}

@@ -175,6 +175,17 @@ class RayMVSNet(nn.Module):
             )
         return depth_spacing
 
+    def planes(self, num_depth: int | None = None) -> int:
+        """D, the coarse stage's depth planes: ``num_depth`` (an inference-time choice: the 3D
+        U-Net is convolutional along depth, and the ray stage and the photo search work in
+        units of the planes' interval, whatever their number) or, None, the config's (as
+        trained)."""
+        if num_depth is None:
+            return self.config.num_depth
+        if num_depth < 4 or num_depth % 4:
+            raise ValueError(f"num_depth must be a positive multiple of 4, got {num_depth}")
+        return num_depth
+
     def coarse_stage(
         self,
         quarter: torch.Tensor,
@@ -183,17 +194,21 @@ class RayMVSNet(nn.Module):
         depth_min: torch.Tensor,
         depth_max: torch.Tensor,
         depth_spacing: str | None = None,
+        num_depth: int | None = None,
     ) -> dict[str, torch.Tensor]:
         """quarter (B, V, C, h, w); K (B, V, 3, 3) full-res; -> coarse maps "depth",
         "confidence", "std" (B, h, w), "prob" (B, D, h, w), "volume" = F^V (B, C_v, D, h, w),
-        "hypotheses" (B, D); ``depth_spacing``: the planes' spacing (see :meth:`spacing`)."""
-        D = self.config.num_depth
+        "hypotheses" (B, D); ``depth_spacing``: the planes' spacing (see :meth:`spacing`);
+        ``num_depth``: D (None: the config's, as trained; see :meth:`planes`)."""
+        D = self.planes(num_depth)
         hyp = depth_hypotheses(depth_min, depth_max, D, self.spacing(depth_spacing))
         with self._geometry(quarter):
             q = quarter.float()
             cost = self.cost_volume(q, quarter_intrinsics(K), cam_from_world, hyp.to(q.dtype))
         reg = self.unet3d(cost)
-        out = regress_depth(reg["logits"], hyp)
+        # the confidence is the mass within the span of 4 trained planes, whatever D
+        window = max(1, round(4 * D / self.config.num_depth))
+        out = regress_depth(reg["logits"], hyp, window)
         out["volume"] = reg["features"]
         out["hypotheses"] = hyp
         return out
@@ -473,6 +488,7 @@ class RayMVSNet(nn.Module):
         rays: torch.Tensor | None = None,
         coarse_noise: float = 0.0,
         depth_spacing: str | None = None,
+        num_depth: int | None = None,
     ) -> dict[str, torch.Tensor]:
         """Depth of the reference view (index 0).
 
@@ -484,6 +500,7 @@ class RayMVSNet(nn.Module):
             coarse_noise: training noise on the coarse depth, in coarse intervals.
             depth_spacing: spacing of the depth planes, "depth" (uniform) or "inverse" (None:
                 the config's, as trained).
+            num_depth: number of depth planes (None: the config's, as trained).
         Returns:
             coarse maps at 1/4 resolution: "coarse_depth", "coarse_confidence", "coarse_std"
             (B, ceil(H/4), ceil(W/4)); and per ray (B, R) or, without ``rays``, per pixel
@@ -497,7 +514,7 @@ class RayMVSNet(nn.Module):
         feats = self.extract_features(self.pad_images(images))
         spacing = self.spacing(depth_spacing)
         coarse = self.coarse_stage(
-            feats["quarter"], K, cam_from_world, depth_min, depth_max, spacing
+            feats["quarter"], K, cam_from_world, depth_min, depth_max, spacing, num_depth
         )
         out = self.coarse_maps(coarse, H, W)
         if rays is None:

@@ -46,11 +46,12 @@ def predict_full_image(
     depth_spacing: str | None = None,
     image_digests: list[str] | None = None,
     use_photo: bool = True,
+    num_depth: int | None = None,
 ) -> dict[str, torch.Tensor]:
     """``model``'s depth of the reference view (index 0) at every pixel, with fewer rays.
 
     Args:
-        model, images, K, cam_from_world, depth_min, depth_max, depth_spacing: as
+        model, images, K, cam_from_world, depth_min, depth_max, depth_spacing, num_depth: as
             ``RayMVSNet.forward`` (images (B, V, 3, H, W)).
         ray_chunk: rays per chunk of the ray stage (memory bound; ~1000 keeps the working set
             in the CPU cache).
@@ -79,7 +80,9 @@ def predict_full_image(
     else:
         feats = feature_cache.features(model, padded, image_digests)
     spacing = model.spacing(depth_spacing)
-    coarse = model.coarse_stage(feats["quarter"], K, cam_from_world, depth_min, depth_max, spacing)
+    coarse = model.coarse_stage(
+        feats["quarter"], K, cam_from_world, depth_min, depth_max, spacing, num_depth
+    )
     out = model.coarse_maps(coarse, H, W)
 
     uv_all = pixel_grid(H, W, images.device, K.dtype).reshape(1, H * W, 2).expand(B, -1, -1)
