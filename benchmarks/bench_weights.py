@@ -6,7 +6,7 @@ Usage::
                                        [--ref-views 3] [--depth-views 5]
                                        [--real ../shared/data/templeSR ...] [--real-refs 4]
                                        [--ray-strides 1 2] [--photo]
-                                       [--spacing trained|depth|inverse]
+                                       [--spacing trained|depth|inverse] [--planes N]
                                        [--threads 2] [--out JSON]
 
 For each weights file (default: the shipped weights) and each ray stride (default 1: every pixel
@@ -73,6 +73,7 @@ def evaluate_real(
     ncc: dict[str, Any] | None = None,
     depth_spacing: str | None = None,
     ncc_from: str = "network",
+    num_depth: int | None = None,
 ) -> list[dict[str, Any]]:
     """Per reference view: relative depth error at the view's sparse points."""
     from raymvs_cli.config import ViewSelectionConfig
@@ -105,6 +106,7 @@ def evaluate_real(
             ncc=ncc,
             depth_spacing=depth_spacing,
             ncc_from=ncc_from,
+            num_depth=num_depth,
         )
         seconds = time.perf_counter() - t0
         uv, z = sparse_points_in_view(xyz, visibility[ref], v)
@@ -153,6 +155,9 @@ def parse_args() -> argparse.Namespace:
         default="trained",
         help="spacing of the coarse depth planes (trained: as the weights were trained)",
     )
+    ap.add_argument(
+        "--planes", type=int, default=0, help="coarse depth planes (0: as the weights were trained)"
+    )
     ap.add_argument("--photo", action="store_true", help="also the NCC-refined depth ('photo')")
     ap.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads (2)")
     ap.add_argument("--out", type=Path, help="JSON output (benchmarks/results/bench_weights.json)")
@@ -176,6 +181,7 @@ def main() -> None:
     photo = photo.to_dict() if photo else None
     ncc_from = DepthConfig().ncc_from  # the refinement as the pipeline runs it
     spacing = None if args.spacing == "trained" else args.spacing
+    planes = args.planes or None
     keys = {**DEPTH_KEYS, "photo": "depth"} if photo else DEPTH_KEYS
 
     runs = [(w, s) for w in args.weights for s in args.ray_strides]
@@ -195,10 +201,19 @@ def main() -> None:
                 photo,
                 spacing,
                 ncc_from,
+                planes,
             )
         real = {
             str(p): evaluate_real(
-                model, p, args.real_refs, args.depth_views, stride, photo, spacing, ncc_from
+                model,
+                p,
+                args.real_refs,
+                args.depth_views,
+                stride,
+                photo,
+                spacing,
+                ncc_from,
+                planes,
             )
             for p in args.real
         }
@@ -206,7 +221,7 @@ def main() -> None:
             {
                 "weights": info,
                 "ray_stride": stride,
-                "num_depth": model.config.num_depth,
+                "num_depth": planes or model.config.num_depth,
                 "ncc": photo,
                 "ncc_from": ncc_from if photo else None,
                 "depth_spacing": spacing or model.config.depth_spacing,

@@ -237,7 +237,8 @@ class DepthConfig(Settings):
     refinement takes their place)."""
     ncc_range: float = NccOptions.half_range
     """NCC refinement: search the network's depth +- at most this many coarse intervals
-    (exactly so many with ``ncc_range_px = 0``)."""
+    (exactly so many with ``ncc_range_px = 0``), of ``ncc_refine.INTERVAL_PLANES`` (48) planes
+    whatever ``depth_planes`` and the weights' planes."""
     ncc_samples: int = NccOptions.samples
     """NCC refinement: depths tried per pixel (odd)."""
     ncc_radius: int = NccOptions.radius

@@ -18,7 +18,7 @@ from .models.cost_volume import hypothesis_interval
 from .models.feature_cache import FeatureCache
 from .models.raymvsnet import RayMVSNet
 from .models.sparse_rays import predict_full_image
-from .ncc_refine import NCC_FROM, NccOptions, ncc_refine
+from .ncc_refine import INTERVAL_PLANES, NCC_FROM, NccOptions, ncc_refine
 
 OUTPUT_KEYS = {
     "depth": "depth",
@@ -98,8 +98,8 @@ def predict_depth(
             search, no gate: the refinement takes their place) and "depth_network" is the
             field's depth. Without the photo search both are the same.
         num_depth: coarse depth planes (None: as the weights were trained). The NCC
-            refinement's range stays in intervals of the trained number of planes, so it
-            searches as far in depth whatever ``num_depth``.
+            refinement's ranges are in intervals of
+            :data:`~raymvs_cli.ncc_refine.INTERVAL_PLANES` planes whatever ``num_depth``.
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
     "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W); with the NCC refinement
     also "depth_network" (the depth before refinement), "ncc_score" (best NCC) and
@@ -149,7 +149,7 @@ def predict_depth(
                 options = NccOptions(**options)
             depth = out["depth"].float()
             spacing = model.spacing(depth_spacing)
-            interval = hypothesis_interval(depth, dmin, dmax, model.config.num_depth, spacing)
+            interval = hypothesis_interval(depth, dmin, dmax, INTERVAL_PLANES, spacing)
             # every pixel, also those a confidence filter discards: other views' consistency
             # checks read their depth (skipping them cost 0.011 mm on a held-out scene)
             refined, accepted, score = ncc_refine(

@@ -45,6 +45,12 @@ NCC_FROM = ("network", "field")
 """Where the depth stage's NCC refinement starts (``raymvs_cli.inference.predict_depth``'s
 ``ncc_from``): the network's final depth, or its ray field's depth (before the photo gate)."""
 
+INTERVAL_PLANES = 48
+"""The depth stage's refinement measures its ranges (``NccOptions.half_range``, ``min_range``) in
+intervals of this many planes over the view's depth range, spaced as the network's coarse planes:
+the planes of the weights its defaults were tuned with. With weights or settings of more planes
+the search then reaches as far in depth as before."""
+
 
 @dataclass(frozen=True)
 class NccOptions:

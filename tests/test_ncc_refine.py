@@ -7,7 +7,7 @@ import pytest
 import torch
 from _planes import look_at, plane_depth
 
-from raymvs_cli.ncc_refine import NccOptions, ncc_refine
+from raymvs_cli.ncc_refine import INTERVAL_PLANES, NccOptions, ncc_refine
 
 H, W = 96, 128
 K = np.array([[110.0, 0, 63.5], [0, 110.0, 47.5], [0, 0, 1]])
@@ -191,9 +191,14 @@ def test_predict_depth_refines_and_keeps_the_network_depth():
     took = refined["ncc_refined"]
     assert took.dtype == bool and took.shape == (H, W)
     np.testing.assert_array_equal(refined["depth"][~took], plain["depth"][~took])
-    # the search spans +-half_range intervals of the 16 planes: accepted pixels moved at most so far
-    reach = NccOptions().half_range * (hi - lo) / 15
-    assert np.abs(refined["depth"] - plain["depth"])[took].max() <= reach * (1 + 1e-4)
+    # the search spans +-half_range intervals of INTERVAL_PLANES planes (not the model's 16, nor
+    # the planes chosen at inference): accepted pixels moved at most so far
+    reach = NccOptions().half_range * (hi - lo) / (INTERVAL_PLANES - 1)
+    moved = np.abs(refined["depth"] - plain["depth"])[took]
+    assert moved.max() <= reach * (1 + 1e-4)
+    finer = predict_depth(model, images, Ks, T, lo, hi, ray_stride=2, ncc={}, num_depth=32)
+    moved_finer = np.abs(finer["depth"] - finer["depth_network"])[finer["ncc_refined"]]
+    assert moved_finer.max() <= reach * (1 + 1e-4)
     assert refined["ncc_score"].shape == (H, W)
 
 

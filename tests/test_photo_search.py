@@ -149,7 +149,7 @@ def test_the_refinement_from_the_field_skips_the_photo_search(stride, gated):
     import numpy as np
 
     from raymvs_cli.inference import predict_depth
-    from raymvs_cli.ncc_refine import NccOptions
+    from raymvs_cli.ncc_refine import INTERVAL_PLANES, NccOptions
 
     torch.manual_seed(0)
     model = photo_model(unet_base_channels=8, num_depth=16).eval()
@@ -167,7 +167,7 @@ def test_the_refinement_from_the_field_skips_the_photo_search(stride, gated):
     took = field["ncc_refined"]
     assert took.any() and not took.all()
     np.testing.assert_array_equal(field["depth"][~took], field["depth_network"][~took])
-    reach = NccOptions().half_range * (hi - lo) / 15
+    reach = NccOptions().half_range * (hi - lo) / (INTERVAL_PLANES - 1)
     assert np.abs(field["depth"] - field["depth_network"])[took].max() <= reach * (1 + 1e-4)
     # from the network's final depth: the same search around the gated depth
     final = predict_depth(model, images, Ks, T, lo, hi, ncc={}, **kw)
