@@ -221,7 +221,7 @@ def main() -> None:
             {
                 "weights": info,
                 "ray_stride": stride,
-                "num_depth": planes or model.config.num_depth,
+                "num_depth": model.planes(planes),
                 "ncc": photo,
                 "ncc_from": ncc_from if photo else None,
                 "depth_spacing": spacing or model.config.depth_spacing,

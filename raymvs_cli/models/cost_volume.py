@@ -182,6 +182,8 @@ def regress_depth(
     Returns: "prob" (B, D, h, w), "depth", "confidence" (mass of the ``window`` hypotheses
     around the expected index), "std" (standard deviation), each (B, h, w).
     """
+    if window < 1:
+        raise ValueError(f"regress_depth: window must be >= 1, got {window}")
     B, D, h, w = logits.shape
     prob = torch.softmax(logits.float(), dim=1)
     hyp = hypotheses.float().reshape(B, D, 1, 1)
@@ -190,8 +192,6 @@ def regress_depth(
     idx = (prob * torch.arange(D, device=prob.device, dtype=prob.dtype).reshape(1, D, 1, 1)).sum(1)
     # mass of hypotheses floor(idx) - (window/2 - 1) .. floor(idx) + window/2 (with 4 planes
     # floor(idx)-1 .. floor(idx)+2, as in MVSNet)
-    if window < 1:
-        raise ValueError(f"regress_depth: window must be >= 1, got {window}")
     below = (window - 1) // 2
     padded = F.pad(prob, (0, 0, 0, 0, below, window - 1 - below)).unsqueeze(1)
     mass = window * F.avg_pool3d(padded, (window, 1, 1), 1).squeeze(1)
