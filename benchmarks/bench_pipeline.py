@@ -128,17 +128,28 @@ def pipeline_config(
     return preset(preset_name).with_overrides(**overrides).with_settings(settings or [])
 
 
-def run_reconstruct(scene_dir: Path, work: Path, config, predictor, gt_cameras: bool, progress):
-    """``reconstruct`` of a cached scene into the emptied ``work`` folder.
+def run_reconstruct(
+    scene_dir: Path,
+    work: Path,
+    config,
+    predictor,
+    gt_cameras: bool,
+    progress,
+    reuse: bool = False,
+):
+    """``reconstruct`` of a cached scene into the emptied ``work`` folder; with ``reuse`` the
+    folder's cameras and depth maps are kept and reused where they still match (another filter
+    or fusion setting then costs only the filtering and fusion).
 
     Returns (RunSummary, wall seconds, output PLY path).
     """
     from raymvs_cli.pipeline import reconstruct
 
-    if work.exists():
-        shutil.rmtree(work)
-    work.mkdir(parents=True)
     out_ply = work / "fused.ply"
+    if not reuse and work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True, exist_ok=True)
+    out_ply.unlink(missing_ok=True)
     t0 = time.perf_counter()
     summary = reconstruct(
         None if gt_cameras else scene_dir / "images",
@@ -147,7 +158,7 @@ def run_reconstruct(scene_dir: Path, work: Path, config, predictor, gt_cameras: 
         config,
         device="cpu",
         mvsnet_scene=scene_dir if gt_cameras else None,
-        overwrite=True,
+        overwrite=not reuse,
         predictor=predictor,
         progress=progress,
     )

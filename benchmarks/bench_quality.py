@@ -5,7 +5,7 @@ Usage::
     python benchmarks/bench_quality.py [--seeds 102 103 104] [--views 20] [--ref-views 4]
                                        [--depth-views 5] [--max-size N] [--preset default]
                                        [--threads 2] [--weights PATH] [--cameras both|gt]
-                                       [--ray-stride N]
+                                       [--ray-stride N] [--conf-thresholds T ...]
                                        [--out JSON] [--quick]
 
 Scenes: ``generate_scene(seed, SynthConfig(views, 640, 512, texture_split="test",
@@ -31,6 +31,8 @@ metadata), photo textures held out from training, cached under ``benchmarks/_dat
     GT points lie on it), which no photo-consistency can reconstruct; DTU does not score it.
     Target: SfM no more than 25 % worse, i.e. both ratios <= 1.25. ``--cameras gt`` runs the
     GT-cameras reconstruction only (half the time; enough to compare weights or filters).
+    ``--conf-thresholds`` filters and fuses the same depth maps again at other confidence
+    thresholds (seconds each: the depth maps are reused) and scores each cloud the same way.
 
 Prints the tables, writes everything as JSON to ``--out`` (default
 ``benchmarks/results/bench_quality.json``, ``..._quick.json`` with ``--quick``). Without shipped
@@ -223,10 +225,16 @@ def sfm_to_gt(work_dir: Path, scene_dir: Path) -> tuple[np.ndarray, dict[str, fl
 
 
 def evaluate_clouds(
-    model, scene_dir: Path, config, modes: tuple[str, ...] = MODES
+    model,
+    scene_dir: Path,
+    config,
+    modes: tuple[str, ...] = MODES,
+    conf_thresholds: tuple[float, ...] = (),
 ) -> dict[str, Any]:
     """The reconstructions of one scene (``modes``: GT cameras and / or SfM) and their cloud
-    scores (see the module docstring)."""
+    scores (see the module docstring). With ``conf_thresholds``, the same depth maps are
+    filtered and fused again at each confidence threshold (the depth maps and SfM are reused
+    from the work folder): ``entry["by_conf_threshold"]``."""
     from raymvs_cli.errors import RaymvsError
     from raymvs_cli.evaluation.align import apply_similarity
     from raymvs_cli.evaluation.cloud import evaluate_cloud, summarize_distances
@@ -239,6 +247,18 @@ def evaluate_clouds(
 
     def above_table(xyz: np.ndarray) -> np.ndarray:
         return xyz[:, 2] > table_z
+
+    def score(xyz: np.ndarray) -> dict[str, Any]:
+        cloud, dist = evaluate_cloud(xyz, gt_xyz, bbox, return_distances=True, **CLOUD)
+        # the same distances, completeness over the GT points above the table only
+        objects = replace(dist, gt_used=dist.gt_used & above_table(dist.gt_xyz))
+        return {
+            "cloud": cloud,
+            "cloud_objects": {
+                **summarize_distances(objects, CLOUD["thresholds"], CLOUD["max_dist"]),
+                "downsample": CLOUD["downsample"],
+            },
+        }
 
     predictor = make_predictor(model, config)
     out: dict[str, Any] = {"scene": scene_dir.name, "gt_points": len(gt_xyz)}
@@ -259,6 +279,7 @@ def evaluate_clouds(
             "views_fused": summary.views_fused,
             "points": summary.points,
         }
+        T = None  # SfM -> GT similarity
         if not gt_cameras:
             try:
                 T, entry["alignment"] = sfm_to_gt(work / "work", scene_dir)
@@ -266,13 +287,25 @@ def evaluate_clouds(
                 out[mode] = {**entry, "error": f"alignment failed: {exc}"}
                 continue
             xyz = apply_similarity(xyz, T)
-        entry["cloud"], dist = evaluate_cloud(xyz, gt_xyz, bbox, return_distances=True, **CLOUD)
-        # the same distances, completeness over the GT points above the table only
-        objects = replace(dist, gt_used=dist.gt_used & above_table(dist.gt_xyz))
-        entry["cloud_objects"] = {
-            **summarize_distances(objects, CLOUD["thresholds"], CLOUD["max_dist"]),
-            "downsample": CLOUD["downsample"],
-        }
+        entry.update(score(xyz))
+        for t in conf_thresholds:
+            summary, wall, ply = run_reconstruct(
+                scene_dir,
+                work,
+                config.with_overrides(conf_threshold=t),
+                predictor,
+                gt_cameras,
+                progress=lambda *a: None,
+                reuse=True,
+            )
+            xyz = read_ply(ply)["xyz"] if summary.points else np.zeros((0, 3), np.float32)
+            if T is not None:
+                xyz = apply_similarity(xyz, T)
+            entry.setdefault("by_conf_threshold", {})[str(t)] = {
+                "seconds": wall,
+                "points": summary.points,
+                **score(xyz),
+            }
         out[mode] = entry
     gt_c, sfm_c = (out.get(m, {}).get("cloud") for m in MODES)
     if gt_c and sfm_c:
@@ -306,6 +339,14 @@ def parse_args() -> argparse.Namespace:
         choices=("both", "gt"),
         default="both",
         help="(b) with GT cameras and from SfM (both), or GT cameras only (to compare weights)",
+    )
+    ap.add_argument(
+        "--conf-thresholds",
+        type=float,
+        nargs="+",
+        default=[],
+        metavar="T",
+        help="(b) also filter and fuse the same depth maps at these confidence thresholds",
     )
     ap.add_argument("--out", type=Path, help="JSON output (default: benchmarks/results/...)")
     ap.add_argument("--quick", action="store_true", help=quick_help(DEFAULTS))
@@ -358,6 +399,32 @@ def cloud_table(scenes: list[dict], mean: dict):
                 extra,
             ]
             table.add_row(*cells)
+    return table
+
+
+def threshold_table(scenes: list[dict], threshold: float):
+    """The clouds of the same depth maps at each confidence threshold (``--conf-thresholds``)."""
+    from rich.table import Table
+
+    table = Table(title="the same depth maps fused at other confidence thresholds (mm)")
+    for col in ("scene", "cameras", "threshold", "accuracy", "completeness", "overall"):
+        table.add_column(col, justify="right")
+    for col in ("obj. overall", "points"):
+        table.add_column(col, justify="right")
+    for s in scenes:
+        for mode in [m for m in MODES if m in s and "cloud" in s[m]]:
+            e = s[mode]
+            rows = {str(threshold): e, **e.get("by_conf_threshold", {})}
+            for t, r in rows.items():
+                c, o = r["cloud"], r["cloud_objects"]
+                table.add_row(
+                    f"seed {s['seed']}",
+                    "GT" if mode == "gt_cameras" else "SfM",
+                    t,
+                    *(fmt(c[k]) for k in ("accuracy", "completeness", "overall")),
+                    fmt(o["overall"]),
+                    f"{r['points']:,}",
+                )
     return table
 
 
@@ -420,7 +487,12 @@ def main() -> None:
                 ncc_from=options.get("ncc_from", "network"),
                 num_depth=options.get("num_depth"),
             )
-            clouds.append({"seed": seed, **evaluate_clouds(model, scene_dir, config, modes)})
+            clouds.append(
+                {
+                    "seed": seed,
+                    **evaluate_clouds(model, scene_dir, config, modes, tuple(args.conf_thresholds)),
+                }
+            )
     depth = {
         name: merge_depth_metrics([v["metrics"][name] for v in depth_views])
         for name in (depth_views[0]["metrics"] if depth_views else DEPTH_KEYS)
@@ -437,6 +509,8 @@ def main() -> None:
         highlight=False,
     )
     console.print(cloud_table(clouds, mean))
+    if args.conf_thresholds:
+        console.print(threshold_table(clouds, config.filter.conf_threshold))
     console.print(
         "obj.: completeness over the GT points above the table only (DTU's ground-plane mask), "
         "accuracy as in the whole-scene score",
@@ -463,6 +537,7 @@ def main() -> None:
             "preset": args.preset,
             "settings": args.set or [],
             "cameras": args.cameras,
+            "conf_thresholds": args.conf_thresholds,
             "ray_stride": config.depth.ray_stride,
             "threads": args.threads,
             "cloud_eval": CLOUD,
