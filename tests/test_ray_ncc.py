@@ -65,3 +65,54 @@ def test_the_ncc_model_starts_as_the_model_it_grows_from_and_trains():
         n for n, p in grown.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0
     ]
     assert missing == []
+
+
+def test_the_scores_are_the_ncc_of_each_window_and_a_window_leaving_a_source_scores_minus_one():
+    from raymvs_cli.geometry import relative_projection
+
+    images, Ks, T, gt = scene()
+    grey = grey_images(images)[None].double()  # (1, V, 1, H, W)
+    V = grey.shape[1]
+    # rays in the middle and at the left and right edges, whose windows may leave a source
+    uv = torch.tensor([[40.0, 30.0], [70.0, 50.0], [2.5, 20.0], [2.0, 60.0], [W - 3.0, 40.0]])
+    depths = gt[uv[:, 1].long(), uv[:, 0].round().long()].view(1, 1, -1)
+    got = ray_ncc(grey.float(), Ks[None], T[None], uv[None], depths, top=V - 1)[0, 0]
+
+    def bilinear(img: torch.Tensor, x: float, y: float) -> float:
+        x0, y0 = min(int(x), W - 2), min(int(y), H - 2)
+        fx, fy = x - x0, y - y0
+        return float(
+            img[y0, x0] * (1 - fx) * (1 - fy)
+            + img[y0, x0 + 1] * fx * (1 - fy)
+            + img[y0 + 1, x0] * (1 - fx) * fy
+            + img[y0 + 1, x0 + 1] * fx * fy
+        )
+
+    def ncc(a: torch.Tensor, b: torch.Tensor) -> float:
+        a, b = a - a.mean(), b - b.mean()
+        return float((a * b).mean() / (a.square().mean() * b.square().mean()).sqrt())
+
+    cut = 0
+    for i in range(len(uv)):
+        u, v = (float(c) for c in uv[i])
+        d = float(depths[0, 0, i])
+        window = [(u + dx, v + dy) for dy in range(-2, 3) for dx in range(-2, 3)]
+        ref = torch.tensor([bilinear(grey[0, 0, 0], x, y) for x, y in window])
+        scores = []
+        for s in range(1, V):
+            A, b = relative_projection(
+                Ks[:1].double(), T[:1].double(), Ks[s : s + 1].double(), T[s : s + 1].double()
+            )
+            q = [
+                A[0] @ torch.tensor([x, y, 1.0], dtype=torch.float64) * d + b[0] for x, y in window
+            ]
+            xy = [(float(p[0] / p[2]), float(p[1] / p[2])) for p in q]
+            if all(0 <= x <= W - 1 and 0 <= y <= H - 1 for x, y in xy):
+                scores.append(
+                    ncc(ref, torch.tensor([bilinear(grey[0, s, 0], x, y) for x, y in xy]))
+                )
+            else:  # the window leaves the source
+                scores.append(-1.0)
+                cut += 1
+        assert abs(float(got[i]) - sum(scores) / len(scores)) < 1e-3, i
+    assert cut > 0  # the edge rays test the windows' bounds

@@ -55,40 +55,50 @@ def ray_ncc(
     B, V, _, H, W = grey.shape
     S = V - 1
     Ks, R = depths.shape[1:]
+    n = 2 * radius + 1
     r = torch.arange(-radius, radius + 1, device=uv.device, dtype=torch.float32)
     offsets = torch.stack(torch.meshgrid(r, r, indexing="xy"), -1).reshape(-1, 2)  # (P, 2)
+    P = n * n
     pix = uv.float()[:, :, None] + offsets  # (B, R, P, 2)
-    scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], device=uv.device)
+    # grid_sample's coordinates: x_grid = x * sx - 1 = (sx q_x - q_z) / q_z for a projection q
+    sx, sy = 2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)
+    to_grid = torch.tensor(
+        [[sx, 0.0, -1.0], [0.0, sy, -1.0], [0.0, 0.0, 1.0]], dtype=torch.float64, device=uv.device
+    )
 
-    def sample(img: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
-        """img (N, 1, H, W), xy (N, ..., 2) pixels -> (N, ...) bilinear, zeros outside."""
-        grid = (xy * scale - 1).reshape(xy.shape[0], -1, 1, 2)
-        out = F.grid_sample(img, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-        return out.reshape(xy.shape[:-1])
+    def sample(img: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+        """img (N, 1, H, W), grid (N, ..., 2) in grid coordinates -> (N, ...) bilinear, zeros
+        outside."""
+        flat = grid.reshape(grid.shape[0], -1, 1, 2)
+        out = F.grid_sample(img, flat, mode="bilinear", padding_mode="zeros", align_corners=True)
+        return out.reshape(grid.shape[:-1])
 
     g = grey.float()
-    ref = sample(g[:, 0], pix)  # (B, R, P)
+    ref = sample(g[:, 0], pix * pix.new_tensor([sx, sy]) - 1)  # (B, R, P)
     ref = ref - ref.mean(-1, keepdim=True)
     ref_std = ref.square().mean(-1).sqrt()  # (B, R)
 
     Kd, Td = K.double(), cam_from_world.double()
+    hom = torch.cat([pix, torch.ones_like(pix[..., :1])], -1)
+    d = depths.float()[:, :, :, None, None]
+    # the window's corners: q_z is affine over the window and the window's image is the convex
+    # hull of its corners' images, so the window is seen whole where its corners are
+    corners = torch.tensor([0, n - 1, P - n, P - 1], device=uv.device)
     scores = []
     for s in range(1, V):
         A, b = relative_projection(Kd[:, 0], Td[:, 0], Kd[:, s], Td[:, s])
-        A, b = A.float(), b.float()
-        rays = torch.cat([pix, torch.ones_like(pix[..., :1])], -1) @ A.transpose(1, 2)[:, None]
-        # (B, R, P, 3) per unit depth; at depth d: rays * d + b
-        q = rays[:, None] * depths[:, :, :, None, None].float() + b[:, None, None, None]
-        z = q[..., 2]
-        xy = q[..., :2] / z.clamp(min=1e-6).unsqueeze(-1)  # (B, K, R, P, 2)
-        inside = (z > 1e-6) & (xy[..., 0] >= 0) & (xy[..., 0] <= W - 1)
-        inside &= (xy[..., 1] >= 0) & (xy[..., 1] <= H - 1)
-        src = sample(g[:, s], xy)  # (B, K, R, P)
-        src = src - src.mean(-1, keepdim=True)
-        src_std = src.square().mean(-1).sqrt()
-        cov = (src * ref[:, None]).mean(-1)
+        A, b = (to_grid @ A).float(), (b @ to_grid.T).float()
+        rays = hom @ A.transpose(1, 2)[:, None]  # (B, R, P, 3) per unit depth
+        q = rays[:, None] * d + b[:, None, None, None]  # (B, K, R, P, 3) at depth d
+        grid = q[..., :2] / q[..., 2:].clamp(min=1e-6)
+        q_c, grid_c = q[:, :, :, corners], grid[:, :, :, corners]
+        inside = (q_c[..., 2] > 1e-6).all(-1) & (grid_c.abs() <= 1).flatten(-2).all(-1)
+        src = sample(g[:, s], grid)  # (B, K, R, P)
+        mean = src.mean(-1)
+        src_std = (src.square().mean(-1) - mean.square()).clamp(min=0).sqrt()
+        cov = (src * ref[:, None]).mean(-1)  # the reference window has zero mean
         ncc = cov / (src_std * ref_std[:, None]).clamp(min=1e-6)
-        ok = inside.all(-1) & (src_std > 0.5 * min_std) & (ref_std[:, None] > min_std)
+        ok = inside & (src_std > 0.5 * min_std) & (ref_std[:, None] > min_std)
         scores.append(torch.where(ok, ncc.clamp(-1, 1), torch.full_like(ncc, -1.0)))
     stacked = torch.stack(scores, 0)  # (S, B, K, R)
     k = min(top, S)
