@@ -260,6 +260,11 @@ def evaluate_clouds(
             },
         }
 
+    def cloud_of(summary, ply: Path, T: np.ndarray | None) -> np.ndarray:
+        """The fused points, in GT coordinates (``T``: the SfM -> GT similarity, or None)."""
+        xyz = read_ply(ply)["xyz"] if summary.points else np.zeros((0, 3), np.float32)
+        return xyz if T is None else apply_similarity(xyz, T)
+
     predictor = make_predictor(model, config)
     out: dict[str, Any] = {"scene": scene_dir.name, "gt_points": len(gt_xyz)}
     for mode in modes:
@@ -272,7 +277,6 @@ def evaluate_clouds(
         except RaymvsError as exc:
             out[mode] = {"error": str(exc)}
             continue
-        xyz = read_ply(ply)["xyz"] if summary.points else np.zeros((0, 3), np.float32)
         entry: dict[str, Any] = {
             "seconds": wall,
             "registered": len(summary.registered),
@@ -286,8 +290,7 @@ def evaluate_clouds(
             except ValueError as exc:
                 out[mode] = {**entry, "error": f"alignment failed: {exc}"}
                 continue
-            xyz = apply_similarity(xyz, T)
-        entry.update(score(xyz))
+        entry.update(score(cloud_of(summary, ply, T)))
         for t in conf_thresholds:
             summary, wall, ply = run_reconstruct(
                 scene_dir,
@@ -298,13 +301,10 @@ def evaluate_clouds(
                 progress=lambda *a: None,
                 reuse=True,
             )
-            xyz = read_ply(ply)["xyz"] if summary.points else np.zeros((0, 3), np.float32)
-            if T is not None:
-                xyz = apply_similarity(xyz, T)
             entry.setdefault("by_conf_threshold", {})[str(t)] = {
                 "seconds": wall,
                 "points": summary.points,
-                **score(xyz),
+                **score(cloud_of(summary, ply, T)),
             }
         out[mode] = entry
     gt_c, sfm_c = (out.get(m, {}).get("cloud") for m in MODES)
