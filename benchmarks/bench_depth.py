@@ -660,6 +660,7 @@ def load_model(weights: str | None, device: str = "cpu"):
         "description": str(meta.get("path", weights)),
         "meta": {k: meta[k] for k in keep if k in meta},
         "recipe_data": dict(meta.get("recipe_config", {}).get("data", {})),
+        "extra_training_data": list(meta.get("extra_training_data", [])),
     }
     return model, info
 

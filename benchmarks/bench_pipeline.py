@@ -110,6 +110,8 @@ def held_out_check(seeds: list[int], weights_info: dict) -> None:
     for split in ("train", "val"):
         if f"{split}_seed" in data and f"{split}_scenes" in data:
             seen |= {scene_seed(data[f"{split}_seed"], i) for i in range(data[f"{split}_scenes"])}
+    for extra in weights_info.get("extra_training_data", []):  # a campaign stage's own scenes
+        seen |= {scene_seed(int(extra["seed"]), i) for i in range(int(extra["scenes"]))}
     clash = sorted(set(seeds) & seen)
     if clash:
         raise SystemExit(f"seed(s) {clash} were used to train / validate the weights")

@@ -109,6 +109,38 @@ def test_every_parameter_gets_a_gradient():
     assert missing == []
 
 
+def test_a_deeper_3d_unet_starts_as_the_weights_it_grows_from_and_learns():
+    torch.manual_seed(0)
+    base = RayMVSNet().eval()
+    deep = RayMVSNet(ModelConfig(unet3d_levels=3))
+    deep.load_with_new_parts(base.state_dict(), ("unet3d.level3.",))
+    deep.eval()
+    # 48x80 pixels: a 12x20 volume, 3x5 at the deepest level, so the new level halves odd sizes
+    images, K, T, dmin, dmax = toy_batch(H=48, W=80)
+    with torch.no_grad():
+        a = base(images, K, T, dmin, dmax)
+        b = deep(images, K, T, dmin, dmax)
+    for k in ("coarse_depth", "depth", "confidence"):
+        torch.testing.assert_close(b[k], a[k], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="does not fit"):  # only the named parts may be new
+        RayMVSNet(ModelConfig(unet3d_levels=3)).load_with_new_parts(base.state_dict(), ())
+    # training moves the new level's zero scale first, then every weight of the level learns
+    deep.train()
+    opt = torch.optim.SGD(deep.unet3d.level3.parameters(), lr=0.1)
+    rays = torch.randint(0, 48 * 80, (1, 200))
+    for step in range(2):
+        opt.zero_grad()
+        out = deep(images, K, T, dmin, dmax, rays=rays)
+        gtc = torch.full(out["coarse_depth"].shape, 5.0)
+        loss = raymvsnet_loss(out, torch.full((1, 200), 5.0), gtc, (dmax - dmin) / 47)
+        loss["total"].backward()
+        opt.step()
+    grads = {n: p.grad.abs().sum() for n, p in deep.unet3d.level3.named_parameters()}
+    assert all(g > 0 for g in grads.values()), grads
+    with pytest.raises(ValueError, match="unet3d_levels"):
+        ModelConfig(unet3d_levels=4)
+
+
 def test_chunked_equals_the_one_pass_forward_and_eval_is_deterministic():
     torch.manual_seed(0)
     model = RayMVSNet().eval()

@@ -77,7 +77,8 @@ def share_within(depth: np.ndarray, gt: np.ndarray, interval: np.ndarray, t: flo
 
 
 def test_the_seed_is_held_out_of_the_shipped_weights_data():
-    data = load_weights()[1].get("recipe_config", {}).get("data", {})
+    meta = load_weights()[1]
+    data = meta.get("recipe_config", {}).get("data", {})
     assert data.get("train_scenes") and data.get("val_scenes")  # the recipe's data is recorded
     seen = {
         scene_seed(data[f"{s}_seed"], i)
@@ -85,6 +86,8 @@ def test_the_seed_is_held_out_of_the_shipped_weights_data():
         if f"{s}_seed" in data
         for i in range(data[f"{s}_scenes"])
     }
+    for extra in meta.get("extra_training_data", []):  # a campaign stage's own scenes
+        seen |= {scene_seed(int(extra["seed"]), i) for i in range(int(extra["scenes"]))}
     assert SEED not in seen and SEED not in (102, 103, 104, 105)
 
 

@@ -55,6 +55,36 @@ def render_data(work: Path) -> tuple[Path, Path]:
     return train_root, val_root
 
 
+def extra_training_data(work: Path, stage: str, base: Path, extra: list[dict]) -> Path:
+    """The recipe's training scenes plus a stage's extra ones (``[STAGE.data] extra``, each a
+    table of ``scenes``, ``seed`` and generator settings such as ``low_texture``), rendered into
+    ``WORK/train_data_SEED/`` and gathered by symbolic links in ``WORK/train_data_STAGE/``."""
+    d = tomllib.loads((HERE / "recipe.toml").read_text())["data"]
+    sets = [("a", base)]
+    for k, e in enumerate(extra):
+        e = dict(e)
+        n, seed = int(e.pop("scenes")), int(e.pop("seed"))
+        if seed in (d["train_seed"], d["val_seed"]):
+            raise SystemExit(f"{stage}: extra data seed {seed} is the recipe's own")
+        root = work / f"train_data_{seed}"
+        render(
+            root, n, d["train_views"], seed, d["width"], d["height"], layout="random",
+            texture_split="train", gt_points=False,
+            hfov_range=tuple(d.get("hfov_range", (35.0, 65.0))),
+            roll_prob=float(d.get("roll_prob", 0)), **e,
+        )  # fmt: skip
+        sets.append((chr(ord("b") + k), root))
+    joined = work / f"train_data_{stage}"
+    if joined.exists():
+        shutil.rmtree(joined)
+    joined.mkdir(parents=True)
+    for prefix, root in sets:
+        for scene in sorted(p for p in root.iterdir() if (p / "cams").is_dir()):
+            (joined / f"{prefix}_{scene.name}").symlink_to(scene.resolve(), target_is_directory=True)
+    log.info("%s: %d training scenes in %s", stage, len(list(joined.iterdir())), joined)
+    return joined
+
+
 class TimeUp(Exception):
     pass
 
@@ -69,13 +99,17 @@ def main() -> None:
     conf = tomllib.loads((HERE / "campaign.toml").read_text())[args.stage]
     t0 = time.time()
     train_root, val_root = render_data(args.work)
+    extra = conf.get("data", {}).get("extra", [])
+    if extra:
+        train_root = extra_training_data(args.work, args.stage, train_root, extra)
     init = conf.get("init_from", "recipe")
     init_path = RECIPE_EXPORT if init == "recipe" else args.work / init / "best.pt"
     cfg = TrainConfig.from_dict({**conf["train"], "init_from": str(init_path)})
     model_cfg = ModelConfig.from_dict(conf.get("model", {}))
     run = args.work / args.stage
     meta = {"data_root": str(train_root), "val_root": str(val_root), "layout": "mvsnet",
-            "dataset": "synthetic", "campaign_stage": args.stage, "stage_config": conf}  # fmt: skip
+            "dataset": "synthetic", "campaign_stage": args.stage, "stage_config": conf,
+            "extra_data": [{"seed": e["seed"], "scenes": e["scenes"]} for e in extra]}  # fmt: skip
     train_set, val_set = build_datasets(train_root, "mvsnet", cfg, val_root)
     trainer = Trainer(run, train_set, val_set, cfg, model_cfg, meta)
     if (run / "last.pt").exists():

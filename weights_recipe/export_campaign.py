@@ -43,6 +43,9 @@ def main() -> None:
         "val_history": ck.get("history", []),
         "stage_config": ck.get("meta", {}).get("stage_config"),
     }
+    extra = ck.get("meta", {}).get("extra_data") or []
+    if extra:  # scenes beyond the recipe's, which the benchmarks must also keep out
+        meta["extra_training_data"] = extra
     export_weights(args.out, model, meta)
     print(f"exported {args.out} (step {ck['step']})")
 

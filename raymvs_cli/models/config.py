@@ -30,6 +30,10 @@ class ModelConfig(Settings):
     """Training-time spacing of the planes: 'depth' = uniform in depth (DTU-like bounded
     scenes), 'inverse' = uniform in 1/depth. Inference may choose the other
     (``depth_spacing`` of RayMVSNet.forward, DepthConfig.depth_spacing)."""
+    unet3d_levels: int = 2
+    """Strided levels of the 3D U-Net: 2 (the paper's three convolutions down) or 3 (not in the
+    paper: one more residual level at 1/8 of the volume's resolution, as deep as MVSNet's, so
+    that the coarse depth of a surface without texture can come from farther around it)."""
     volume_channels: int = 8
     """Channels of the regularised volume feature F^V (output of the 3D U-Net)."""
     num_samples: int = 16
@@ -84,6 +88,8 @@ class ModelConfig(Settings):
             )
         if self.num_depth < 4 or self.num_depth % 4:
             raise ValueError(f"num_depth must be a positive multiple of 4, got {self.num_depth}")
+        if self.unet3d_levels not in (2, 3):
+            raise ValueError(f"unet3d_levels must be 2 or 3, got {self.unet3d_levels}")
         if self.num_samples < 2:
             raise ValueError(f"num_samples must be >= 2, got {self.num_samples}")
         if self.photo_samples < 3 or self.photo_samples % 2 == 0:

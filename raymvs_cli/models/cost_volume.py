@@ -7,7 +7,8 @@ Steps:
    (homography warp, geometry.homography_warp) and take their variance across views, counting only
    views whose warp lands inside the image.
 3. UNet3D (an encoder of 3 convolutions, two of them strided, a decoder of 2 transposed
-   convolutions with skip connections and a last convolution) regularises the volume into F^V
+   convolutions with skip connections and a last convolution; optionally one level deeper)
+   regularises the volume into F^V
    (kept for trilinear fetching by the ray stage) and one logit per voxel; softmax over depth
    gives the probability volume.
 4. Coarse depth = soft-argmax; confidence = probability mass of the 4 hypotheses around it (MVSNet);
@@ -122,6 +123,28 @@ def conv3d_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     )
 
 
+class DeepLevel(nn.Module):
+    """One more U-Net level below the deepest one: down (strided), one convolution, and back up
+    to the level's size, added to it as a residual, x + up(conv(down(x))). The residual's last
+    batch norm starts at zero scale, so that a network grown by this level computes exactly
+    what it computed before (weights trained without it carry over) and learns from there.
+    Any size: odd sizes halve up and are cropped back."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        c = channels
+        self.down = conv3d_bn_relu(c, 2 * c, stride=2)
+        self.conv = conv3d_bn_relu(2 * c, 2 * c)
+        self.up = nn.ConvTranspose3d(2 * c, c, 3, stride=2, padding=1, output_padding=1, bias=False)
+        self.up_bn = nn.BatchNorm3d(c)
+        nn.init.zeros_(self.up_bn.weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        D, h, w = x.shape[-3:]
+        y = self.up(self.conv(self.down(x)))[..., :D, :h, :w]
+        return self.up_bn(y)
+
+
 def deconv3d_bn_relu(cin: int, cout: int) -> nn.Sequential:
     return nn.Sequential(
         nn.ConvTranspose3d(cin, cout, 3, stride=2, padding=1, output_padding=1, bias=False),
@@ -135,18 +158,23 @@ class UNet3D(nn.Module):
     (transposed) up with skip connections, out_conv at full resolution, then the logits.
 
     Input (B, C, D, h, w) with D, h, w divisible by 4. Output dict: "features" = F^V
-    (B, C_v, D, h, w) and "logits" (B, D, h, w).
+    (B, C_v, D, h, w) and "logits" (B, D, h, w). ``levels=3`` (not in the paper; MVSNet's
+    regulariser goes as deep) adds a residual level at 1/8 of the volume's resolution
+    (:class:`DeepLevel`) for wider context on surfaces without texture.
     """
 
     RENAMED = {"deconv0.": "out_conv."}
     """Parameter names of older weights files -> today's (loaded transparently)."""
 
-    def __init__(self, in_channels: int = 16, channels: int = 8):
+    def __init__(self, in_channels: int = 16, channels: int = 8, levels: int = 2):
         super().__init__()
+        if levels not in (2, 3):
+            raise ValueError(f"UNet3D: levels must be 2 or 3, got {levels}")
         c = channels
         self.conv0 = conv3d_bn_relu(in_channels, c)
         self.conv1 = conv3d_bn_relu(c, 2 * c, stride=2)
         self.conv2 = conv3d_bn_relu(2 * c, 4 * c, stride=2)
+        self.level3 = DeepLevel(4 * c) if levels == 3 else None
         self.deconv2 = deconv3d_bn_relu(4 * c, 2 * c)
         self.deconv1 = deconv3d_bn_relu(2 * c, c)
         self.out_conv = conv3d_bn_relu(c, c)
@@ -163,6 +191,8 @@ class UNet3D(nn.Module):
         x0 = self.conv0(volume)
         x1 = self.conv1(x0)
         x2 = self.conv2(x1)
+        if self.level3 is not None:
+            x2 = x2 + self.level3(x2)
         y1 = self.deconv2(x2) + x1
         y0 = self.deconv1(y1) + x0
         feat = self.out_conv(y0)

@@ -85,7 +85,7 @@ class RayMVSNet(nn.Module):
             cfg.unet_base_channels, cfg.image_channels, cfg.volume_feature_channels
         )
         self.cost_volume = CostVolume()
-        self.unet3d = UNet3D(cfg.volume_feature_channels, cfg.volume_channels)
+        self.unet3d = UNet3D(cfg.volume_feature_channels, cfg.volume_channels, cfg.unet3d_levels)
         if cfg.use_epipolar_transformer and cfg.use_image_feature:
             self.epipolar_transformer: EpipolarTransformer | None = EpipolarTransformer(
                 cfg.image_channels, cfg.transformer_dim, cfg.transformer_ffn, cfg.transformer_layers
@@ -132,15 +132,21 @@ class RayMVSNet(nn.Module):
     def load_without_photo_gate(self, state: dict[str, torch.Tensor]) -> None:
         """Load the weights of a model without ``photo_search`` into this one (which has it):
         everything but the new gate, which keeps its initial weights."""
+        self.load_with_new_parts(state, ("photo_gate.",))
+
+    def load_with_new_parts(self, state: dict[str, torch.Tensor], new: tuple[str, ...]) -> None:
+        """Load the weights of a smaller model into this one: every tensor of ``state`` must
+        fit, and the parameters this model has beyond them (names starting with one of ``new``,
+        e.g. the gate or the 3D U-Net's deeper level) keep their initial values."""
         try:
             missing, unexpected = self.load_state_dict(state, strict=False)
         except RuntimeError as exc:  # a tensor of another shape
             raise ValueError(
-                f"load_without_photo_gate: {str(exc).splitlines()[-1].strip()} (does not fit)"
+                f"load_with_new_parts: {str(exc).splitlines()[-1].strip()} (does not fit)"
             ) from None
-        if unexpected or any(not k.startswith("photo_gate.") for k in missing):
-            bad = unexpected or [k for k in missing if not k.startswith("photo_gate.")]
-            raise ValueError(f"load_without_photo_gate: {bad[0]} does not fit")
+        bad = unexpected or [k for k in missing if not k.startswith(new)]
+        if bad:
+            raise ValueError(f"load_with_new_parts: {bad[0]} does not fit")
 
     @staticmethod
     def _geometry(x: torch.Tensor):

@@ -81,10 +81,16 @@ class Trainer:
         if cfg.init_from:
             init = read_weights_file(Path(cfg.init_from))
             try:
-                if model_cfg.use_ncc_feature and not init["model_config"].get("use_ncc_feature"):
+                was = init["model_config"]
+                new = []  # parts this model has beyond the initial weights
+                if model_cfg.photo_search and not was.get("photo_search"):
+                    new.append("photo_gate.")  # a new, learned gate
+                if model_cfg.unet3d_levels > was.get("unet3d_levels", 2):
+                    new.append("unet3d.level3.")  # a deeper 3D U-Net level, zero at first
+                if model_cfg.use_ncc_feature and not was.get("use_ncc_feature"):
                     self.model.load_without_ncc(init["model"])  # a new, zero-weighted input
-                elif model_cfg.photo_search and not init["model_config"].get("photo_search"):
-                    self.model.load_without_photo_gate(init["model"])  # a new, learned gate
+                elif new:
+                    self.model.load_with_new_parts(init["model"], tuple(new))
                 else:
                     self.model.load_state_dict(init["model"], strict=True)
             except (RuntimeError, ValueError) as exc:
@@ -245,7 +251,8 @@ class Trainer:
         res["err_final_int"] = float(err_f)
         res["err_coarse_int"] = float(err_c)
         if "depth_field" in out:
-            res["err_field_int"] = float(((out["depth_field"] - gt_rays).abs() / iv)[valid].mean())
+            field = out["depth_field"].detach()
+            res["err_field_int"] = float(((field - gt_rays).abs() / iv)[valid].mean())
             res["gate_mean"] = float(out["photo_gate"].detach()[valid].mean())
         return res
 
