@@ -103,15 +103,11 @@ def cached_scene(seed: int, cfg) -> Path:
 
 def held_out_check(seeds: list[int], weights_info: dict) -> None:
     """Exit if a seed is one of the weights' training / validation scenes (recipe metadata)."""
-    from raymvs_cli.synthetic.generate import scene_seed
+    from raymvs_cli.synthetic.generate import seen_scene_seeds
 
-    data = weights_info.get("recipe_data") or {}
-    seen = set()
-    for split in ("train", "val"):
-        if f"{split}_seed" in data and f"{split}_scenes" in data:
-            seen |= {scene_seed(data[f"{split}_seed"], i) for i in range(data[f"{split}_scenes"])}
-    for extra in weights_info.get("extra_training_data", []):  # a campaign stage's own scenes
-        seen |= {scene_seed(int(extra["seed"]), i) for i in range(int(extra["scenes"]))}
+    seen = seen_scene_seeds(
+        weights_info.get("recipe_data") or {}, weights_info.get("extra_training_data", [])
+    )
     clash = sorted(set(seeds) & seen)
     if clash:
         raise SystemExit(f"seed(s) {clash} were used to train / validate the weights")

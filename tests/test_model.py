@@ -128,7 +128,7 @@ def test_a_deeper_3d_unet_starts_as_the_weights_it_grows_from_and_learns():
     deep.train()
     opt = torch.optim.SGD(deep.unet3d.level3.parameters(), lr=0.1)
     rays = torch.randint(0, 48 * 80, (1, 200))
-    for step in range(2):
+    for _ in range(2):
         opt.zero_grad()
         out = deep(images, K, T, dmin, dmax, rays=rays)
         gtc = torch.full(out["coarse_depth"].shape, 5.0)

@@ -19,7 +19,7 @@ import torch
 
 from raymvs_cli.inference import predict_depth
 from raymvs_cli.models.cost_volume import hypothesis_interval
-from raymvs_cli.synthetic.generate import SynthConfig, generate_scene, scene_seed
+from raymvs_cli.synthetic.generate import SynthConfig, generate_scene, seen_scene_seeds
 from raymvs_cli.weights import load_weights
 
 SEED = 106
@@ -80,14 +80,7 @@ def test_the_seed_is_held_out_of_the_shipped_weights_data():
     meta = load_weights()[1]
     data = meta.get("recipe_config", {}).get("data", {})
     assert data.get("train_scenes") and data.get("val_scenes")  # the recipe's data is recorded
-    seen = {
-        scene_seed(data[f"{s}_seed"], i)
-        for s in ("train", "val")
-        if f"{s}_seed" in data
-        for i in range(data[f"{s}_scenes"])
-    }
-    for extra in meta.get("extra_training_data", []):  # a campaign stage's own scenes
-        seen |= {scene_seed(int(extra["seed"]), i) for i in range(int(extra["scenes"]))}
+    seen = seen_scene_seeds(data, meta.get("extra_training_data", []))
     assert SEED not in seen and SEED not in (102, 103, 104, 105)
 
 

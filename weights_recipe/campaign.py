@@ -40,14 +40,19 @@ RECIPE_EXPORT = HERE / "campaign" / "recipe_export.pt"
 starts: kept here so that the campaign does not depend on what ships now."""
 
 
+def training_kw(d: dict) -> dict:
+    """Size and generator settings of the recipe's training scenes (``recipe.toml`` [data])."""
+    return dict(
+        width=d["width"], height=d["height"], layout="random", texture_split="train",
+        gt_points=False, hfov_range=tuple(d.get("hfov_range", (35.0, 65.0))),
+        roll_prob=float(d.get("roll_prob", 0)),
+    )  # fmt: skip
+
+
 def render_data(work: Path) -> tuple[Path, Path]:
     d = tomllib.loads((HERE / "recipe.toml").read_text())["data"]
     train_root, val_root = work / "train_data", work / "val_data"
-    render(
-        train_root, d["train_scenes"], d["train_views"], d["train_seed"], d["width"], d["height"],
-        layout="random", texture_split="train", gt_points=False,
-        hfov_range=tuple(d.get("hfov_range", (35.0, 65.0))), roll_prob=float(d.get("roll_prob", 0)),
-    )  # fmt: skip
+    render(train_root, d["train_scenes"], d["train_views"], d["train_seed"], **training_kw(d))
     render(
         val_root, d["val_scenes"], d["val_views"], d["val_seed"], d["width"], d["height"],
         layout="dtu", texture_split="test", scale_range=(1.0, 1.0), gt_points=False,
@@ -67,12 +72,7 @@ def extra_training_data(work: Path, stage: str, base: Path, extra: list[dict]) -
         if seed in (d["train_seed"], d["val_seed"]):
             raise SystemExit(f"{stage}: extra data seed {seed} is the recipe's own")
         root = work / f"train_data_{seed}"
-        render(
-            root, n, d["train_views"], seed, d["width"], d["height"], layout="random",
-            texture_split="train", gt_points=False,
-            hfov_range=tuple(d.get("hfov_range", (35.0, 65.0))),
-            roll_prob=float(d.get("roll_prob", 0)), **e,
-        )  # fmt: skip
+        render(root, n, d["train_views"], seed, **{**training_kw(d), **e})
         sets.append((chr(ord("b") + k), root))
     joined = work / f"train_data_{stage}"
     if joined.exists():
@@ -80,7 +80,8 @@ def extra_training_data(work: Path, stage: str, base: Path, extra: list[dict]) -
     joined.mkdir(parents=True)
     for prefix, root in sets:
         for scene in sorted(p for p in root.iterdir() if (p / "cams").is_dir()):
-            (joined / f"{prefix}_{scene.name}").symlink_to(scene.resolve(), target_is_directory=True)
+            link = joined / f"{prefix}_{scene.name}"
+            link.symlink_to(scene.resolve(), target_is_directory=True)
     log.info("%s: %d training scenes in %s", stage, len(list(joined.iterdir())), joined)
     return joined
 

@@ -519,6 +519,20 @@ def scene_seed(seed: int, index: int) -> int:
     return int(seed) * SCENE_SEED_STRIDE + int(index)
 
 
+def seen_scene_seeds(recipe_data: dict, extra: list[dict] | tuple = ()) -> set[int]:
+    """Seeds of the scenes weights were trained / validated on: the recipe's data sets
+    (``train_seed`` / ``train_scenes``, ``val_seed`` / ``val_scenes`` of its ``[data]``) and a
+    campaign stage's extra ones (``{"seed", "scenes"}`` each, the weights'
+    ``extra_training_data``)."""
+    sets = [
+        (recipe_data[f"{split}_seed"], recipe_data[f"{split}_scenes"])
+        for split in ("train", "val")
+        if f"{split}_seed" in recipe_data and f"{split}_scenes" in recipe_data
+    ]
+    sets += [(e["seed"], e["scenes"]) for e in extra]
+    return {scene_seed(seed, i) for seed, n in sets for i in range(int(n))}
+
+
 def _dtu_rig_range(rig: Rig) -> list[tuple[float, float]]:
     """Shared per-view depth ranges of a DTU-layout rig (cameras are shared by all scans)."""
     out = []
