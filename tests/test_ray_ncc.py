@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from test_model import toy_batch
 from test_ncc_refine import H, W, scene
@@ -116,3 +117,51 @@ def test_the_scores_are_the_ncc_of_each_window_and_a_window_leaving_a_source_sco
                 cut += 1
         assert abs(float(got[i]) - sum(scores) / len(scores)) < 1e-3, i
     assert cut > 0  # the edge rays test the windows' bounds
+
+
+def test_a_coarser_scale_averages_blocks_and_keeps_the_geometry():
+    from raymvs_cli.models.ray_ncc import at_scale
+
+    images, Ks, T, gt = scene()
+    grey = grey_images(images)[None]  # (1, V, 1, H, W)
+    uv = torch.tensor([[[40.0, 30.0], [0.0, 0.0], [W - 1.0, H - 1.0]]])
+    g4, K4, uv4 = at_scale(grey, Ks[None], uv, 4)
+    assert g4.shape == (1, grey.shape[1], 1, H // 4, W // 4)
+    torch.testing.assert_close(g4[0, 1, 0, 2, 3], grey[0, 1, 0, 8:12, 12:16].mean())
+    # a world point projects to (x + 0.5) / 4 - 0.5 in the coarser image
+    X = torch.tensor([0.3, -0.2, 9.0, 1.0], dtype=torch.float64)
+    for v in range(grey.shape[1]):
+        cam = (T[v].double() @ X)[:3]
+        full, coarse = Ks[v].double() @ cam, K4[0, v].double() @ cam
+        torch.testing.assert_close(coarse[:2] / coarse[2], (full[:2] / full[2] + 0.5) / 4 - 0.5)
+    torch.testing.assert_close(uv4[0, 1], torch.tensor([-0.375, -0.375]))
+    # and the NCC there still peaks at the true depth of the textured plane
+    rays = torch.tensor(
+        [[u, v] for u in range(20, W - 20, 8) for v in range(16, H - 16, 8)]
+    ).float()
+    d = gt[rays[:, 1].long(), rays[:, 0].long()]
+    depths = (d[None] * torch.tensor([0.8, 1.0, 1.25])[:, None])[None]
+    g4, K4, r4 = at_scale(grey, Ks[None], rays[None], 4)
+    ncc = ray_ncc(g4, K4, T[None], r4, depths, radius=2)[0]
+    assert bool((ncc.argmax(0) == 1).float().mean() > 0.8)
+
+
+def test_more_ncc_scales_start_as_the_model_they_grow_from_and_train():
+    torch.manual_seed(0)
+    base = RayMVSNet(ModelConfig(use_ncc_feature=True)).eval()
+    grown = RayMVSNet(ModelConfig(use_ncc_feature=True, ncc_scales=(1, 4))).eval()
+    assert grown.point_features == base.point_features + 1
+    grown.load_grown(base.state_dict(), ncc_from=1)
+    images, K, T, dmin, dmax = toy_batch(H=32, W=48)
+    rays = torch.randint(0, 32 * 48, (1, 200), generator=torch.Generator().manual_seed(1))
+    with torch.inference_mode():
+        a, b = base(images, K, T, dmin, dmax, rays=rays), grown(images, K, T, dmin, dmax, rays=rays)
+    for key in ("depth", "depth_sdf", "confidence", "sdf"):
+        torch.testing.assert_close(b[key], a[key], atol=1e-5, rtol=1e-5)
+    grown.train()
+    out = grown(images, K, T, dmin, dmax, rays=rays, coarse_noise=0.5)
+    loss = raymvsnet_loss(out, torch.full((1, 200), 5.0), torch.full((1, 8, 12), 5.0), dmax - dmin)
+    loss["total"].backward()
+    assert grown.ray_field.ray_model.input_proj.weight.grad[:, -1].abs().sum() > 0
+    with pytest.raises(ValueError, match="NCC channels"):
+        base.load_grown(grown.state_dict(), ncc_from=2)

@@ -65,6 +65,10 @@ class ModelConfig(Settings):
     (models/ray_ncc.py), one parameter-free channel."""
     ncc_radius: int = 2
     """Window radius (pixels) of that NCC: (2r+1)^2 pixels."""
+    ncc_scales: tuple[int, ...] = (1,)
+    """Image scales of that NCC, one point-feature channel each: 1 = full resolution, s = the
+    grey images averaged over s x s pixels (the window then covers s times as far; not in the
+    paper). The first channel is full resolution's when 1 is listed first."""
     photo_search: bool = False
     """Not in the paper: the depth is the ray field's blended with an NCC search along the ray
     by a learned gate (models/photo_search.py)."""
@@ -90,6 +94,10 @@ class ModelConfig(Settings):
             raise ValueError(f"num_depth must be a positive multiple of 4, got {self.num_depth}")
         if self.unet3d_levels not in (2, 3):
             raise ValueError(f"unet3d_levels must be 2 or 3, got {self.unet3d_levels}")
+        if not self.ncc_scales or any(s not in (1, 2, 4, 8) for s in self.ncc_scales):
+            raise ValueError(f"ncc_scales must be some of 1, 2, 4, 8, got {self.ncc_scales}")
+        if len(set(self.ncc_scales)) != len(self.ncc_scales):
+            raise ValueError(f"ncc_scales must not repeat a scale, got {self.ncc_scales}")
         if self.num_samples < 2:
             raise ValueError(f"num_samples must be >= 2, got {self.num_samples}")
         if self.photo_samples < 3 or self.photo_samples % 2 == 0:
@@ -98,6 +106,11 @@ class ModelConfig(Settings):
             raise ValueError("photo_half_range must be > 0, photo_radius and photo_top >= 1")
         if not (self.use_image_feature or self.use_volume_feature):
             raise ValueError("at least one of use_image_feature / use_volume_feature must be on")
+
+    @property
+    def ncc_channels(self) -> int:
+        """Point-feature channels of the NCC feature (0 without it)."""
+        return len(self.ncc_scales) if self.use_ncc_feature else 0
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:

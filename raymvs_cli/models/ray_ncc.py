@@ -15,6 +15,11 @@ appended to F_p (eq. 3), the same on any domain:
 The learned field and the classical search then become one step: the ray stage sees, at every
 sample, how well the photos agree there, and can place the zero crossing at the NCC peak where
 the photos are textured and fall back on the learned features where they are not.
+
+``ModelConfig.ncc_scales`` adds the same score on coarser images (:func:`at_scale`: the grey
+images averaged over s x s pixels), one channel per scale: the window then covers s^2 times the
+area, so that a surface whose shading changes too slowly to match in a 5x5 window at full
+resolution (a smooth gradient, a plain part) is matched with its surroundings or its outline.
 """
 
 from __future__ import annotations
@@ -31,6 +36,36 @@ def grey_images(images: torch.Tensor) -> torch.Tensor:
     """(..., 3, H, W) in [0, 1] -> (..., 1, H, W) luma."""
     w = images.new_tensor(_LUMA).view(3, 1, 1)
     return (images * w).sum(-3, keepdim=True)
+
+
+def pooled_grey(grey: torch.Tensor, scale: int) -> torch.Tensor:
+    """(..., 1, H, W) grey images -> (..., 1, H / scale, W / scale), each pixel the mean of a
+    ``scale`` x ``scale`` block (H and W multiples of ``scale``)."""
+    H, W = grey.shape[-2:]
+    if H % scale or W % scale:
+        raise ValueError(f"ray_ncc: {H}x{W} images do not divide into {scale}x{scale} blocks")
+    flat = grey.reshape(-1, 1, H, W).float()
+    return F.avg_pool2d(flat, scale).reshape(*grey.shape[:-2], H // scale, W // scale)
+
+
+def at_scale(
+    grey: torch.Tensor,
+    K: torch.Tensor,
+    uv: torch.Tensor,
+    scale: int,
+    pooled: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Grey images, intrinsics and reference pixels at 1/``scale`` of the resolution
+    (:func:`pooled_grey`, or ``pooled`` where it is at hand), so that a full-resolution x maps
+    to (x + 0.5) / scale - 0.5."""
+    if scale == 1:
+        return grey, K, uv
+    if pooled is None:
+        pooled = pooled_grey(grey, scale)
+    Ks = K.clone()
+    Ks[..., :2, :] = K[..., :2, :] / scale
+    Ks[..., :2, 2] += 0.5 / scale - 0.5
+    return pooled, Ks, (uv.float() + 0.5) / scale - 0.5
 
 
 def ray_ncc(

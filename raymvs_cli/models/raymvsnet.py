@@ -44,7 +44,7 @@ from .epipolar_transformer import EpipolarTransformer, view_summary
 from .feature_unet import FeatureUNet
 from .photo_search import PhotoGate, mask_flat, ncc_profile_rays, profile_summary
 from .ray_field import RayField, normalized_positions, sdf_zero_crossing
-from .ray_ncc import grey_images, ray_ncc
+from .ray_ncc import at_scale, grey_images, pooled_grey, ray_ncc
 
 PAD_MULTIPLE = 16
 QUARTER = 4
@@ -97,7 +97,7 @@ class RayMVSNet(nn.Module):
         self.point_features = (
             (3 * token_dim if cfg.use_image_feature else 0)
             + (cfg.volume_channels if cfg.use_volume_feature else 0)
-            + (1 if cfg.use_ncc_feature else 0)
+            + cfg.ncc_channels
         )
         self.ray_field = RayField(
             self.point_features,
@@ -111,23 +111,37 @@ class RayMVSNet(nn.Module):
 
     def load_without_ncc(self, state: dict[str, torch.Tensor]) -> None:
         """Load the weights of a model without ``use_ncc_feature`` into this one (which has
-        it): the layers reading point features get a zero column for the NCC channel, so this
-        model then computes exactly what the other did, and training starts from there."""
+        it): see :meth:`load_grown`."""
         if not self.config.use_ncc_feature:
             raise ValueError("load_without_ncc: this model has no NCC feature")
-        own = self.state_dict()
+        self.load_grown(state, ncc_from=0)
+
+    def load_grown(
+        self, state: dict[str, torch.Tensor], new: tuple[str, ...] = (), ncc_from: int = 0
+    ) -> None:
+        """Load the weights of a smaller model into this one, so that this model then computes
+        exactly what the other did and training starts from there: the parameters named in
+        ``new`` keep their initial values (:meth:`load_with_new_parts`), and where ``state``
+        had ``ncc_from`` NCC channels and this model has more (``ModelConfig.ncc_scales``), the
+        layers reading point features get zero columns for the new ones."""
+        m = self.config.ncc_channels - ncc_from
+        if m < 0:
+            raise ValueError(
+                f"load_grown: the weights have {ncc_from} NCC channels, this model fewer"
+            )
         grown = dict(state)
-        for key, value in state.items():
+        own = self.state_dict()
+        for key, value in state.items() if m else ():
             target = own.get(key)
             if target is None or target.shape == value.shape:
                 continue
-            if value.dim() != 2 or target.shape != (value.shape[0], value.shape[1] + 1):
-                raise ValueError(f"load_without_ncc: {key} {tuple(value.shape)} does not fit")
-            # the NCC channel is the last point feature; MLP_s reads [c_K, F_k, x_k]
+            if value.dim() != 2 or target.shape != (value.shape[0], value.shape[1] + m):
+                raise ValueError(f"load_grown: {key} {tuple(value.shape)} does not fit")
+            # the NCC channels are the last point features; MLP_s reads [c_K, F_k, x_k]
             at = value.shape[1] - 1 if key == "ray_field.mlp_s.0.weight" else value.shape[1]
-            zero = value.new_zeros(value.shape[0], 1)
+            zero = value.new_zeros(value.shape[0], m)
             grown[key] = torch.cat([value[:, :at], zero, value[:, at:]], 1)
-        self.load_state_dict(grown, strict=True)
+        self.load_with_new_parts(grown, new)
 
     def load_without_photo_gate(self, state: dict[str, torch.Tensor]) -> None:
         """Load the weights of a model without ``photo_search`` into this one (which has it):
@@ -161,13 +175,21 @@ class RayMVSNet(nn.Module):
     def extract_features(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
         """images (B, V, 3, H, W), H and W multiples of 16 -> "full" (B, V, C, H, W), "quarter"
         (B, V, C_v, H/4, W/4), and with ``use_ncc_feature`` or ``photo_search`` "grey"
-        (B, V, 1, H, W)."""
+        (B, V, 1, H, W) and "grey/s" (B, V, 1, H/s, W/s) for the ``ncc_scales`` s > 1."""
         B, V = images.shape[:2]
         out = self.feature_net(images.flatten(0, 1))
         feats = {k: v.unflatten(0, (B, V)) for k, v in out.items()}
         if self.config.use_ncc_feature or self.config.photo_search:
             feats["grey"] = grey_images(images.float())
+        for scale in self.config.ncc_scales if self.config.use_ncc_feature else ():
+            if scale > 1:  # pooled once here, not for every chunk of rays
+                feats[f"grey/{scale}"] = pooled_grey(feats["grey"], scale)
         return feats
+
+    @staticmethod
+    def pooled_greys(feats: dict[str, torch.Tensor]) -> dict[int, torch.Tensor]:
+        """The "grey/s" images of :meth:`extract_features`' output, by scale s."""
+        return {int(k[5:]): v for k, v in feats.items() if k.startswith("grey/")}
 
     def spacing(self, depth_spacing: str | None = None) -> str:
         """The depth planes' spacing: ``depth_spacing`` ("depth" or "inverse", an inference-time
@@ -232,6 +254,7 @@ class RayMVSNet(nn.Module):
         center: torch.Tensor | None = None,
         depth_spacing: str | None = None,
         grey: torch.Tensor | None = None,
+        grey_pooled: dict[int, torch.Tensor] | None = None,
         photo: dict[str, torch.Tensor] | None = None,
         keep_ray_feature: bool = False,
         use_photo: bool = True,
@@ -251,6 +274,8 @@ class RayMVSNet(nn.Module):
             depth_spacing: the spacing ``coarse`` was computed with (see :meth:`spacing`).
             grey: (B, V, 1, H, W) grey images ("grey" of :meth:`extract_features`), needed with
                 ``use_ncc_feature`` and ``photo_search``.
+            grey_pooled: the coarser grey images of ``ncc_scales`` by scale (see
+                :meth:`pooled_greys`); a scale not given is pooled here.
             photo: with ``photo_search``, optionally the search's summary of these rays
                 (:func:`~raymvs_cli.models.photo_search.profile_summary` of the dense profile,
                 as inference computes it for all pixels at once); None: computed here.
@@ -318,8 +343,11 @@ class RayMVSNet(nn.Module):
             if grey is None:
                 raise ValueError("use_ncc_feature: ray_stage needs the grey images")
             with self._geometry(full):
-                ncc = ray_ncc(grey, K, cam_from_world, uv, depths, cfg.ncc_radius)
-            parts.append(ncc.reshape(1, -1))  # (1, N), points ordered (B, K, R)
+                for scale in cfg.ncc_scales:
+                    pooled = (grey_pooled or {}).get(scale)
+                    g_s, K_s, uv_s = at_scale(grey, K, uv, scale, pooled)
+                    ncc = ray_ncc(g_s, K_s, cam_from_world, uv_s, depths, cfg.ncc_radius)
+                    parts.append(ncc.reshape(1, -1))  # (1, N), points ordered (B, K, R)
         point_feat = torch.cat([p.to(parts[0].dtype) for p in parts], 0)  # (F, N)
         point_feat = point_feat.unflatten(1, (B, Ks, R)).transpose(1, 2).reshape(-1, Ks, B * R)
 
@@ -538,6 +566,7 @@ class RayMVSNet(nn.Module):
             coarse_noise,
             depth_spacing=spacing,
             grey=feats.get("grey"),
+            grey_pooled=self.pooled_greys(feats),
         )
         ray_out["coarse_depth_full"] = ray_out.pop("coarse_depth")
         ray_out["coarse_confidence_full"] = ray_out.pop("coarse_confidence")

@@ -123,6 +123,7 @@ def predict_full_image(
             uv_all[:, s : s + ray_chunk],
             depth_spacing=spacing,
             grey=feats.get("grey"),
+            grey_pooled=RayMVSNet.pooled_greys(feats),
             photo=part_photo,
             keep_ray_feature=fill_gate,
             use_photo=use_photo,

@@ -87,12 +87,9 @@ class Trainer:
                     new.append("photo_gate.")  # a new, learned gate
                 if model_cfg.unet3d_levels > was.get("unet3d_levels", 2):
                     new.append("unet3d.level3.")  # a deeper 3D U-Net level, zero at first
-                if model_cfg.use_ncc_feature and not was.get("use_ncc_feature"):
-                    self.model.load_without_ncc(init["model"])  # a new, zero-weighted input
-                elif new:
-                    self.model.load_with_new_parts(init["model"], tuple(new))
-                else:
-                    self.model.load_state_dict(init["model"], strict=True)
+                # NCC channels beyond the initial weights' are new inputs, weighted zero at first
+                ncc_from = len(was.get("ncc_scales", (1,))) if was.get("use_ncc_feature") else 0
+                self.model.load_grown(init["model"], tuple(new), ncc_from)
             except (RuntimeError, ValueError) as exc:
                 first = str(exc).splitlines()[0]
                 raise RaymvsError(
@@ -208,6 +205,7 @@ class Trainer:
                 cfg.coarse_noise if train else 0.0,
                 center,
                 grey=feats.get("grey"),
+                grey_pooled=RayMVSNet.pooled_greys(feats),
             )
         out = {k: v.float() for k, v in out.items()}
         out["coarse_depth_map"] = coarse["depth"].float()
