@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import tomllib
+import torch
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
@@ -90,6 +91,17 @@ class TimeUp(Exception):
     pass
 
 
+def seen_extra_data(init_path: Path, extra: list[dict]) -> list[dict]:
+    """The extra training scenes (``{"seed", "scenes"}``) the stage's weights have seen: those
+    of the stage it starts from (recorded in its checkpoint) and its own."""
+    seen = []
+    if init_path != RECIPE_EXPORT:
+        start = torch.load(init_path, map_location="cpu", weights_only=True)
+        seen = list(start.get("meta", {}).get("extra_data") or [])
+    own = [{"seed": e["seed"], "scenes": e["scenes"]} for e in extra]
+    return seen + [e for e in own if e not in seen]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("stage", help="a table of campaign.toml, e.g. stage1")
@@ -110,7 +122,7 @@ def main() -> None:
     run = args.work / args.stage
     meta = {"data_root": str(train_root), "val_root": str(val_root), "layout": "mvsnet",
             "dataset": "synthetic", "campaign_stage": args.stage, "stage_config": conf,
-            "extra_data": [{"seed": e["seed"], "scenes": e["scenes"]} for e in extra]}  # fmt: skip
+            "extra_data": seen_extra_data(init_path, extra)}  # fmt: skip
     train_set, val_set = build_datasets(train_root, "mvsnet", cfg, val_root)
     trainer = Trainer(run, train_set, val_set, cfg, model_cfg, meta)
     if (run / "last.pt").exists():
