@@ -18,7 +18,8 @@ Steps, per ``--views`` entry N:
 1. Render the synthetic scene ``generate_scene(seed, SynthConfig(N, width, height, layout,
    texture_split="test", scale_range=(1, 1)))`` (millimetres) and cache it in the MVSNet layout
    under ``benchmarks/_data/scenes/`` (``bench_pipeline.cached_scene``: the same cache, so the
-   49-view 640x512 scene of the other benchmarks is reused).
+   49-view 640x512 scene of the other benchmarks is reused). Above 2 MP without the GT point
+   cloud (``GT_POINTS_MAX_PIXELS``), which the accuracy step does not use.
 2. In a fresh subprocess (thread pools capped at ``--threads``, so its peak RSS is SfM's alone):
    ``raymvs_cli.sfm.run_sfm`` on the scene's ``images/`` into an emptied work folder under
    ``benchmarks/_data/runs/``, with the SfM options of the command line (the defaults of
@@ -55,12 +56,17 @@ import shutil
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from bench_depth import command_line, cpu_model, default_out, parse_size, thread_env, write_json
 from bench_pipeline import DATA_DIR, cached_scene, synth_config
+
+GT_POINTS_MAX_PIXELS = 2_000_000
+"""Larger renders skip the scene's GT point cloud: at 12 MP its accumulation outgrew 24 GiB of
+memory by ~25 views (session 21), and the accuracy here uses the GT depth maps only."""
 
 # progress task prefix -> stage name (first match wins)
 STAGES = (
@@ -306,9 +312,10 @@ def main() -> None:
     width, height = parse_size(args.size)
     rows = []
     for n in args.views:
-        scene_dir = cached_scene(
-            args.seed, synth_config(n, width, height, args.supersample, args.layout)
-        )
+        cfg = synth_config(n, width, height, args.supersample, args.layout)
+        if width * height > GT_POINTS_MAX_PIXELS:  # SfM's accuracy needs GT depths, not points
+            cfg = replace(cfg, gt_points=False)
+        scene_dir = cached_scene(args.seed, cfg)
         env = {**os.environ, **thread_env(args.threads)}
         cmd = [sys.executable, __file__, "--scene", str(scene_dir), *sys.argv[1:]]
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
