@@ -65,8 +65,9 @@ from bench_depth import command_line, cpu_model, default_out, parse_size, thread
 from bench_pipeline import DATA_DIR, cached_scene, synth_config
 
 GT_POINTS_MAX_PIXELS = 2_000_000
-"""Larger renders skip the scene's GT point cloud: at 12 MP its accumulation outgrew 24 GiB of
-memory by ~25 views (session 21), and the accuracy here uses the GT depth maps only."""
+"""Larger renders skip the scene's GT point cloud: rendering 50 views at 12 MP with it ran out of
+24 GiB of memory after 9 minutes (session 21), and the accuracy here uses the GT depth maps
+only."""
 
 # progress task prefix -> stage name (first match wins)
 STAGES = (
