@@ -44,22 +44,28 @@ def test_a_flat_or_unseen_window_scores_minus_one():
     assert float(ray_ncc(grey_images(images)[None], Ks[None], T[None], uv[None], behind)) == -1.0
 
 
-def test_the_ncc_model_starts_as_the_model_it_grows_from_and_trains():
-    torch.manual_seed(0)
-    base = RayMVSNet().eval()
-    grown = RayMVSNet(ModelConfig(use_ncc_feature=True)).eval()
-    grown.load_without_ncc(base.state_dict())
+def same_outputs_then_backward(base: RayMVSNet, grown: RayMVSNet) -> None:
+    """Assert that ``grown`` (loaded from ``base``) predicts what ``base`` does on a toy batch,
+    then run one training loss of ``grown`` backwards (its gradients are the caller's to check)."""
     images, K, T, dmin, dmax = toy_batch(H=32, W=48)
     rays = torch.randint(0, 32 * 48, (1, 200), generator=torch.Generator().manual_seed(1))
     with torch.inference_mode():
         a, b = base(images, K, T, dmin, dmax, rays=rays), grown(images, K, T, dmin, dmax, rays=rays)
     for key in ("depth", "depth_sdf", "confidence", "sdf"):
         torch.testing.assert_close(b[key], a[key], atol=1e-5, rtol=1e-5)
-    # the new input gets gradients (and so does everything else)
     grown.train()
     out = grown(images, K, T, dmin, dmax, rays=rays, coarse_noise=0.5)
     loss = raymvsnet_loss(out, torch.full((1, 200), 5.0), torch.full((1, 8, 12), 5.0), dmax - dmin)
     loss["total"].backward()
+
+
+def test_the_ncc_model_starts_as_the_model_it_grows_from_and_trains():
+    torch.manual_seed(0)
+    base = RayMVSNet().eval()
+    grown = RayMVSNet(ModelConfig(use_ncc_feature=True)).eval()
+    grown.load_without_ncc(base.state_dict())
+    same_outputs_then_backward(base, grown)
+    # the new input gets gradients (and so does everything else)
     w = grown.ray_field.ray_model.input_proj.weight
     assert w.grad[:, -1].abs().sum() > 0
     missing = [
@@ -152,16 +158,7 @@ def test_more_ncc_scales_start_as_the_model_they_grow_from_and_train():
     grown = RayMVSNet(ModelConfig(use_ncc_feature=True, ncc_scales=(1, 4))).eval()
     assert grown.point_features == base.point_features + 1
     grown.load_grown(base.state_dict(), ncc_from=1)
-    images, K, T, dmin, dmax = toy_batch(H=32, W=48)
-    rays = torch.randint(0, 32 * 48, (1, 200), generator=torch.Generator().manual_seed(1))
-    with torch.inference_mode():
-        a, b = base(images, K, T, dmin, dmax, rays=rays), grown(images, K, T, dmin, dmax, rays=rays)
-    for key in ("depth", "depth_sdf", "confidence", "sdf"):
-        torch.testing.assert_close(b[key], a[key], atol=1e-5, rtol=1e-5)
-    grown.train()
-    out = grown(images, K, T, dmin, dmax, rays=rays, coarse_noise=0.5)
-    loss = raymvsnet_loss(out, torch.full((1, 200), 5.0), torch.full((1, 8, 12), 5.0), dmax - dmin)
-    loss["total"].backward()
+    same_outputs_then_backward(base, grown)
     assert grown.ray_field.ray_model.input_proj.weight.grad[:, -1].abs().sum() > 0
     with pytest.raises(ValueError, match="NCC channels"):
         base.load_grown(grown.state_dict(), ncc_from=2)

@@ -131,7 +131,7 @@ class RayMVSNet(nn.Module):
             )
         grown = dict(state)
         own = self.state_dict()
-        for key, value in state.items() if m else ():
+        for key, value in state.items():
             target = own.get(key)
             if target is None or target.shape == value.shape:
                 continue
