@@ -79,6 +79,12 @@ class SfMConfig(Settings):
     ``padding=0.3`` and ``near_padding=0.4``: fused clouds from SfM 1.3 % worse on two scenes),
     and on 11 photos of 12 MP it registered all 11 with wrong cameras (benchmarks/RESULTS.md,
     sessions 16 and 17)."""
+    guided_matcher: str = "raymvs"
+    """Who runs guided matching: ``raymvs`` (:mod:`raymvs_cli.guided_matching`: COLMAP matches
+    and verifies the pairs without guidance, then each verified pair is matched again inside
+    its epipolar geometry, visiting only the features that agree with it) or ``colmap``
+    (COLMAP's own, which scores every feature pair: ~5x the time of the guided step). The same
+    rules, so the same matches up to rounding (benchmarks/RESULTS.md, session 22)."""
     guided_scope: str = "unregistered"
     """Auto guided matching: which pairs the guided pass re-matches. ``unregistered``: the
     verified pairs that involve an image the first model left out (guidance needs a verified
@@ -121,6 +127,7 @@ class SfMConfig(Settings):
         for name, value, valid in (
             ("pairing", self.pairing, ("auto", "exhaustive", "retrieval", "sequential")),
             ("guided_scope", self.guided_scope, ("unregistered", "all")),
+            ("guided_matcher", self.guided_matcher, ("raymvs", "colmap")),
         ):
             if value not in valid:
                 raise ValueError(

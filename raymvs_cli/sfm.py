@@ -10,8 +10,11 @@ The only module that imports pycolmap. Steps of :func:`run_sfm` (each cached in 
 3. Matching (``pairing``): exhaustive below ``retrieval_min_images`` photos; up to
    ``exhaustive_max_images`` each photo with its most similar photos by image retrieval
    (:mod:`raymvs_cli.retrieval`, a visual vocabulary of the photos' own descriptors; the pairs
-   in ``match_pairs.txt``); sequential beyond. COLMAP's guided matching on, off, or auto
-   (``guided_matching``; ``matches.done`` records the pairing and which pairs ran guided).
+   in ``match_pairs.txt``); sequential beyond. Guided matching on, off, or auto
+   (``guided_matching``; ``matches.done`` records the pairing and which pairs ran guided):
+   by default COLMAP matches and verifies without guidance, then every verified pair is
+   matched again inside its epipolar geometry (:func:`rematch_guided`,
+   :mod:`raymvs_cli.guided_matching`); ``guided_matcher="colmap"``: COLMAP's own.
 4. Incremental mapping; the model with the most registered images is kept (``sparse/``). In
    auto mode, when images stay unregistered, the verified pairs of those images are matched
    again with guided matching (``guided_scope``; ``guided_pairs.txt``) and step 4 runs again.
@@ -34,6 +37,7 @@ import logging
 import os
 import shutil
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -43,6 +47,7 @@ import pycolmap
 
 from .config import SfMConfig
 from .errors import RaymvsError
+from .guided_matching import guided_matches
 from .io.atomic import atomic_write_text
 from .io.images import IMAGE_EXTENSIONS, exif_orientation, read_image, write_upright_copy
 from .masks import file_digest, photo_mask, write_mask, write_view_mask
@@ -781,13 +786,87 @@ def _match_and_record(
         pairs_path = _write_pairs(sfm_dir / "match_pairs.txt", names, pairs)
         progress(task, 1, 1)
         log.info("SfM: %d retrieval pairs of %d images", len(pairs), len(names))
-    task = "SfM: matching" + (" (guided)" if guided else "")
+    ours = guided and config.guided_matcher == "raymvs"  # COLMAP matches unguided first
+    task = "SfM: matching" + (" (guided)" if guided and not ours else "")
     progress(task, 0, None)
-    _match(database, mode, config, dev, guided, pairs_path)
+    _match(database, mode, config, dev, guided and not ours, pairs_path)
+    progress(task, 1, 1)
+    if ours:
+        rematch_guided(database, None, config, progress)
     record = {"pairing": mode, "guided": "all" if guided else "none"}
     atomic_write_text(done, json.dumps(record) + "\n")
-    progress(task, 1, 1)
     return record
+
+
+_F_CONFIGS = ("CALIBRATED", "UNCALIBRATED")  # geometries guided by F; by H:
+_H_CONFIGS = ("PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC")
+
+
+def rematch_guided(
+    database: str | os.PathLike,
+    pairs: list[tuple[str, str]] | None,
+    config: SfMConfig,
+    progress: ProgressFn = no_progress,
+) -> int:
+    """Guided matching by :mod:`raymvs_cli.guided_matching` of the verified pairs in
+    ``database`` (``pairs``: only these ``(name1, name2)``; None: all): each pair's inlier
+    matches are replaced by the guided matches under its verified F (or H), with COLMAP's
+    default matching and verification tolerances. A pair whose guided matches are fewer than
+    verification's minimum keeps its matches. Pairs run on ``config.num_threads`` threads.
+
+    Returns:
+        the number of pairs matched again.
+    """
+    tolerances = pycolmap.TwoViewGeometryOptions()
+    sift = pycolmap.SiftMatchingOptions()
+    kinds = {int(getattr(pycolmap.TwoViewGeometryConfiguration, n)): "F" for n in _F_CONFIGS}
+    kinds |= {int(getattr(pycolmap.TwoViewGeometryConfiguration, n)): "H" for n in _H_CONFIGS}
+    db = pycolmap.Database.open(str(database))
+    try:
+        name_of = {int(img.image_id): img.name for img in db.read_all_images()}
+        wanted = None if pairs is None else {tuple(sorted(p)) for p in pairs}
+        jobs = []
+        for pair_id, geometry in zip(*db.read_two_view_geometries(), strict=True):
+            ids = tuple(int(i) for i in pycolmap.pair_id_to_image_pair(pair_id))
+            kind = kinds.get(int(geometry.config))
+            if kind is None or len(geometry.inlier_matches) == 0:
+                continue  # unverified or degenerate: nothing to guide by
+            if wanted is not None and tuple(sorted(name_of[i] for i in ids)) not in wanted:
+                continue
+            jobs.append((ids, geometry, kind))
+        used = sorted({i for ids, _, _ in jobs for i in ids})
+        xy = {i: np.ascontiguousarray(db.read_keypoints(i)[:, :2], dtype=np.float64) for i in used}
+        desc = {i: db.read_descriptors(i).data for i in used}
+
+        def match(job) -> np.ndarray:
+            (a, b), geometry, kind = job
+            matrix = geometry.F if kind == "F" else geometry.H
+            return guided_matches(
+                xy[a],
+                xy[b],
+                desc[a],
+                desc[b],
+                kind,
+                matrix,
+                max_error=tolerances.ransac.max_error,
+                max_ratio=sift.max_ratio,
+                max_distance=sift.max_distance,
+                cross_check=sift.cross_check,
+            )
+
+        task = f"SfM: matching (guided, {len(jobs)} pairs)"
+        progress(task, 0, len(jobs))
+        threads = colmap_threads(config.num_threads)
+        with ThreadPoolExecutor(threads if threads > 0 else os.cpu_count() or 1) as pool:
+            for k, (job, found) in enumerate(zip(jobs, pool.map(match, jobs), strict=True)):
+                (a, b), geometry, _ = job
+                if len(found) >= tolerances.min_num_inliers:
+                    geometry.inlier_matches = found.astype(np.uint32)
+                    db.update_two_view_geometry(a, b, geometry)
+                progress(task, k + 1, len(jobs))
+    finally:
+        db.close()
+    return len(jobs)
 
 
 def guided_pairs(
@@ -850,7 +929,17 @@ def _guided_pass(
         len(names),
         "all pairs" if pairs is None else f"{len(pairs)} pairs",
     )
-    if pairs is None:
+    if config.guided_matcher == "raymvs" and (pairs is None or pairs):
+        # guided from the verified geometries in the database: nothing to match afresh
+        record = _read_json(done) or {}
+        done.unlink(missing_ok=True)  # interrupted from here on: the next run matches afresh
+        count = rematch_guided(database, pairs, config, progress)
+        if pairs is None:
+            record.update(guided="all")
+        else:
+            record.update(guided="unregistered", guided_pairs=count)
+        atomic_write_text(done, json.dumps(record) + "\n")
+    elif pairs is None:
         _match_and_record(database, sfm_dir, names, config, dev, True, progress)
     elif pairs:
         record = _read_json(done) or {}

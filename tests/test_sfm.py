@@ -125,17 +125,25 @@ class MatchCalls(list):
 
 @pytest.fixture
 def match_calls(monkeypatch):
-    """The ``guided`` flag of every matching pass ``run_sfm`` runs (matching still runs); the
-    pair list of each pass that had one in ``calls.pairs``."""
+    """Whether each matching pass ``run_sfm`` runs is guided (matching still runs): COLMAP's
+    passes record their ``guided`` flag, raymvs's guided re-matching records True; the pair
+    list of each pass that had one in ``calls.pairs`` (``(name1, name2)`` tuples)."""
     calls = MatchCalls()
-    real = sfm._match
+    real, real_guided = sfm._match, sfm.rematch_guided
 
     def recording(database, mode, config, dev, guided, pairs_path):
         calls.append(guided)
-        calls.pairs.append(None if pairs_path is None else pairs_path.read_text().splitlines())
+        lines = None if pairs_path is None else pairs_path.read_text().splitlines()
+        calls.pairs.append(None if lines is None else [tuple(x.split()) for x in lines])
         return real(database, mode, config, dev, guided, pairs_path)
 
+    def recording_guided(database, pairs, config, progress=sfm.no_progress):
+        calls.append(True)
+        calls.pairs.append(None if pairs is None else list(pairs))
+        return real_guided(database, pairs, config, progress)
+
     monkeypatch.setattr(sfm, "_match", recording)
+    monkeypatch.setattr(sfm, "rematch_guided", recording_guided)
     return calls
 
 
@@ -175,7 +183,7 @@ def test_guided_matching_retried_when_images_stay_unregistered(photos, tmp_path,
     assert result.unregistered == ["zz_noise.png"] and len(result.views) == 8
     verified = sfm.guided_pairs(tmp_path / "work0" / "sfm" / "database.db", set(), 0)
     assert len(verified) >= 7 and not any("zz_noise" in a + b for a, b in verified)
-    assert sorted(tuple(line.split()) for line in calls.pairs[1]) == verified
+    assert sorted(calls.pairs[1]) == verified
     done = json.loads((tmp_path / "work" / "sfm" / "matches.done").read_text())
     assert done == {
         "pairing": "exhaustive",
@@ -189,12 +197,57 @@ def test_guided_matching_retried_when_images_stay_unregistered(photos, tmp_path,
     calls.clear()
     sfm.run_sfm(images, tmp_path / "w_auto", AUTO)
     assert calls == [False]
-    for flag in (True, False):
+    # (raymvs's guided matching follows COLMAP's unguided pass; COLMAP's guides its own)
+    for flag, matcher, expected in (
+        (True, "raymvs", [False, True]),
+        (True, "colmap", [True]),
+        (False, "raymvs", [False]),
+    ):
         calls.clear()
-        sfm.run_sfm(
-            tmp_path / "images", tmp_path / f"w{flag}", CFG.with_overrides(guided_matching=flag)
-        )
-        assert calls == [flag]
+        config = CFG.with_overrides(guided_matching=flag, guided_matcher=matcher)
+        sfm.run_sfm(tmp_path / "images", tmp_path / f"w{flag}{matcher}", config)
+        assert calls == expected
+
+
+def _inlier_sets(database) -> dict:
+    db = pycolmap.Database.open(str(database))
+    try:
+        pair_ids, geometries = db.read_two_view_geometries()
+        return {
+            int(p): set(map(tuple, g.inlier_matches.tolist()))
+            for p, g in zip(pair_ids, geometries, strict=True)
+            if len(g.inlier_matches)
+        }
+    finally:
+        db.close()
+
+
+def test_raymvs_guided_matching_finds_colmaps_guided_matches(photos, tmp_path):
+    """The same photos matched twice: COLMAP unguided then :func:`sfm.rematch_guided`, and
+    COLMAP's own guided matching. The matches agree (the same rules; rounding aside), and
+    guidance adds matches to the unguided ones."""
+    images, _ = photos
+    names = sorted(p.name for p in images.iterdir())
+    config = CFG.with_overrides(camera_mode="single")
+    dev = sfm._device("cpu")
+    ours, colmap = tmp_path / "ours.db", tmp_path / "colmap.db"
+    sfm._extract(ours, images, names, config, dev)
+    shutil.copy(ours, colmap)
+    sfm._match(ours, "exhaustive", config, dev, False, None)
+    unguided = _inlier_sets(ours)
+    assert sfm.rematch_guided(ours, None, config) == len(unguided) >= 7
+    sfm._match(colmap, "exhaustive", config, dev, True, None)
+    guided, reference = _inlier_sets(ours), _inlier_sets(colmap)
+    assert sum(map(len, guided.values())) > 1.05 * sum(map(len, unguided.values()))
+    common = set(guided) & set(reference)
+    assert len(common) >= 0.9 * len(reference)
+    for pair in common:
+        assert len(guided[pair] & reference[pair]) >= 0.97 * len(reference[pair]), pair
+        assert len(guided[pair]) <= 1.05 * len(reference[pair]) + 5, pair
+    # only the named pairs when given: one pair matched again, the others untouched
+    shutil.copy(colmap, ours)
+    pair = sfm.guided_pairs(ours, set(), 0)[0]
+    assert sfm.rematch_guided(ours, [pair], config) == 1
 
 
 def test_guided_pairs_are_the_verified_pairs_of_unregistered_images(photos, sfm_run):
