@@ -70,8 +70,9 @@ class SfMConfig(Settings):
     """Retrieval: visual words (k-means centres over a sample of the photos' descriptors)."""
     guided_matching: bool | None = True
     """Re-match pairs guided by their verified epipolar geometry (COLMAP's guided matching):
-    more matches on wide baselines and dark, low-contrast photos, for about 10x the matching
-    time of a pair. True: every pair, always; False: never; None (auto): match without it
+    more matches on wide baselines and dark, low-contrast photos (``guided_matcher`` says who
+    runs it; raymvs's: ~1.6x the matching time of a pair on 12 MP photos, COLMAP's ~6x).
+    True: every pair, always; False: never; None (auto): match without it
     first and, only when mapping leaves images unregistered, match again with it (the pairs
     of ``guided_scope``) and map again (the model registering more images is kept). True
     stays the default: auto registered every view of a held-out 49-view scene 1.8x faster, but

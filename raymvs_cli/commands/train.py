@@ -60,12 +60,16 @@ def read_config_file(path: Path) -> dict[str, Any]:
 @click.command("train")
 @click.option(
     "--dataset",
-    type=click.Choice(["dtu", "synthetic"]),
+    type=click.Choice(["dtu", "synthetic", "pseudo"]),
     default="synthetic",
     show_default=True,
-    help="DTU training layout, or scenes from `raymvs synth`.",
+    help="DTU training layout, scenes from `raymvs synth`, or pseudo: self-training on the "
+    "photos of a finished `raymvs reconstruct` (--data-root its OUT_work folder), the depth "
+    "its consistency filter kept as the labels.",
 )
-@click.option("--data-root", type=click.Path(path_type=Path), help="Dataset folder.")
+@click.option(
+    "--data-root", type=click.Path(path_type=Path), help="Dataset folder (pseudo: a work folder)."
+)
 @click.option(
     "--generate",
     type=int,
@@ -181,11 +185,18 @@ def command(
             _generate(data_root, generate, train_cfg.seed)
         if data_root is None:
             raise RaymvsError("--data-root is required (or --generate N for synthetic data)")
+        source = None
+        if dataset == "pseudo":  # the work folder's kept depths, as an MVSNet scene
+            from ..pseudo_labels import export_pseudo_labels
+
+            source = str(Path(data_root).resolve())
+            data_root = export_pseudo_labels(data_root, out_dir / "pseudo_labels")
         meta = {
             "data_root": str(Path(data_root).resolve()),
             "val_root": str(Path(val_root).resolve()) if val_root else None,
             "layout": layout,
             "dataset": dataset,
+            **({"pseudo_labels_from": source} if source else {}),
         }
         if (out_dir / "last.pt").exists():
             raise RaymvsError(f"{out_dir}: already holds a run; use --resume {out_dir} or --out")
