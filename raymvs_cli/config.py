@@ -102,6 +102,12 @@ class SfMConfig(Settings):
     sub-folder does, else ``per_image`` (so any mix of cameras works)."""
     camera_model: str = "SIMPLE_RADIAL"
     """COLMAP camera model estimated by SfM; images are undistorted to PINHOLE afterwards."""
+    global_ba_growth: float = 1.4
+    """Incremental mapping: a global bundle adjustment each time the model has grown by this
+    factor since the last one, in images or in points (COLMAP's ``ba_global_frames_ratio`` and
+    ``ba_global_points_ratio``; its default is 1.1). 1.4: mapping 100 photos of 12 MP took 248
+    instead of 379 s, 50 of them 107 instead of 133 s, with the same camera errors
+    (benchmarks/RESULTS.md, session 22)."""
     min_registered: int = 3
     """Fewer registered images than this is an error (multi-view stereo needs >= 3)."""
     num_threads: int = -1
@@ -123,6 +129,8 @@ class SfMConfig(Settings):
             )
         if self.max_image_size < 64:
             raise ValueError(f"SfMConfig.max_image_size must be >= 64, got {self.max_image_size}")
+        if self.global_ba_growth <= 1.0:
+            raise ValueError(f"SfMConfig.global_ba_growth must be > 1, got {self.global_ba_growth}")
         if self.min_registered < 2:
             raise ValueError("SfMConfig.min_registered must be >= 2")
         for name, value, valid in (

@@ -139,15 +139,23 @@ def collect_images(
         raise RaymvsError(
             f"{images_dir}: no images found (looked for {', '.join(IMAGE_EXTENSIONS)})"
         )
-    good, bad = [], []
-    for k, name in enumerate(names):
+    def readable(name: str) -> RaymvsError | None:
         try:
             read_image(images_dir / name)
-            good.append(name)
         except RaymvsError as exc:
-            log.warning("skipping %s", exc)
-            bad.append(name)
-        progress("checking images", k + 1, len(names))
+            return exc
+        return None
+
+    good, bad = [], []
+    # decoding is most of it (100 PNGs of 12 MP: 56 s on one thread); OpenCV frees the GIL
+    with ThreadPoolExecutor(min(4, os.cpu_count() or 1)) as pool:
+        for k, (name, error) in enumerate(zip(names, pool.map(readable, names), strict=True)):
+            if error is None:
+                good.append(name)
+            else:
+                log.warning("skipping %s", error)
+                bad.append(name)
+            progress("checking images", k + 1, len(names))
     if len(good) < MIN_IMAGES:
         detail = f" ({len(bad)} unreadable)" if bad else ""
         raise RaymvsError(
@@ -1029,6 +1037,8 @@ def _map(
     options.num_threads = 1 if config.seed >= 0 else colmap_threads(config.num_threads)
     if config.seed >= 0:
         options.random_seed = config.seed
+    options.ba_global_frames_ratio = config.global_ba_growth
+    options.ba_global_points_ratio = config.global_ba_growth
     registered = [0]
     task = "SfM: registering images"
     progress(task, 0, num_images)

@@ -107,6 +107,10 @@ def test_pairing_resolution():
         SfMConfig(pairing="vocab")
     with pytest.raises(ValueError, match="guided_scope must be one of"):
         SfMConfig(guided_scope="some")
+    with pytest.raises(ValueError, match="guided_matcher must be one of"):
+        SfMConfig(guided_matcher="faiss")
+    with pytest.raises(ValueError, match="global_ba_growth must be > 1"):
+        SfMConfig(global_ba_growth=1.0)
 
 
 @pytest.mark.slow

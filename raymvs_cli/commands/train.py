@@ -65,7 +65,7 @@ def read_config_file(path: Path) -> dict[str, Any]:
     show_default=True,
     help="DTU training layout, scenes from `raymvs synth`, or pseudo: self-training on the "
     "photos of a finished `raymvs reconstruct` (--data-root its OUT_work folder), the depth "
-    "its consistency filter kept as the labels.",
+    "its consistency filter kept as the labels (experimental).",
 )
 @click.option(
     "--data-root", type=click.Path(path_type=Path), help="Dataset folder (pseudo: a work folder)."
