@@ -139,6 +139,7 @@ def collect_images(
         raise RaymvsError(
             f"{images_dir}: no images found (looked for {', '.join(IMAGE_EXTENSIONS)})"
         )
+
     def readable(name: str) -> RaymvsError | None:
         try:
             read_image(images_dir / name)
