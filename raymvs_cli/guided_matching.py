@@ -105,7 +105,7 @@ def band_pairs(points: np.ndarray, lines: np.ndarray, e: np.ndarray, width: floa
             out_l.append(np.repeat(np.arange(len(lines)), len(members)))
             out_p.append(np.tile(members, len(lines)))
             continue
-        half = np.arcsin(min(1.0, width / (width * 2.0**k)))  # ring k: radius >= width 2^k
+        half = np.arcsin(2.0**-k)  # ring k: radius >= width 2^k, so sin <= 2^-k
         # angles wrap at pi: search a copy shifted down and up by pi as well (half < pi / 2,
         # so no point enters one window twice)
         keys = np.concatenate([angle[members] - np.pi, angle[members], angle[members] + np.pi])
@@ -157,7 +157,7 @@ def candidate_pairs(
         band = np.sqrt(2.0) * max_error
         a1, a2 = band_pairs(xy2, lines2, epipole(m), band)
         b2, b1 = band_pairs(xy1, lines1, epipole(m.T), band)
-        unit2, sq1 = _unit_lines(lines2), _unit_lines(lines1)[3]
+        unit2, sq1 = _unit_lines(lines2), lines1[:, 0] ** 2 + lines1[:, 1] ** 2
         x2, y2 = np.ascontiguousarray(xy2[:, 0]), np.ascontiguousarray(xy2[:, 1])
         # a pair in both bands would be found twice: the first search keeps exactly the pairs
         # within `near` of the line in image 2 (it finds all of them), the second the others
