@@ -10,7 +10,7 @@ is in benchmarks/RESULTS.md. Configs are immutable; derive variants with ``with_
 Presets (:func:`preset`):
     fast     smaller images, fewer SIFT features and sources, a looser filter (2 of 4 checking
              views agreeing), voxel downsampling.
-    default  1600 px long side, 4 sources, the ray stage on every 3rd pixel and row (its
+    default  1600 px long side, 4 sources, the ray stage on every 5th pixel and row (its
              correction interpolated in between), NCC refinement of its depth (33 depths over
              +-32 px of epipolar shift, 2-6 coarse intervals, 7x7 windows, best 2 sources),
              1 px / 0.005 relative depth with 3 of 8 checking views agreeing, or 0.5 px /
@@ -230,10 +230,12 @@ class DepthConfig(Settings):
     (most of the network's time). The final confidence never exceeds the coarse one, so at the
     confidence filter's threshold (None, the default) no pixel that could pass the filter is
     skipped; 0 runs the ray stage on every pixel."""
-    ray_stride: int = 3
+    ray_stride: int = 5
     """Run the ray stage on every n-th pixel of every n-th row only (1/n^2 of its cost) and
     interpolate its correction of the coarse depth in between; 1: every pixel (the ``strict``
-    preset). Depth edges are then refined at 1/n of the resolution."""
+    preset). Depth edges are then refined at 1/n of the resolution; the NCC refinement that
+    follows works on every pixel (on four held-out scenes 5 gave the clouds of 3 at 0.6x of the
+    reconstruction's time, 6 and 7 lost completeness: benchmarks/RESULTS.md, session 23)."""
     depth_spacing: str = "inverse"
     """Spacing of the coarse depth planes over a view's depth range at inference: "inverse"
     (uniform in 1/depth: near surfaces get finer intervals) or "depth" (uniform, as the shipped

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import functools
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -137,6 +139,7 @@ def synthetic_photos(n_views: int = 8, width: int = 320, height: int = 256):
     """
     K = np.array([[280.0, 0, (width - 1) / 2], [0, 280.0, (height - 1) / 2], [0, 0, 1]])
     root = Path(tempfile.mkdtemp(prefix="raymvs-sfm-photos-"))
+    atexit.register(shutil.rmtree, root, ignore_errors=True)  # cached for the process, then gone
     views = []
     for i in range(n_views):
         a = np.radians(-120 + 60 * i / max(n_views - 1, 1))

@@ -127,7 +127,7 @@ def test_predictor_options_gate_and_stride_follow_the_preset():
     from raymvs_cli.pipeline import predictor_options
 
     default = predictor_options(preset("default"))
-    assert default["ray_stride"] == 3
+    assert default["ray_stride"] == 5
     assert default["min_confidence"] == preset("default").filter.conf_threshold
     strict = predictor_options(preset("strict"))
     assert strict["ray_stride"] == 1 and strict["min_confidence"] == 0.7

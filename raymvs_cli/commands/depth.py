@@ -7,7 +7,7 @@ reconstruct computes. Writes depth, coarse depth and confidence (PFM + PNG), wit
 refinement (on by default) also the depth it started from (``NAME_network.pfm``/``.png``; the
 ray field's with the default ``ncc_from=field``), and,
 per ``--ray X,Y``, a plot of the K SDF samples along the ray of the nearest pixel that ran the
-ray stage (with the default ray stride every 3rd pixel and row; ``--set ray_stride=1`` for every
+ray stage (with the default ray stride every 5th pixel and row; ``--set ray_stride=1`` for every
 pixel).
 """
 
