@@ -242,15 +242,52 @@ def _read_model(model_dir: Path):
         raise RaymvsError(f"{model_dir}: cannot read COLMAP model ({exc})") from exc
 
 
+NEGLIGIBLE_DISTORTION_PX = 0.5
+"""Cameras whose distortion moves no pixel of the image border by more than this are undistorted
+at their own size and principal point (see :func:`_undistort`)."""
+
+
+def max_distortion_px(camera) -> float:
+    """How far, in pixels, the camera's distortion moves a point of its image border at most
+    (against a pinhole camera with the same focal lengths and principal point)."""
+    W, H = float(camera.width), float(camera.height)
+    t = np.linspace(0.0, 1.0, 65)
+    zero, one = np.zeros_like(t), np.ones_like(t)
+    border = np.concatenate(
+        [
+            np.stack([t * W, zero], 1),
+            np.stack([t * W, one * H], 1),
+            np.stack([zero, t * H], 1),
+            np.stack([one * W, t * H], 1),
+        ]
+    )
+    rays = np.asarray(camera.cam_from_img(border), dtype=np.float64)
+    f = np.array([camera.focal_length_x, camera.focal_length_y])
+    c = np.array([camera.principal_point_x, camera.principal_point_y])
+    return float(np.max(np.linalg.norm(rays * f + c - border, axis=1)))
+
+
 def _undistort(model_dir: Path, images_dir: Path, out_dir: Path, max_size: int = 0) -> Path:
     """Undistort a model's images to PINHOLE, scaled to ``max_size`` on the long side when
-    they are larger (0: their own size); returns the undistorted model folder."""
+    they are larger (0: their own size); returns the undistorted model folder.
+
+    COLMAP's undistorter crops each image to its valid region and moves the principal point to
+    the new centre. Where the distortion is negligible that crop is a pixel or two, and an odd
+    one shifts the principal point by half a pixel: every photo is then resampled halfway
+    between pixels, a blur that took 76-84 % of the Laplacian's variance on a held-out scene
+    and 0.34 mm of its fused accuracy (benchmarks/RESULTS.md, session 23). So when no camera's
+    distortion moves a border pixel by more than ``NEGLIGIBLE_DISTORTION_PX``, the images keep
+    their size and principal point (COLMAP's scale pinned to 1), and the warp moves no pixel
+    by more than that."""
     if out_dir.exists():
         shutil.rmtree(out_dir)
     tmp = out_dir.with_name(out_dir.name + ".partial")
     if tmp.exists():
         shutil.rmtree(tmp)
     options = pycolmap.UndistortCameraOptions()
+    cameras = _read_model(model_dir).cameras.values()
+    if all(max_distortion_px(cam) <= NEGLIGIBLE_DISTORTION_PX for cam in cameras):
+        options.min_scale = options.max_scale = 1.0
     if max_size > 0:
         options.max_image_size = max_size
     pycolmap.undistort_images(

@@ -499,3 +499,56 @@ def test_photos_are_undistorted_to_the_size_the_depth_stage_reads(photos, sfm_ru
         np.testing.assert_allclose(b.center, a.center, atol=1e-9 + 1e-6 * np.abs(a.center).max())
     with pytest.raises(ValueError, match="undistort_max_size"):
         SfMConfig(undistort_max_size=-1)
+
+
+def _sharpness(image: np.ndarray) -> float:
+    import cv2
+
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    return float(cv2.Laplacian(grey, cv2.CV_32F).var())
+
+
+@pytest.mark.parametrize("k1", [1e-4, -1e-4, 0.05])
+def test_negligible_distortion_keeps_size_and_principal_point(photos, sfm_run, tmp_path, k1):
+    """COLMAP's undistorter crops to the valid region and centres the principal point: for a
+    negligible distortion an odd crop shifts it by half a pixel and blurs every photo (session
+    23). Such cameras keep their size and principal point, and the photos their sharpness; a
+    real distortion keeps COLMAP's crop."""
+    images, _ = photos
+    work, _ = sfm_run
+    rec = pycolmap.Reconstruction(str(work / "sfm" / "sparse"))
+    for cam in rec.cameras.values():
+        params = np.array(cam.params)
+        params[3] = k1  # SIMPLE_RADIAL: f, cx, cy, k1
+        cam.params = params
+    model = tmp_path / "model"
+    model.mkdir()
+    rec.write(str(model))
+    cam = next(iter(rec.cameras.values()))
+    negligible = sfm.max_distortion_px(cam) <= sfm.NEGLIGIBLE_DISTORTION_PX
+    assert negligible == (abs(k1) < 1e-3)
+    out = sfm._undistort(model, images, tmp_path / "dense")
+    undistorted = next(iter(pycolmap.Reconstruction(str(out)).cameras.values()))
+    same = (undistorted.width, undistorted.height) == (cam.width, cam.height)
+    assert same == negligible
+    if negligible:
+        assert undistorted.principal_point_x == pytest.approx(cam.principal_point_x)
+        assert undistorted.principal_point_y == pytest.approx(cam.principal_point_y)
+        for img in rec.images.values():
+            before = read_image(images / img.name)
+            after = read_image(tmp_path / "dense" / "images" / img.name)
+            assert after.shape == before.shape
+            assert _sharpness(after) > 0.9 * _sharpness(before)
+
+
+def test_max_distortion_px_against_a_direct_solution():
+    """The border's largest displacement, against solving r_d = r_u (1 + k r_u^2) directly."""
+    f, W, H, k = 500.0, 640, 512, 0.1
+    cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=W, height=H, params=[f, W / 2, H / 2, k])
+    r_d = np.hypot(W / 2, H / 2) / f  # the corner, the farthest border point
+    r_u = r_d
+    for _ in range(100):  # fixed point of r_u = r_d / (1 + k r_u^2)
+        r_u = r_d / (1 + k * r_u**2)
+    assert sfm.max_distortion_px(cam) == pytest.approx((r_d - r_u) * f, rel=1e-3)
+    none = pycolmap.Camera(model="SIMPLE_RADIAL", width=W, height=H, params=[f, W / 2, H / 2, 0.0])
+    assert sfm.max_distortion_px(none) == pytest.approx(0.0, abs=1e-6)
