@@ -275,7 +275,8 @@ def _undistort(model_dir: Path, images_dir: Path, out_dir: Path, max_size: int =
     the new centre. Where the distortion is negligible that crop is a pixel or two, and an odd
     one shifts the principal point by half a pixel: every photo is then resampled halfway
     between pixels, a blur that took 76-84 % of the Laplacian's variance on a held-out scene
-    and 0.34 mm of its fused accuracy (benchmarks/RESULTS.md, session 23). So when no camera's
+    and 0.29 mm of its fused cloud's overall error (accuracy 1.46 against 0.85 mm from SfM
+    cameras; benchmarks/RESULTS.md, session 23). So when no camera's
     distortion moves a border pixel by more than ``NEGLIGIBLE_DISTORTION_PX``, the images keep
     their size and principal point (COLMAP's scale pinned to 1), and the warp moves no pixel
     by more than that."""
