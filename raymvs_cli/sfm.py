@@ -276,10 +276,10 @@ def _undistort(model_dir: Path, images_dir: Path, out_dir: Path, max_size: int =
     one shifts the principal point by half a pixel: every photo is then resampled halfway
     between pixels, a blur that took 76-84 % of the Laplacian's variance on a held-out scene
     and 0.29 mm of its fused cloud's overall error (accuracy 1.46 against 0.85 mm from SfM
-    cameras; benchmarks/RESULTS.md, session 23). So when no camera's
-    distortion moves a border pixel by more than ``NEGLIGIBLE_DISTORTION_PX``, the images keep
-    their size and principal point (COLMAP's scale pinned to 1), and the warp moves no pixel
-    by more than that."""
+    cameras; benchmarks/RESULTS.md, session 23). So when no camera's distortion moves a
+    border pixel by more than ``NEGLIGIBLE_DISTORTION_PX``, the images keep their size and
+    principal point (COLMAP's scale pinned to 1), and the warp moves no pixel by more than
+    that."""
     if out_dir.exists():
         shutil.rmtree(out_dir)
     tmp = out_dir.with_name(out_dir.name + ".partial")
