@@ -108,6 +108,11 @@ class SfMConfig(Settings):
     ``ba_global_points_ratio``; its default is 1.1). 1.4: mapping 100 photos of 12 MP took 248
     instead of 379 s, 50 of them 107 instead of 133 s, with the same camera errors
     (benchmarks/RESULTS.md, session 22)."""
+    refine_principal_point: bool = False
+    """Bundle adjustment also refines each camera's principal point (COLMAP's
+    ``ba_refine_principal_point``; off by default there too: ill-posed for few or similar
+    views). For photos whose principal point is off the image centre (cropped photos, some
+    renders)."""
     min_registered: int = 3
     """Fewer registered images than this is an error (multi-view stereo needs >= 3)."""
     num_threads: int = -1
@@ -242,7 +247,7 @@ class DepthConfig(Settings):
     weights were trained)."""
     depth_planes: int = 0
     """Coarse depth planes at inference (a multiple of 4); 0: as many as the weights were
-    trained with (48 for the shipped ones). More planes make the coarse depth, and the ray
+    trained with (96 for the shipped ones). More planes make the coarse depth, and the ray
     stage's samples around it, finer; the coarse stage's time grows with them."""
     ncc_refine: bool = True
     """Refine the network's depth by a normalised cross-correlation search along each ray

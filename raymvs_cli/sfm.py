@@ -1053,6 +1053,22 @@ def _no_model_error(images_dir: Path, sfm_dir: Path):
     )
 
 
+def mapping_options(config: SfMConfig) -> pycolmap.IncrementalPipelineOptions:
+    """COLMAP's incremental mapping options for ``config``."""
+    options = pycolmap.IncrementalPipelineOptions()
+    options.min_model_size = MIN_IMAGES
+    # with a seed, one thread: multi-threaded bundle adjustment sums in a varying order, and
+    # one flipped decision (a point kept or not) changes the whole model; on 49 views one
+    # thread maps as fast
+    options.num_threads = 1 if config.seed >= 0 else colmap_threads(config.num_threads)
+    if config.seed >= 0:
+        options.random_seed = config.seed
+    options.ba_global_frames_ratio = config.global_ba_growth
+    options.ba_global_points_ratio = config.global_ba_growth
+    options.ba_refine_principal_point = config.refine_principal_point
+    return options
+
+
 def _map(
     database: Path,
     images_dir: Path,
@@ -1068,16 +1084,7 @@ def _map(
     if models_dir.exists():
         shutil.rmtree(models_dir)
     models_dir.mkdir(parents=True)
-    options = pycolmap.IncrementalPipelineOptions()
-    options.min_model_size = MIN_IMAGES
-    # with a seed, one thread: multi-threaded bundle adjustment sums in a varying order, and
-    # one flipped decision (a point kept or not) changes the whole model; on 49 views one
-    # thread maps as fast
-    options.num_threads = 1 if config.seed >= 0 else colmap_threads(config.num_threads)
-    if config.seed >= 0:
-        options.random_seed = config.seed
-    options.ba_global_frames_ratio = config.global_ba_growth
-    options.ba_global_points_ratio = config.global_ba_growth
+    options = mapping_options(config)
     registered = [0]
     task = "SfM: registering images"
     progress(task, 0, num_images)

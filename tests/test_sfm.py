@@ -552,3 +552,17 @@ def test_max_distortion_px_against_a_direct_solution():
     assert sfm.max_distortion_px(cam) == pytest.approx((r_d - r_u) * f, rel=1e-3)
     none = pycolmap.Camera(model="SIMPLE_RADIAL", width=W, height=H, params=[f, W / 2, H / 2, 0.0])
     assert sfm.max_distortion_px(none) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_mapping_options_follow_the_config():
+    """The SfM settings reach COLMAP's mapper: the bundle adjustments' growth ratio, the seed's
+    single thread, and the principal point's refinement (off unless asked: COLMAP's default)."""
+    default = sfm.mapping_options(SfMConfig(seed=0))
+    assert not default.ba_refine_principal_point
+    assert default.num_threads == 1 and default.random_seed == 0
+    assert default.ba_global_frames_ratio == pytest.approx(SfMConfig().global_ba_growth)
+    options = sfm.mapping_options(
+        SfMConfig(seed=3, refine_principal_point=True, global_ba_growth=1.2)
+    )
+    assert options.ba_refine_principal_point and options.random_seed == 3
+    assert options.ba_global_points_ratio == pytest.approx(1.2)
