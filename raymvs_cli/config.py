@@ -31,6 +31,7 @@ from .settings import Settings, parse_setting, parse_value
 
 _CAMERA_MODES = ("auto", "per_image", "per_folder", "single")
 _SAMPLE_MODES = ("nearest", "bilinear")
+PRINCIPAL_POINT_REFINEMENTS = ("off", "final", "mapping")
 
 
 @dataclass(frozen=True)
@@ -108,11 +109,12 @@ class SfMConfig(Settings):
     ``ba_global_points_ratio``; its default is 1.1). 1.4: mapping 100 photos of 12 MP took 248
     instead of 379 s, 50 of them 107 instead of 133 s, with the same camera errors
     (benchmarks/RESULTS.md, session 22)."""
-    refine_principal_point: bool = False
-    """Bundle adjustment also refines each camera's principal point (COLMAP's
-    ``ba_refine_principal_point``; off by default there too: ill-posed for few or similar
-    views). For photos whose principal point is off the image centre (cropped photos, some
-    renders)."""
+    refine_principal_point: str = "off"
+    """Whether bundle adjustment moves each camera's principal point off the image centre
+    (cropped photos, some renders): ``off`` (COLMAP's default: ill-posed for few or similar
+    views), ``final`` (one global bundle adjustment after mapping refines it, with the focal
+    length and distortion), or ``mapping`` (every bundle adjustment of the mapper, COLMAP's
+    ``ba_refine_principal_point``)."""
     min_registered: int = 3
     """Fewer registered images than this is an error (multi-view stereo needs >= 3)."""
     num_threads: int = -1
@@ -127,6 +129,11 @@ class SfMConfig(Settings):
             raise ValueError(
                 f"SfMConfig.camera_mode must be one of {', '.join(_CAMERA_MODES)}, "
                 f"got {self.camera_mode!r}"
+            )
+        if self.refine_principal_point not in PRINCIPAL_POINT_REFINEMENTS:
+            raise ValueError(
+                "SfMConfig.refine_principal_point must be one of "
+                f"{', '.join(PRINCIPAL_POINT_REFINEMENTS)}, got {self.refine_principal_point!r}"
             )
         if self.undistort_max_size < 0:
             raise ValueError(

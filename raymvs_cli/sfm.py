@@ -644,6 +644,10 @@ def run_sfm(
                 f"{config.min_registered} (are the photos overlapping and textured? "
                 f"COLMAP log: {sfm_dir})"
             )
+        if config.refine_principal_point == "final":
+            progress("SfM: refining principal points", 0, None)
+            rec = refine_principal_points(rec, config)
+            progress("SfM: refining principal points", 1, 1)
         sparse_dir = sfm_dir / "sparse"
         sparse_dir.mkdir(exist_ok=True)
         rec.write(str(sparse_dir))
@@ -1065,8 +1069,65 @@ def mapping_options(config: SfMConfig) -> pycolmap.IncrementalPipelineOptions:
         options.random_seed = config.seed
     options.ba_global_frames_ratio = config.global_ba_growth
     options.ba_global_points_ratio = config.global_ba_growth
-    options.ba_refine_principal_point = config.refine_principal_point
+    options.ba_refine_principal_point = config.refine_principal_point == "mapping"
     return options
+
+
+def final_adjustment_options(config: SfMConfig) -> pycolmap.BundleAdjustmentOptions:
+    """Options of the global bundle adjustment after mapping (``refine_principal_point`` =
+    "final"): every camera's focal length, distortion and principal point with the poses and
+    points; one thread with a seed, as the mapper."""
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = True
+    options.refine_extra_params = True
+    options.refine_principal_point = True
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = (
+        1 if config.seed >= 0 else colmap_threads(config.num_threads)
+    )
+    return options
+
+
+MAX_PRINCIPAL_SHIFT = 0.04
+"""The final bundle adjustment's principal points are kept only if none moved by more than this
+share of its image's long side (a photo cropped off-centre rarely goes further). A walk around
+an object at one height leaves the vertical coordinate unconstrained: on such a test rig it
+drifted by a quarter of the image, the focal length with it."""
+
+
+def refine_principal_points(rec, config: SfMConfig):
+    """One global bundle adjustment of ``rec`` that also moves the principal points (the
+    mapper keeps them at the image centre, where a few views of a growing model cannot pin
+    them; the whole model may). Returns the adjusted model, or ``rec`` unchanged when a
+    principal point moved further than :data:`MAX_PRINCIPAL_SHIFT` allows (ill-posed)."""
+    adjusted = pycolmap.Reconstruction(rec)
+    pycolmap.bundle_adjustment(adjusted, final_adjustment_options(config))
+    worst = 0.0
+    for cid, cam in adjusted.cameras.items():
+        old = rec.cameras[cid]
+        shift = np.hypot(
+            cam.principal_point_x - old.principal_point_x,
+            cam.principal_point_y - old.principal_point_y,
+        )
+        worst = max(worst, shift / max(cam.width, cam.height))
+        log.info(
+            "SfM: camera %d's principal point (%.1f, %.1f) -> (%.1f, %.1f) px, focal %.1f -> %.1f",
+            cid,
+            old.principal_point_x,
+            old.principal_point_y,
+            cam.principal_point_x,
+            cam.principal_point_y,
+            old.mean_focal_length(),
+            cam.mean_focal_length(),
+        )
+    if worst > MAX_PRINCIPAL_SHIFT:
+        log.warning(
+            "SfM: the principal point is not determined by these views (it moved by %.0f %% of "
+            "the image); kept at the image centre",
+            100 * worst,
+        )
+        return rec
+    return adjusted
 
 
 def _map(

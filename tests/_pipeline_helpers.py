@@ -132,18 +132,27 @@ def render_textured_scene(K, cam_from_world, width, height, seed=0):
 
 
 @functools.lru_cache(maxsize=1)
-def synthetic_photos(n_views: int = 8, width: int = 320, height: int = 256):
+def synthetic_photos(
+    n_views: int = 8,
+    width: int = 320,
+    height: int = 256,
+    principal_offset: tuple[float, float] = (0.0, 0.0),
+    heights: tuple[float, ...] = (2.2,),
+):
     """Photos of a textured room with a box (SfM-friendly), written once per test process.
 
-    Returns (image folder, GT views). Views on an arc around the box, 320x256 by default.
+    Returns (image folder, GT views). Views on an arc around the box, 320x256 by default, the
+    principal point ``principal_offset`` pixels from the image centre; view i at height
+    ``heights[i % len(heights)]``.
     """
-    K = np.array([[280.0, 0, (width - 1) / 2], [0, 280.0, (height - 1) / 2], [0, 0, 1]])
+    cx, cy = (width - 1) / 2 + principal_offset[0], (height - 1) / 2 + principal_offset[1]
+    K = np.array([[280.0, 0, cx], [0, 280.0, cy], [0, 0, 1]])
     root = Path(tempfile.mkdtemp(prefix="raymvs-sfm-photos-"))
     atexit.register(shutil.rmtree, root, ignore_errors=True)  # cached for the process, then gone
     views = []
     for i in range(n_views):
         a = np.radians(-120 + 60 * i / max(n_views - 1, 1))
-        center = np.array([4.0 * np.cos(a), 4.0 * np.sin(a), 2.2])
+        center = np.array([4.0 * np.cos(a), 4.0 * np.sin(a), heights[i % len(heights)]])
         T = look_at(center, [0.0, 0.0, 0.6], up=(0.0, 0.0, 1.0))
         image, _ = render_textured_scene(K, T, width, height)
         view = View(f"{i:08d}", root / "images" / f"{i:08d}.png", K, T, width, height)

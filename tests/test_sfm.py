@@ -562,7 +562,41 @@ def test_mapping_options_follow_the_config():
     assert default.num_threads == 1 and default.random_seed == 0
     assert default.ba_global_frames_ratio == pytest.approx(SfMConfig().global_ba_growth)
     options = sfm.mapping_options(
-        SfMConfig(seed=3, refine_principal_point=True, global_ba_growth=1.2)
+        SfMConfig(seed=3, refine_principal_point="mapping", global_ba_growth=1.2)
     )
     assert options.ba_refine_principal_point and options.random_seed == 3
     assert options.ba_global_points_ratio == pytest.approx(1.2)
+    # "final": the mapper keeps the centre, one bundle adjustment after it moves it
+    assert not sfm.mapping_options(
+        SfMConfig(refine_principal_point="final")
+    ).ba_refine_principal_point
+    final = sfm.final_adjustment_options(SfMConfig(seed=0))
+    assert final.refine_principal_point and final.refine_focal_length and final.refine_extra_params
+    assert final.ceres.solver_options.num_threads == 1
+    with pytest.raises(ValueError, match="refine_principal_point must be one of off, final"):
+        SfMConfig(refine_principal_point="true")
+
+
+def test_final_adjustment_finds_an_off_centre_principal_point(tmp_path):
+    """Photos whose principal point is 9 / -7 px off the centre (a cropped photo), from two
+    heights: COLMAP's mapper keeps it at the centre, the final bundle adjustment
+    (``refine_principal_point`` = "final") moves it to the truth, with the focal length. From
+    one height (a walk around the object) the vertical coordinate is not determined: the
+    adjustment is refused and the centre kept."""
+    images, gt_views = synthetic_photos(principal_offset=(9.0, -7.0), heights=(1.4, 3.0))
+    config = AUTO.with_overrides(refine_principal_point="final")
+    result = sfm.run_sfm(images, tmp_path / "rings", config)
+    assert len(result.registered) == len(gt_views)
+    (camera,) = pycolmap.Reconstruction(str(tmp_path / "rings" / "sfm" / "sparse")).cameras.values()
+    truth = gt_views[0].K[0, 2] + 0.5, gt_views[0].K[1, 2] + 0.5  # COLMAP's convention
+    found = camera.principal_point_x, camera.principal_point_y
+    assert np.hypot(found[0] - truth[0], found[1] - truth[1]) < 2.0, (found, truth)
+    assert camera.mean_focal_length() == pytest.approx(gt_views[0].K[0, 0], rel=0.01)
+
+    images, _ = synthetic_photos(principal_offset=(9.0, -7.0))  # one height
+    sfm.run_sfm(images, tmp_path / "arc", config)
+    (camera,) = pycolmap.Reconstruction(str(tmp_path / "arc" / "sfm" / "sparse")).cameras.values()
+    assert (camera.principal_point_x, camera.principal_point_y) == (
+        camera.width / 2,
+        camera.height / 2,
+    )

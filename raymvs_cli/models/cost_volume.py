@@ -85,17 +85,19 @@ class CostVolume(nn.Module):
         step = max(1, PLANES_PER_CHUNK * 160 * 128 // (h * w)) if features.is_cpu else D
         for d0 in range(0, D, step):
             d1 = min(D, d0 + step)
-            out[:, :, d0:d1] = self._variance(features, K, cam_from_world, hypotheses[:, d0:d1])
+            self._variance(features, K, cam_from_world, hypotheses[:, d0:d1], out[:, :, d0:d1])
         return out
 
     @staticmethod
-    def _variance(features, K, cam_from_world, hypotheses) -> torch.Tensor:
+    def _variance(features, K, cam_from_world, hypotheses, out: torch.Tensor) -> None:
+        """The variance over the views at ``hypotheses`` (B, d), written into ``out``
+        (B, C, d, h, w), which holds the running sum of squares meanwhile: the volume is
+        memory-bound, so every pass over it counts."""
         B, V, C, h, w = features.shape
         D = hypotheses.shape[1]
-        ref = features[:, 0].unsqueeze(2).expand(B, C, D, h, w)
-        # running sums updated in place; warps are 0 outside the source
-        total = ref.clone()
-        total_sq = ref.square()
+        ref = features[:, 0].unsqueeze(2)  # (B, C, 1, h, w), the same on every plane
+        total = None  # running sum; warps are 0 outside the source
+        grad = torch.is_grad_enabled() and features.requires_grad
         count = torch.ones(B, 1, D, h, w, device=features.device, dtype=features.dtype)
         for v in range(1, V):
             warped, valid = homography_warp(
@@ -108,11 +110,21 @@ class CostVolume(nn.Module):
                 ref_size=(h, w),
                 zero_invalid=True,
             )
-            total.add_(warped)
-            total_sq.addcmul_(warped, warped)
+            if total is None and grad:  # autograd keeps warped and takes no out=
+                out.copy_(torch.addcmul(ref.square(), warped, warped))
+                total = warped + ref
+            elif total is None:
+                torch.addcmul(ref.square(), warped, warped, out=out)
+                total = warped.add_(ref)
+            else:
+                out.addcmul_(warped, warped)
+                total.add_(warped)
             count.add_(valid.unsqueeze(1).to(warped.dtype))
+        if total is None:  # the reference alone: no spread
+            out.zero_()
+            return
         mean = total.div_(count)
-        return total_sq.div_(count).sub_(mean.square()).clamp_(min=0.0)
+        out.div_(count).addcmul_(mean, mean, value=-1.0).clamp_(min=0.0)
 
 
 def conv3d_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
