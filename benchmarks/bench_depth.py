@@ -368,6 +368,12 @@ def measure_preset(args: argparse.Namespace, width: int, height: int) -> dict[st
         set_threads(args.threads)
     DEVICE["type"] = torch.device(args.device).type
     model, weights_info = load_model(args.weights, args.device)
+    # the model reconstruct's predictor runs (pipeline.model_predictor): batch norms folded,
+    # where the revision under test has that (an older one in an A/B run does not)
+    import raymvs_cli.inference as inference
+
+    if hasattr(inference, "fold_batch_norms"):
+        model = inference.fold_batch_norms(model)
     config = preset(args.preset).with_settings(args.set or [])
     options = predictor_options(config)
     if args.scene:

@@ -9,10 +9,12 @@ distributed engine (e.g. Ray) can call it per reference view on any worker.
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import numpy as np
 import torch
+import torch.nn as nn
 
 from .models.cost_volume import hypothesis_interval
 from .models.feature_cache import FeatureCache
@@ -51,6 +53,38 @@ def inference_layout(model: RayMVSNet, device: torch.device) -> None:
     which make them take and give channels-last volumes. Idempotent."""
     if device.type == "cpu":
         model.unet3d.to(memory_format=torch.channels_last_3d)
+
+
+_CONVS = (nn.Conv2d, nn.Conv3d, nn.ConvTranspose2d, nn.ConvTranspose3d)
+_NORMS = (nn.BatchNorm2d, nn.BatchNorm3d)
+
+
+def fold_batch_norms(model: RayMVSNet) -> RayMVSNet:
+    """A copy of ``model`` for inference (eval mode) in which every batch norm that follows a
+    convolution in a ``Sequential`` is folded into it (the convolution's weights and bias
+    scaled and shifted by the norm's running statistics; the norm becomes an identity): in eval
+    mode the same function, to float rounding, one pass over each volume fewer (the 3D U-Net's
+    full-resolution norms cost ~0.1 s of a 640x512 view on the CPU). ``model`` itself is not
+    changed, so it can still be trained."""
+    folded = copy.deepcopy(model).eval()
+    with torch.no_grad():
+        for seq in folded.modules():
+            if not isinstance(seq, nn.Sequential):
+                continue
+            for i in range(len(seq) - 1):
+                conv, norm = seq[i], seq[i + 1]
+                if not (isinstance(conv, _CONVS) and isinstance(norm, _NORMS)) or conv.groups != 1:
+                    continue
+                scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+                transposed = isinstance(conv, (nn.ConvTranspose2d, nn.ConvTranspose3d))
+                # output channels: dim 0 of a convolution's weight, dim 1 of a transposed one's
+                shape = [1] * conv.weight.dim()
+                shape[1 if transposed else 0] = -1
+                conv.weight.mul_(scale.reshape(shape))
+                bias = conv.bias if conv.bias is not None else torch.zeros_like(scale)
+                conv.bias = nn.Parameter((bias - norm.running_mean) * scale + norm.bias)
+                seq[i + 1] = nn.Identity()
+    return folded
 
 
 def _as_tensor(x: Any, dtype=torch.float32) -> torch.Tensor:

@@ -149,11 +149,15 @@ def default_predictor(weights: str | os.PathLike | None, device: str, **options:
 def model_predictor(model: Any, **options: Any) -> Predictor:
     """``predict_depth`` bound to a loaded model and to ``options`` (``predict_depth`` keywords,
     see ``predictor_options``), with a feature cache: each image's 2D U-Net features are
-    computed once, not once per reference view it serves (as reference or source)."""
-    from .inference import predict_depth
+    computed once, not once per reference view it serves (as reference or source). The
+    predictor runs a copy of the model with its batch norms folded into the convolutions
+    (``inference.fold_batch_norms``: the same function, faster)."""
+    from .inference import fold_batch_norms, predict_depth
     from .models.feature_cache import FeatureCache
 
-    return functools.partial(predict_depth, model, feature_cache=FeatureCache(), **options)
+    return functools.partial(
+        predict_depth, fold_batch_norms(model), feature_cache=FeatureCache(), **options
+    )
 
 
 def weights_digest(weights: str | os.PathLike | None) -> str:

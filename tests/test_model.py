@@ -603,3 +603,37 @@ def test_batched_attention_is_the_per_channel_loops():
     v2 = v.clone()
     v2[:, 3][:, bias[3] < 0] = 1e3
     torch.testing.assert_close(attention_cf(q, k, v2, bias, batched=False), loops)
+
+
+def test_folding_the_batch_norms_keeps_the_function_and_the_model():
+    """``inference.fold_batch_norms``: a copy without the norms that follow convolutions (2D
+    and 3D, plain and transposed), whose coarse stage and features equal the model's in eval
+    mode; the model itself keeps its norms and parameters (it may still be trained)."""
+    from raymvs_cli.inference import fold_batch_norms
+
+    torch.manual_seed(0)
+    model = RayMVSNet(ModelConfig(unet_base_channels=8, num_depth=16))
+    g = torch.Generator().manual_seed(1)
+    for m in model.modules():  # running statistics and affine parameters far from identity
+        if isinstance(m, (torch.nn.BatchNorm2d, torch.nn.BatchNorm3d)):
+            n = m.num_features
+            m.running_mean.copy_(torch.randn(n, generator=g))
+            m.running_var.copy_(torch.rand(n, generator=g) + 0.5)
+            m.weight.data.copy_(torch.rand(n, generator=g) + 0.5)
+            m.bias.data.copy_(torch.randn(n, generator=g))
+    model.eval()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    folded = fold_batch_norms(model)
+    norms = (torch.nn.BatchNorm2d, torch.nn.BatchNorm3d)
+    assert sum(isinstance(m, norms) for m in folded.modules()) == 0  # levels 2: none left
+    assert sum(isinstance(m, norms) for m in model.modules()) > 10
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    images, K, T, dmin, dmax = toy_batch(H=32, W=48)
+    with torch.no_grad():
+        a, b = model.extract_features(images), folded.extract_features(images)
+        torch.testing.assert_close(b["full"], a["full"], rtol=1e-4, atol=1e-4)
+        ca = model.coarse_stage(a["quarter"], K, T, dmin, dmax)
+        cb = folded.coarse_stage(a["quarter"], K, T, dmin, dmax)
+    torch.testing.assert_close(cb["prob"], ca["prob"], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(cb["volume"], ca["volume"], rtol=1e-4, atol=1e-4)
