@@ -59,8 +59,10 @@ def hypothesis_interval(
     return ((dmax - dmin) / (num - 1)).expand_as(depth)
 
 
-PLANES_PER_CHUNK = 16
-"""Depth planes of a 160x128 volume computed at a time on the CPU (scaled by the volume's size)."""
+PLANES_PER_CHUNK = 4
+"""Depth planes of a 160x128 volume computed at a time on the CPU (scaled by the volume's size):
+the warps of all sources of 4 planes (21 MB with 4 sources of 16 channels) were the fastest
+(session 25: 0.40 s for 96 planes against 0.60 s at 16)."""
 
 
 class CostVolume(nn.Module):
@@ -92,37 +94,34 @@ class CostVolume(nn.Module):
     def _variance(features, K, cam_from_world, hypotheses, out: torch.Tensor) -> None:
         """The variance over the views at ``hypotheses`` (B, d), written into ``out``
         (B, C, d, h, w), which holds the running sum of squares meanwhile: the volume is
-        memory-bound, so every pass over it counts."""
+        memory-bound, so every pass over it counts. All sources are warped in one call."""
         B, V, C, h, w = features.shape
-        D = hypotheses.shape[1]
-        ref = features[:, 0].unsqueeze(2)  # (B, C, 1, h, w), the same on every plane
-        total = None  # running sum; warps are 0 outside the source
-        grad = torch.is_grad_enabled() and features.requires_grad
-        count = torch.ones(B, 1, D, h, w, device=features.device, dtype=features.dtype)
-        for v in range(1, V):
-            warped, valid = homography_warp(
-                features[:, v],
-                K[:, v],
-                cam_from_world[:, v],
-                K[:, 0],
-                cam_from_world[:, 0],
-                hypotheses,
-                ref_size=(h, w),
-                zero_invalid=True,
-            )
-            if total is None and grad:  # autograd keeps warped and takes no out=
-                out.copy_(torch.addcmul(ref.square(), warped, warped))
-                total = warped + ref
-            elif total is None:
-                torch.addcmul(ref.square(), warped, warped, out=out)
-                total = warped.add_(ref)
-            else:
-                out.addcmul_(warped, warped)
-                total.add_(warped)
-            count.add_(valid.unsqueeze(1).to(warped.dtype))
-        if total is None:  # the reference alone: no spread
+        S = V - 1
+        if S == 0:  # the reference alone: no spread
             out.zero_()
             return
+        ref = features[:, 0].unsqueeze(2)  # (B, C, 1, h, w), the same on every plane
+        warped, valid = homography_warp(  # (B*S, C, d, h, w); 0 outside the source
+            features[:, 1:].flatten(0, 1),
+            K[:, 1:].flatten(0, 1),
+            cam_from_world[:, 1:].flatten(0, 1),
+            K[:, :1].expand(B, S, 3, 3).flatten(0, 1),
+            cam_from_world[:, :1].expand(B, S, 4, 4).flatten(0, 1),
+            hypotheses.repeat_interleave(S, 0),
+            ref_size=(h, w),
+            zero_invalid=True,
+        )
+        warped = warped.unflatten(0, (B, S))
+        count = valid.unflatten(0, (B, S)).sum(1, keepdim=True).to(warped.dtype).add_(1.0)
+        first = warped[:, 0]
+        if torch.is_grad_enabled() and features.requires_grad:  # autograd takes no out=
+            out.copy_(torch.addcmul(ref.square(), first, first))
+        else:
+            torch.addcmul(ref.square(), first, first, out=out)
+        total = first + ref
+        for v in range(1, S):
+            out.addcmul_(warped[:, v], warped[:, v])
+            total.add_(warped[:, v])
         mean = total.div_(count)
         out.div_(count).addcmul_(mean, mean, value=-1.0).clamp_(min=0.0)
 
