@@ -131,7 +131,7 @@ def render_textured_scene(K, cam_from_world, width, height, seed=0):
     return np.clip(image * 255, 0, 255).astype(np.uint8), depth
 
 
-@functools.lru_cache(maxsize=1)
+@functools.lru_cache(maxsize=3)  # the default photos survive the principal-point test's two sets
 def synthetic_photos(
     n_views: int = 8,
     width: int = 320,
