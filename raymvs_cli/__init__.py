@@ -11,7 +11,9 @@ The names below are imported on first use, so ``import raymvs_cli`` (and ``raymv
 stays light: torch, OpenCV and pycolmap load only when a reconstruction needs them. Importing the
 package sets ``GOMP_SPINCOUNT=1000`` unless the user set it or ``OMP_WAIT_POLICY``, or torch is
 already loaded (:mod:`raymvs_cli.threads`: torch's idle threads then sleep after a short spin
-instead of a long one, so raymvs stays fast beside other CPU-bound work).
+instead of a long one, so raymvs stays fast beside other CPU-bound work), and it raises the C
+allocator's thresholds for handing freed memory back to the kernel unless the user tuned them
+(:mod:`raymvs_cli.memory`: fewer page faults per depth map).
 """
 
 from __future__ import annotations
@@ -19,9 +21,11 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from .memory import keep_freed_memory
 from .threads import short_spin
 
 short_spin()  # before torch loads: see raymvs_cli.threads
+keep_freed_memory()  # freed tensors' pages stay mapped: see raymvs_cli.memory
 
 __version__ = "0.1.0"
 

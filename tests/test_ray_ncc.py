@@ -162,3 +162,33 @@ def test_more_ncc_scales_start_as_the_model_they_grow_from_and_train():
     assert grown.ray_field.ray_model.input_proj.weight.grad[:, -1].abs().sum() > 0
     with pytest.raises(ValueError, match="NCC channels"):
         base.load_grown(grown.state_dict(), ncc_from=2)
+
+
+def test_dropping_an_ncc_scale_is_the_model_with_that_channel_zeroed():
+    torch.manual_seed(0)
+    model = RayMVSNet(ModelConfig(use_ncc_feature=True, ncc_scales=(1, 4))).eval()
+    with torch.no_grad():  # trained weights everywhere (random), then the scale-4 channel's zeroed
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    zeroed = RayMVSNet(model.config).eval()
+    zeroed.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        zeroed.ray_field.ray_model.input_proj.weight[:, -1] = 0  # the last point feature
+        H_c = model.config.lstm_hidden
+        zeroed.ray_field.mlp_s[0].weight[:, H_c + model.point_features - 1] = 0
+    pruned = model.without_ncc_scales((4,))
+    assert pruned.config.ncc_scales == (1,) and pruned.point_features == model.point_features - 1
+    assert not pruned.training and model.config.ncc_scales == (1, 4)  # the original is untouched
+    same_outputs_then_backward(zeroed, pruned)
+    # the other scale's channel is kept, not zeroed: dropping it changes the depths
+    other = model.without_ncc_scales((1,))
+    images, K, T, dmin, dmax = toy_batch(H=32, W=48)
+    rays = torch.randint(0, 32 * 48, (1, 200), generator=torch.Generator().manual_seed(1))
+    with torch.inference_mode():
+        a = pruned.eval()(images, K, T, dmin, dmax, rays=rays)["depth"]
+        b = other.eval()(images, K, T, dmin, dmax, rays=rays)["depth"]
+    assert not torch.allclose(a, b, atol=1e-5)
+    none = model.without_ncc_scales((1, 4))
+    assert not none.config.use_ncc_feature and none.point_features == model.point_features - 2
+    with pytest.raises(ValueError, match="not among"):
+        model.without_ncc_scales((2,))

@@ -54,15 +54,40 @@ def _box(x: torch.Tensor, radius: int, inv_count: torch.Tensor) -> torch.Tensor:
     rows as on the whole image for the band's inner rows, and on the CPU faster than avg_pool2d
     without padded pixels."""
     H, W = x.shape[-2:]
-    k = 2 * radius + 1
     p = F.pad(x, (radius, radius, radius, radius))
-    rows = p[..., :W] + p[..., 1 : W + 1]
+    return _window_sums(p, radius, slice(0, H), slice(0, W)).mul_(inv_count)
+
+
+def _window_sums(
+    p: torch.Tensor,
+    radius: int,
+    rows: slice,
+    cols: slice,
+    buffers: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """Sums over the (2r+1)^2 windows of the pixels ``rows`` x ``cols`` of an image given
+    zero-padded by r on every side (``p``: (..., H + 2r, W + 2r)): the separable sums of
+    :func:`_box`, the vertical pass only over the rows asked for. ``buffers``: optional
+    tensors of the horizontal pass's and the result's shapes to write into (a loop over many
+    images of one size then allocates nothing)."""
+    k = 2 * radius + 1
+    x0, x1 = cols.start, cols.stop
+    y0, y1 = rows.start, rows.stop
+    h = y1 - y0
+    band = p[..., y0 : y1 + 2 * radius, :]
+    if buffers is None:
+        sums = band[..., x0:x1] + band[..., x0 + 1 : x1 + 1]
+    else:
+        sums = torch.add(band[..., x0:x1], band[..., x0 + 1 : x1 + 1], out=buffers[0])
     for i in range(2, k):
-        rows += p[..., i : i + W]
-    out = rows[..., :H, :] + rows[..., 1 : H + 1, :]
+        sums += band[..., x0 + i : x1 + i]
+    if buffers is None:
+        out = sums[..., :h, :] + sums[..., 1 : h + 1, :]
+    else:
+        out = torch.add(sums[..., :h, :], sums[..., 1 : h + 1, :], out=buffers[1])
     for i in range(2, k):
-        out += rows[..., i : i + H, :]
-    return out.mul_(inv_count)
+        out += sums[..., i : i + h, :]
+    return out
 
 
 def _mean_of_best(x: torch.Tensor, top: int) -> torch.Tensor:
@@ -143,7 +168,9 @@ def ncc_profile_dense(
     std_r = (_box(ref * ref, r, inv_count)[0, 0] - mean_r.square()).clamp(min=0).sqrt()
 
     rays, b = source_rays(K, cam_from_world, H, W, dev)
-    scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], device=dev)
+    # grid_sample's coordinates folded into the projection: x_grid = x_q / z_q - 1
+    to_grid = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1), 1.0], device=dev)
+    rays, b = rays * to_grid.view(1, 3, 1, 1), b * to_grid.view(1, 3, 1, 1)
     depth, span = depth.float(), span.float()
 
     offsets = torch.linspace(-1.0, 1.0, samples, device=dev).tolist()
@@ -162,30 +189,40 @@ def ncc_profile_dense(
         # the band's rows and the columns of its pixels to score, with the windows' halo
         x0, x1 = int(cols[0]), int(cols[-1]) + 1
         ya, yb, xa, xb = max(0, y0 - r), min(H, y1 + r), max(0, x0 - r), min(W, x1 + r)
-        inner = (slice(y0 - ya, y1 - ya), slice(x0 - xa, x1 - xa))
-        box_ref, box_rays = ref[..., ya:yb, xa:xb], rays[..., ya:yb, xa:xb]
-        box_inv = inv_count[ya:yb, xa:xb]
-        box_d, box_span = depth[ya:yb, xa:xb], span[ya:yb, xa:xb]
+        iy, ix = slice(y0 - ya, y1 - ya), slice(x0 - xa, x1 - xa)  # the inner pixels
+        h, w = yb - ya, xb - xa
+        # projections at depth d + t * span: q = q0 + t dq (every pixel warped at its own
+        # depth, so the windows follow the surface)
+        box_rays = rays[..., ya:yb, xa:xb]
+        q0 = box_rays * depth[ya:yb, xa:xb] + b
+        dq = box_rays * span[ya:yb, xa:xb]
+        q = torch.empty_like(q0)  # (S, 3, h, w)
+        # the window sums' input, zero-padded by r: warped grey, its square, times the reference
+        padded = torch.zeros(S, 3, h + 2 * r, w + 2 * r, device=dev)
+        inside_w = padded[..., r : r + h, r : r + w]
+        box_ref = ref[..., ya:yb, xa:xb]
+        inv = inv_count[y0:y1, x0:x1]
         mr, sr = mean_r[y0:y1, x0:x1], std_r[y0:y1, x0:x1]
+        hi, wi = y1 - y0, x1 - x0
+        buffers = (q.new_empty(S, 3, hi + 2 * r, wi), q.new_empty(S, 3, hi, wi))
         for k, t in enumerate(offsets):
-            # every pixel warped at its own depth d + t * span: the windows follow the surface
-            q = box_rays * (box_d + t * box_span) + b  # (S, 3, h, w)
+            torch.add(q0, dq, alpha=t, out=q)
             z = q[:, 2]
-            grid = (q[:, :2] / z.clamp(min=1e-6).unsqueeze(1)).permute(0, 2, 3, 1) * scale - 1
+            grid = (q[:, :2] / z.clamp(min=1e-6).unsqueeze(1)).sub_(1).permute(0, 2, 3, 1)
             warped = F.grid_sample(
                 src, grid, mode="bilinear", padding_mode="zeros", align_corners=True
             )
-            g = grid[:, inner[0], inner[1]]
-            inside = (
-                (g[..., 0].abs() <= 1) & (g[..., 1].abs() <= 1) & (z[:, inner[0], inner[1]] > 0)
-            )
-            stats = _box(torch.cat([warped, warped.square(), warped * box_ref], 1), r, box_inv)
-            stats = stats[:, :, inner[0], inner[1]]
+            inside_w[:, :1].copy_(warped)
+            torch.mul(warped, warped, out=inside_w[:, 1:2])
+            torch.mul(warped, box_ref, out=inside_w[:, 2:])
+            stats = _window_sums(padded, r, iy, ix, buffers).mul_(inv)
             mean_w = stats[:, 0]
-            var_w = (stats[:, 1] - mean_w.square()).clamp(min=0)
-            cov = stats[:, 2] - mean_w * mr
-            ncc = cov / (sr * var_w.sqrt()).clamp(min=1e-6)
-            ncc = torch.where(inside & (var_w > min_var), ncc, -1.0)
+            var_w = (stats[:, 1] - mean_w.square()).clamp_(min=0)
+            cov = stats[:, 2].sub_(mean_w * mr)
+            ncc = cov.div_((sr * var_w.sqrt()).clamp_(min=1e-6))
+            g = grid[:, iy, ix]
+            seen = (g[..., 0].abs() <= 1) & (g[..., 1].abs() <= 1) & (z[:, iy, ix] > 0)
+            ncc = torch.where(seen & (var_w > min_var), ncc, -1.0)
             scores[k, y0:y1, x0:x1] = _mean_of_best(ncc, top)
     scores.masked_fill_(~valid.unsqueeze(0), -1.0)
     return scores, std_r

@@ -25,6 +25,7 @@ interpolation between strided rays, chunking) live in :mod:`raymvs_cli.models.sp
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 
 import torch
 import torch.nn as nn
@@ -142,6 +143,31 @@ class RayMVSNet(nn.Module):
             zero = value.new_zeros(value.shape[0], m)
             grown[key] = torch.cat([value[:, :at], zero, value[:, at:]], 1)
         self.load_with_new_parts(grown, new)
+
+    def without_ncc_scales(self, scales: tuple[int, ...]) -> RayMVSNet:
+        """A copy of this model without the NCC point-feature channels of ``scales`` (the
+        inverse of :meth:`load_grown`): the layers that read point features lose those
+        channels' input columns, so the copy computes what this model computes with those
+        channels' weights set to zero. For a channel training left unused (weights near zero)
+        the same depths, without its cost."""
+        cfg = self.config
+        drop = [i for i, s in enumerate(cfg.ncc_scales) if s in scales]
+        if not cfg.use_ncc_feature or len(drop) != len(set(scales)):
+            raise ValueError(f"without_ncc_scales: {scales} not among {cfg.ncc_scales}")
+        kept = tuple(s for s in cfg.ncc_scales if s not in scales)
+        config = dataclasses.replace(cfg, ncc_scales=kept or (1,), use_ncc_feature=bool(kept))
+        pruned = RayMVSNet(config)
+        own = pruned.state_dict()
+        first = self.point_features - cfg.ncc_channels  # the NCC channels are the last ones
+        state = {}
+        for key, value in self.state_dict().items():
+            if own[key].shape != value.shape:  # reads point features: [F_p] or [c_K, F_p, x_k]
+                at = first + (cfg.lstm_hidden if key == "ray_field.mlp_s.0.weight" else 0)
+                cols = [c for c in range(value.shape[1]) if c - at not in drop]
+                value = value[:, cols]
+            state[key] = value.clone()
+        pruned.load_state_dict(state)
+        return pruned.train(self.training)
 
     def load_without_photo_gate(self, state: dict[str, torch.Tensor]) -> None:
         """Load the weights of a model without ``photo_search`` into this one (which has it):
