@@ -103,8 +103,10 @@ def cached_scene(seed: int, cfg) -> Path:
 
 def held_out_check(seeds: list[int], weights_info: dict) -> None:
     """Exit if a seed is one of the weights' training / validation scenes (recipe metadata)."""
-    from raymvs_cli.synthetic.generate import seen_scene_seeds
-
+    try:
+        from raymvs_cli.synthetic.generate import seen_scene_seeds
+    except ImportError:  # an older revision in an A/B run (ab.py): the B side checks the seed
+        return
     seen = seen_scene_seeds(
         weights_info.get("recipe_data") or {}, weights_info.get("extra_training_data", [])
     )
