@@ -74,17 +74,12 @@ def _window_sums(
     x0, x1 = cols.start, cols.stop
     y0, y1 = rows.start, rows.stop
     h = y1 - y0
+    sums_out, out_out = buffers if buffers is not None else (None, None)
     band = p[..., y0 : y1 + 2 * radius, :]
-    if buffers is None:
-        sums = band[..., x0:x1] + band[..., x0 + 1 : x1 + 1]
-    else:
-        sums = torch.add(band[..., x0:x1], band[..., x0 + 1 : x1 + 1], out=buffers[0])
+    sums = torch.add(band[..., x0:x1], band[..., x0 + 1 : x1 + 1], out=sums_out)
     for i in range(2, k):
         sums += band[..., x0 + i : x1 + i]
-    if buffers is None:
-        out = sums[..., :h, :] + sums[..., 1 : h + 1, :]
-    else:
-        out = torch.add(sums[..., :h, :], sums[..., 1 : h + 1, :], out=buffers[1])
+    out = torch.add(sums[..., :h, :], sums[..., 1 : h + 1, :], out=out_out)
     for i in range(2, k):
         out += sums[..., i : i + h, :]
     return out
@@ -199,7 +194,7 @@ def ncc_profile_dense(
         q = torch.empty_like(q0)  # (S, 3, h, w)
         # the window sums' input, zero-padded by r: warped grey, its square, times the reference
         padded = torch.zeros(S, 3, h + 2 * r, w + 2 * r, device=dev)
-        inside_w = padded[..., r : r + h, r : r + w]
+        interior = padded[..., r : r + h, r : r + w]
         box_ref = ref[..., ya:yb, xa:xb]
         inv = inv_count[y0:y1, x0:x1]
         mr, sr = mean_r[y0:y1, x0:x1], std_r[y0:y1, x0:x1]
@@ -212,9 +207,9 @@ def ncc_profile_dense(
             warped = F.grid_sample(
                 src, grid, mode="bilinear", padding_mode="zeros", align_corners=True
             )
-            inside_w[:, :1].copy_(warped)
-            torch.mul(warped, warped, out=inside_w[:, 1:2])
-            torch.mul(warped, box_ref, out=inside_w[:, 2:])
+            interior[:, :1].copy_(warped)
+            torch.mul(warped, warped, out=interior[:, 1:2])
+            torch.mul(warped, box_ref, out=interior[:, 2:])
             stats = _window_sums(padded, r, iy, ix, buffers).mul_(inv)
             mean_w = stats[:, 0]
             var_w = (stats[:, 1] - mean_w.square()).clamp_(min=0)
