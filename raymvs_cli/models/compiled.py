@@ -1,0 +1,102 @@
+"""Compiled CPU kernels for the depth stage's hot loops (a speed trick for inference, not another
+function).
+
+A loop body of many small tensor operations (the NCC search's per-depth step: a warp, three
+window sums, a dozen elementwise operations) runs in eager PyTorch as one pass over memory per
+operation. TorchInductor (``torch.compile``) fuses such a body into a few C++ loops whose values
+stay in registers and cache: the NCC refinement of a 640x512 view runs ~1.7x faster
+(benchmarks/RESULTS.md, session 27). The numbers are the same to float rounding.
+
+The cost is a compilation: a few seconds per kernel and input shape (image width, number of
+sources) the first time on a machine; afterwards the kernels load from the cache on disk
+(``~/.cache/raymvs/torchinductor``, or ``$XDG_CACHE_HOME/raymvs/torchinductor``, or the user's
+``TORCHINDUCTOR_CACHE_DIR``), ~2 s per process. It needs a C++ compiler (``g++``, ``c++`` or
+``clang++`` on the PATH, or ``$CXX``); without one, or if compiling fails, the eager code runs
+(one warning, the same results to float rounding).
+
+``RAYMVS_COMPILE`` chooses: ``auto`` (default: compile on the CPU where a compiler is found),
+``0`` (never), ``1`` (compile; a failure raises instead of falling back). GPUs run the eager
+code: their kernels are already large.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+
+MODES = ("auto", "0", "1")
+"""Values of ``RAYMVS_COMPILE``."""
+
+COMPILERS = ("g++", "c++", "clang++")
+"""C++ compilers TorchInductor can build CPU kernels with, looked up on the PATH."""
+
+_failed: set[str] = set()
+"""Kernels whose compilation failed in this process (they run eagerly from then on)."""
+
+
+def compile_mode() -> str:
+    """``RAYMVS_COMPILE`` (see the module docstring); an unknown value raises ``ValueError``."""
+    mode = os.environ.get("RAYMVS_COMPILE", "auto").strip().lower() or "auto"
+    if mode not in MODES:
+        raise ValueError(f"RAYMVS_COMPILE must be one of {', '.join(MODES)}, got {mode!r}")
+    return mode
+
+
+def have_compiler() -> bool:
+    """Whether a C++ compiler for TorchInductor's CPU kernels is on this machine."""
+    cxx = os.environ.get("CXX")
+    return any(shutil.which(c) for c in ((cxx,) if cxx else ()) + COMPILERS)
+
+
+def cache_dir() -> Path:
+    """Where compiled kernels are kept between runs (see the module docstring)."""
+    if "TORCHINDUCTOR_CACHE_DIR" in os.environ:
+        return Path(os.environ["TORCHINDUCTOR_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "raymvs" / "torchinductor"
+
+
+def kernel(fn: Callable, device: torch.device) -> Callable | None:
+    """The compiled version of ``fn`` for work on ``device``, or None where the eager code is to
+    run (``RAYMVS_COMPILE=0``, a GPU, no compiler, or an earlier failure). Shapes are static: one
+    compilation per input shape, cached on disk."""
+    mode = compile_mode()
+    if mode == "0" or device.type != "cpu" or _name(fn) in _failed:
+        return None
+    if mode == "auto" and not have_compiler():
+        return None
+    return _compiled(fn)
+
+
+def failed(fn: Callable, error: BaseException) -> None:
+    """Record that compiling (or running) the compiled ``fn`` failed: with ``RAYMVS_COMPILE=1``
+    re-raise, otherwise warn once and run ``fn`` eagerly from now on."""
+    if compile_mode() == "1":
+        raise error
+    if _name(fn) not in _failed:
+        _failed.add(_name(fn))
+        first = str(error).strip().splitlines()[:1] or [type(error).__name__]
+        log.warning(
+            "compiled kernel %s unavailable (%s): running it eagerly (RAYMVS_COMPILE=0 skips "
+            "the attempt)",
+            _name(fn),
+            first[0][:200],
+        )
+
+
+def _name(fn: Callable) -> str:
+    return f"{fn.__module__}.{fn.__qualname__}"
+
+
+@functools.cache
+def _compiled(fn: Callable) -> Callable:
+    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(cache_dir()))
+    return torch.compile(fn, dynamic=False)
