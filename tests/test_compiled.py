@@ -33,10 +33,6 @@ def sparse_valid() -> torch.Tensor:
 @pytest.mark.parametrize("valid", ["all", "sparse"])
 def test_the_compiled_profile_equals_the_eager_one(monkeypatch, valid):
     mask = torch.ones(H, W, dtype=torch.bool) if valid == "all" else sparse_valid()
-    monkeypatch.setattr(photo_search, "COMPILE_MIN_PIXELS", 0)  # the test image is small
-    monkeypatch.setenv("RAYMVS_COMPILE", "0")
-    eager, std_eager = profile(mask)
-    monkeypatch.setenv("RAYMVS_COMPILE", "1")  # a failure raises: the kernel itself ran
     calls = []
     original = photo_search._profile_in_fixed_bands
     monkeypatch.setattr(
@@ -44,6 +40,10 @@ def test_the_compiled_profile_equals_the_eager_one(monkeypatch, valid):
         "_profile_in_fixed_bands",
         lambda *a, **k: calls.append(1) or original(*a, **k),
     )
+    monkeypatch.setenv("RAYMVS_COMPILE", "auto")  # a small image: not worth compiling
+    eager, std_eager = profile(mask)
+    assert not calls
+    monkeypatch.setenv("RAYMVS_COMPILE", "1")  # at any size; a failure raises
     fused, std_fused = profile(mask)
     assert calls, "the compiled path did not run"
     torch.testing.assert_close(std_fused, std_eager, rtol=0, atol=0)
@@ -86,9 +86,14 @@ def test_the_setting_and_where_compiling_is_skipped(monkeypatch, tmp_path):
     assert compiled.kernel(photo_search._offset_scores, torch.device("cpu")) is None
     monkeypatch.setenv("RAYMVS_COMPILE", "1")
     assert compiled.kernel(photo_search._offset_scores, torch.device("cuda")) is None  # eager
+    cpu, fn = torch.device("cpu"), photo_search._offset_scores
+    assert compiled.kernel(fn, cpu, pays=False) is not None  # "1": whatever the size
     monkeypatch.setenv("RAYMVS_COMPILE", "auto")
+    monkeypatch.setattr(compiled, "have_compiler", lambda: True)
+    assert compiled.kernel(fn, cpu, pays=True) is not None
+    assert compiled.kernel(fn, cpu, pays=False) is None
     monkeypatch.setattr(compiled, "have_compiler", lambda: False)
-    assert compiled.kernel(photo_search._offset_scores, torch.device("cpu")) is None
+    assert compiled.kernel(fn, cpu, pays=True) is None
     monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     assert compiled.cache_dir() == tmp_path / "raymvs" / "torchinductor"

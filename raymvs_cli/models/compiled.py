@@ -4,18 +4,21 @@ function).
 A loop body of many small tensor operations (the NCC search's per-depth step: a warp, three
 window sums, a dozen elementwise operations) runs in eager PyTorch as one pass over memory per
 operation. TorchInductor (``torch.compile``) fuses such a body into a few C++ loops whose values
-stay in registers and cache: the NCC refinement of a 640x512 view runs ~1.7x faster
-(benchmarks/RESULTS.md, session 27). The numbers are the same to float rounding.
+stay in registers and cache: the NCC refinement of a 1600x1200 view runs ~1.4x faster, of a
+640x512 view ~1.5x (benchmarks/RESULTS.md, session 27). The numbers are the same to float
+rounding.
 
-The cost is a compilation: a few seconds per kernel and input shape (image width, number of
-sources) the first time on a machine; afterwards the kernels load from the cache on disk
+The cost is a compilation: ~10 s per kernel and input shape (image width, number of sources)
+the first time on a machine; afterwards the kernels load from the cache on disk
 (``~/.cache/raymvs/torchinductor``, or ``$XDG_CACHE_HOME/raymvs/torchinductor``, or the user's
-``TORCHINDUCTOR_CACHE_DIR``), ~2 s per process. It needs a C++ compiler (``g++``, ``c++`` or
+``TORCHINDUCTOR_CACHE_DIR``), ~4 s per process. It needs a C++ compiler (``g++``, ``c++`` or
 ``clang++`` on the PATH, or ``$CXX``); without one, or if compiling fails, the eager code runs
 (one warning, the same results to float rounding).
 
-``RAYMVS_COMPILE`` chooses: ``auto`` (default: compile on the CPU where a compiler is found),
-``0`` (never), ``1`` (compile; a failure raises instead of falling back). GPUs run the eager
+``RAYMVS_COMPILE`` chooses: ``auto`` (default: compile on the CPU where a compiler is found and
+the work is large enough to win the compilation back soon: the NCC search of images of at least
+a megapixel, such as the default 1600x1200), ``0`` (never), ``1`` (compile at any size, e.g.
+for a long run of small images; a failure raises instead of falling back). GPUs run the eager
 code: their kernels are already large.
 """
 
@@ -64,14 +67,16 @@ def cache_dir() -> Path:
     return Path(base) / "raymvs" / "torchinductor"
 
 
-def kernel(fn: Callable, device: torch.device) -> Callable | None:
+def kernel(fn: Callable, device: torch.device, pays: bool = True) -> Callable | None:
     """The compiled version of ``fn`` for work on ``device``, or None where the eager code is to
-    run (``RAYMVS_COMPILE=0``, a GPU, no compiler, or an earlier failure). Shapes are static: one
-    compilation per input shape, cached on disk."""
+    run: ``RAYMVS_COMPILE=0``, a GPU, an earlier failure, or in ``auto`` mode no compiler or a
+    caller that says the compilation would not pay for itself (``pays``: e.g. an image too
+    small for its seconds of compilation to be won back within a view or two). Shapes are
+    static: one compilation per input shape, cached on disk."""
     mode = compile_mode()
     if mode == "0" or device.type != "cpu" or _name(fn) in _failed:
         return None
-    if mode == "auto" and not have_compiler():
+    if mode == "auto" and not (pays and have_compiler()):
         return None
     return _compiled(fn)
 

@@ -38,10 +38,12 @@ from ..geometry import pixel_grid, relative_projection
 from . import compiled
 from .ray_field import mlp
 
-COMPILE_MIN_PIXELS = 256 * 256
-"""Images of at least this many pixels run :func:`ncc_profile_dense` with a compiled kernel
-(:mod:`.compiled`, where one is available): below, a compilation per shape costs more than it
-saves."""
+COMPILE_MIN_PIXELS = 1_000_000
+"""Images of at least this many pixels run :func:`ncc_profile_dense` with a compiled kernel by
+default (:mod:`.compiled`, ``RAYMVS_COMPILE=auto``, where a compiler is found): at 1600x1200 the
+kernel saves ~1.7 s per view against ~10 s of compilation the first time on a machine and ~4 s
+per process after; at 640x512 ~0.3 s per view, a gain only for runs of dozens of views
+(``RAYMVS_COMPILE=1``)."""
 
 BAND_ROWS = 64
 """Rows of the reference image scored at a time by :func:`ncc_profile_dense`: one band's warps
@@ -181,7 +183,7 @@ def ncc_profile_dense(
         scores = torch.full((samples, H, W), -1.0, device=dev)
     else:
         scores = scores_out.fill_(-1.0)
-    fused = compiled.kernel(_offset_scores, dev) if H * W >= COMPILE_MIN_PIXELS else None
+    fused = compiled.kernel(_offset_scores, dev, pays=H * W >= COMPILE_MIN_PIXELS)
     if fused is not None:
         inputs = (src, ref, rays, b, depth, span, valid, inv_count, mean_r, std_r)
         try:
