@@ -4,14 +4,14 @@ function).
 A loop body of many small tensor operations (the NCC search's per-depth step: a warp, three
 window sums, a dozen elementwise operations) runs in eager PyTorch as one pass over memory per
 operation. TorchInductor (``torch.compile``) fuses such a body into a few C++ loops whose values
-stay in registers and cache: the NCC refinement of a 1600x1200 view runs ~1.4x faster, of a
-640x512 view ~1.5x (benchmarks/RESULTS.md, session 27). The numbers are the same to float
+stay in registers and cache: the NCC refinement of a 1600x1200 view runs ~1.35-1.4x faster, of
+a 640x512 view ~1.5x (benchmarks/RESULTS.md, session 27). The numbers are the same to float
 rounding.
 
-The cost is a compilation: ~10 s per kernel and input shape (image width, number of sources)
+The cost is a compilation: ~10-14 s per kernel and input shape (image width, number of sources)
 the first time on a machine; afterwards the kernels load from the cache on disk
 (``~/.cache/raymvs/torchinductor``, or ``$XDG_CACHE_HOME/raymvs/torchinductor``, or the user's
-``TORCHINDUCTOR_CACHE_DIR``), ~4 s per process. It needs a C++ compiler (``g++``, ``c++`` or
+``TORCHINDUCTOR_CACHE_DIR``), ~3-5 s per process. It needs a C++ compiler (``g++``, ``c++`` or
 ``clang++`` on the PATH, or ``$CXX``); without one, or if compiling fails, the eager code runs
 (one warning, the same results to float rounding).
 

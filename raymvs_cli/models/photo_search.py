@@ -41,9 +41,9 @@ from .ray_field import mlp
 COMPILE_MIN_PIXELS = 1_000_000
 """Images of at least this many pixels run :func:`ncc_profile_dense` with a compiled kernel by
 default (:mod:`.compiled`, ``RAYMVS_COMPILE=auto``, where a compiler is found): at 1600x1200 the
-kernel saves ~1.7 s per view against ~10 s of compilation the first time on a machine and ~4 s
-per process after; at 640x512 ~0.3 s per view, a gain only for runs of dozens of views
-(``RAYMVS_COMPILE=1``)."""
+kernel saves ~1.5-1.9 s per view against ~10 s of compilation the first time on a machine and
+~3-5 s per process after; at 640x512 ~0.3 s per view against ~14 s / ~4 s, a gain only for runs
+of dozens of views (``RAYMVS_COMPILE=1``; benchmarks/RESULTS.md, session 27)."""
 
 BAND_ROWS = 64
 """Rows of the reference image scored at a time by :func:`ncc_profile_dense`: one band's warps
