@@ -31,7 +31,7 @@ def sparse_valid() -> torch.Tensor:
 
 @pytest.mark.skipif(not compiled.have_compiler(), reason="no C++ compiler for TorchInductor")
 @pytest.mark.parametrize("valid", ["all", "sparse"])
-def test_the_compiled_profile_equals_the_eager_one(monkeypatch, valid):
+def test_the_compiled_profile_equals_the_eager_one(monkeypatch, caplog, valid):
     mask = torch.ones(H, W, dtype=torch.bool) if valid == "all" else sparse_valid()
     calls = []
     original = photo_search._profile_in_fixed_bands
@@ -44,8 +44,18 @@ def test_the_compiled_profile_equals_the_eager_one(monkeypatch, valid):
     eager, std_eager = profile(mask)
     assert not calls
     monkeypatch.setenv("RAYMVS_COMPILE", "1")  # at any size; a failure raises
-    fused, std_fused = profile(mask)
-    assert calls, "the compiled path did not run"
+    monkeypatch.setattr(compiled, "_ready", set())  # as in a new process
+    with caplog.at_level(logging.INFO, logger="raymvs_cli.models.compiled"):
+        fused, std_fused = profile(mask)
+        assert calls, "the compiled path did not run"
+        said = [r.message for r in caplog.records]
+        profile(mask)
+    # the user hears once per shape that a kernel is being prepared (it may take seconds)
+    assert said[0].startswith(
+        f"preparing the compiled kernel for the NCC search of {W}x{H} images with 2 source(s)"
+    )
+    assert said[1].startswith("compiled kernel for the NCC search of") and " ready in " in said[1]
+    assert len(said) == 2 and len(caplog.records) == 2  # not again for the same shapes
     torch.testing.assert_close(std_fused, std_eager, rtol=0, atol=0)
     assert (fused[:, ~mask] == -1).all()
     torch.testing.assert_close(fused, eager, rtol=0, atol=1e-4)

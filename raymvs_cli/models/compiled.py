@@ -28,6 +28,7 @@ import functools
 import logging
 import os
 import shutil
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -67,18 +68,22 @@ def cache_dir() -> Path:
     return Path(base) / "raymvs" / "torchinductor"
 
 
-def kernel(fn: Callable, device: torch.device, pays: bool = True) -> Callable | None:
+def kernel(
+    fn: Callable, device: torch.device, pays: bool = True, label: str | None = None
+) -> Callable | None:
     """The compiled version of ``fn`` for work on ``device``, or None where the eager code is to
     run: ``RAYMVS_COMPILE=0``, a GPU, an earlier failure, or in ``auto`` mode no compiler or a
     caller that says the compilation would not pay for itself (``pays``: e.g. an image too
     small for its seconds of compilation to be won back within a view or two). Shapes are
-    static: one compilation per input shape, cached on disk."""
+    static: one compilation per input shape, cached on disk; the first call with each shape
+    logs that it prepares the kernel ("for ``label``", default the function's name) and how
+    long it took."""
     mode = compile_mode()
     if mode == "0" or device.type != "cpu" or _name(fn) in _failed:
         return None
     if mode == "auto" and not (pays and have_compiler()):
         return None
-    return _compiled(fn)
+    return _announced(fn, _compiled(fn), label or fn.__name__)
 
 
 def failed(fn: Callable, error: BaseException) -> None:
@@ -105,3 +110,31 @@ def _name(fn: Callable) -> str:
 def _compiled(fn: Callable) -> Callable:
     os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(cache_dir()))
     return torch.compile(fn, dynamic=False)
+
+
+_ready: set[tuple] = set()
+"""(kernel, input shapes) already compiled or loaded in this process."""
+
+
+def _announced(fn: Callable, compiled_fn: Callable, label: str) -> Callable:
+    """``compiled_fn`` that says, at its first call with each set of input shapes, that it is
+    being prepared (compiled, or loaded from the disk cache) and how long that took: seconds in
+    which a progress bar would otherwise seem to hang."""
+
+    def call(*args):
+        key = (_name(fn),) + tuple(tuple(a.shape) for a in args if isinstance(a, torch.Tensor))
+        if key in _ready:
+            return compiled_fn(*args)
+        log.info(
+            "preparing the compiled kernel for %s (compiled once per machine and size, ~10 s; "
+            "then loaded from %s)",
+            label,
+            os.environ.get("TORCHINDUCTOR_CACHE_DIR", cache_dir()),
+        )
+        start = time.perf_counter()
+        out = compiled_fn(*args)
+        _ready.add(key)
+        log.info("compiled kernel for %s ready in %.1f s", label, time.perf_counter() - start)
+        return out
+
+    return call

@@ -183,7 +183,12 @@ def ncc_profile_dense(
         scores = torch.full((samples, H, W), -1.0, device=dev)
     else:
         scores = scores_out.fill_(-1.0)
-    fused = compiled.kernel(_offset_scores, dev, pays=H * W >= COMPILE_MIN_PIXELS)
+    fused = compiled.kernel(
+        _offset_scores,
+        dev,
+        pays=H * W >= COMPILE_MIN_PIXELS,
+        label=f"the NCC search of {W}x{H} images with {S} source(s)",
+    )
     if fused is not None:
         inputs = (src, ref, rays, b, depth, span, valid, inv_count, mean_r, std_r)
         try:
