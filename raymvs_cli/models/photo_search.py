@@ -189,17 +189,43 @@ def ncc_profile_dense(
         pays=H * W >= COMPILE_MIN_PIXELS,
         label=f"the NCC search of {W}x{H} images with {S} source(s)",
     )
+    inputs = (src, ref, rays, b, depth, span, valid, inv_count, mean_r, std_r)
     if fused is not None:
-        inputs = (src, ref, rays, b, depth, span, valid, inv_count, mean_r, std_r)
         try:
             _profile_in_fixed_bands(fused, scores, *inputs, offsets, r, top, min_var)
-        except Exception as error:  # no working compiler: the eager loop below
+        except Exception as error:  # no working compiler: the eager loop
             compiled.failed(_offset_scores, error)
+            fused = None
             scores.fill_(-1.0)
-        else:
-            scores.masked_fill_(~valid.unsqueeze(0), -1.0)
-            return scores, std_r
-    offsets = offsets.tolist()
+    if fused is None:
+        _profile_in_cropped_bands(scores, *inputs, offsets, r, top, min_var)
+    scores.masked_fill_(~valid.unsqueeze(0), -1.0)
+    return scores, std_r
+
+
+def _profile_in_cropped_bands(
+    scores,
+    src,
+    ref,
+    rays,
+    b,
+    depth,
+    span,
+    valid,
+    inv_count,
+    mean_r,
+    std_r,
+    offsets,
+    r,
+    top,
+    min_var,
+) -> None:
+    """:func:`ncc_profile_dense`'s band loop in eager PyTorch: each band cropped to the columns
+    of its pixels to score, every depth offset's arithmetic into buffers allocated once per band
+    (the same numbers as :func:`_offset_scores`, to float rounding)."""
+    S = src.shape[0]
+    H, W = depth.shape
+    dev = depth.device
     band = BAND_ROWS if dev.type == "cpu" else H  # a GPU wants few, large kernels
     for y0 in range(0, H, band):
         y1 = min(H, y0 + band)
@@ -225,7 +251,7 @@ def ncc_profile_dense(
         mr, sr = mean_r[y0:y1, x0:x1], std_r[y0:y1, x0:x1]
         hi, wi = y1 - y0, x1 - x0
         buffers = (q.new_empty(S, 3, hi + 2 * r, wi), q.new_empty(S, 3, hi, wi))
-        for k, t in enumerate(offsets):
+        for k, t in enumerate(offsets.tolist()):
             torch.add(q0, dq, alpha=t, out=q)
             z = q[:, 2]
             grid = (q[:, :2] / z.clamp(min=1e-6).unsqueeze(1)).sub_(1).permute(0, 2, 3, 1)
@@ -244,8 +270,6 @@ def ncc_profile_dense(
             seen = (g[..., 0].abs() <= 1) & (g[..., 1].abs() <= 1) & (z[:, iy, ix] > 0)
             ncc = torch.where(seen & (var_w > min_var), ncc, -1.0)
             scores[k, y0:y1, x0:x1] = _mean_of_best(ncc, top)
-    scores.masked_fill_(~valid.unsqueeze(0), -1.0)
-    return scores, std_r
 
 
 def _offset_scores(
@@ -280,15 +304,8 @@ def _offset_scores(
     warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     warped = warped * inside
     x = torch.cat([warped, warped * warped, warped * ref], 1)  # (S, 3, h, w)
-    h, w = x.shape[-2:]
-    rows, cols = h - 2 * r, w - 2 * r
-    across = x[..., :, :cols]
-    for i in range(1, 2 * r + 1):
-        across = across + x[..., :, i : i + cols]
-    sums = across[..., :rows, :]
-    for i in range(1, 2 * r + 1):
-        sums = sums + across[..., i : i + rows, :]
-    stats = sums * inv_count
+    rows, cols = x.shape[-2] - 2 * r, x.shape[-1] - 2 * r
+    stats = _window_sums(x, r, slice(0, rows), slice(0, cols)) * inv_count
     mean_w = stats[:, 0]
     var_w = (stats[:, 1] - mean_w * mean_w).clamp(min=0)
     ncc = (stats[:, 2] - mean_w * mean_r) / (std_r * var_w.sqrt()).clamp(min=1e-6)
