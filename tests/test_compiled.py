@@ -109,3 +109,13 @@ def test_the_setting_and_where_compiling_is_skipped(monkeypatch, tmp_path):
     assert compiled.cache_dir() == tmp_path / "raymvs" / "torchinductor"
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "mine"))
     assert compiled.cache_dir() == tmp_path / "mine"
+
+
+def test_a_bad_setting_fails_before_any_depth_work(monkeypatch):
+    from raymvs_cli.models.config import ModelConfig
+    from raymvs_cli.models.raymvsnet import RayMVSNet
+    from raymvs_cli.pipeline import model_predictor
+
+    monkeypatch.setenv("RAYMVS_COMPILE", "yes")
+    with pytest.raises(ValueError, match="RAYMVS_COMPILE must be one of auto, 0, 1, got 'yes'"):
+        model_predictor(RayMVSNet(ModelConfig()))
