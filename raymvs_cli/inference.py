@@ -16,7 +16,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from .models.cost_volume import hypothesis_interval
+from .models import native
+from .models.cost_volume import CostVolume, hypothesis_interval
 from .models.feature_cache import FeatureCache
 from .models.raymvsnet import RayMVSNet
 from .models.sparse_rays import predict_full_image
@@ -48,11 +49,15 @@ needs large launches to be busy (65536 rays of 16 points and 5 views is ~1 GB of
 
 
 def inference_layout(model: RayMVSNet, device: torch.device) -> None:
-    """Memory layout of the weights for inference on ``device`` (a layout, not another function):
-    on the CPU the 3D U-Net's convolutions run about 2x faster on channels-last (NDHWC) weights,
-    which make them take and give channels-last volumes. Idempotent."""
+    """Memory layout and kernels of the model for inference on ``device`` (not another
+    function): on the CPU the 3D U-Net's convolutions run about 2x faster on channels-last
+    (NDHWC) weights, which make them take and give channels-last volumes, and the cost volume
+    is computed by the native kernel where one is at hand (:mod:`.models.native`; it gives its
+    volume channels-last). Idempotent."""
     if device.type == "cpu":
         model.unet3d.to(memory_format=torch.channels_last_3d)
+        if type(model.cost_volume) is CostVolume and native.library(device) is not None:
+            model.cost_volume = native.NativeCostVolume()
 
 
 _CONVS = (nn.Conv2d, nn.Conv3d, nn.ConvTranspose2d, nn.ConvTranspose3d)

@@ -153,8 +153,8 @@ def model_predictor(model: Any, **options: Any) -> Predictor:
     predictor runs a copy of the model with its batch norms folded into the convolutions
     (``inference.fold_batch_norms``: the same function, faster)."""
     from .inference import fold_batch_norms, predict_depth
-    from .models.compiled import compile_mode
     from .models.feature_cache import FeatureCache
+    from .models.native import compile_mode
 
     compile_mode()  # a bad RAYMVS_COMPILE is an error before any work, not at the first view
     return functools.partial(

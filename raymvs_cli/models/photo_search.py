@@ -25,7 +25,8 @@ one step that holds both:
 Two implementations of step 1 compute the same numbers: :func:`ncc_profile_rays` for a few
 rays (training, any batch), and :func:`ncc_profile_dense` for every pixel of an image, which
 warps whole source images per t and sums windows with separable box filters, in bands of rows
-that stay in the CPU cache (inference; also the NCC refinement of raymvs_cli/ncc_refine.py).
+that stay in the CPU cache (inference; also the NCC refinement of raymvs_cli/ncc_refine.py);
+on the CPU that loop runs in C where it can be compiled (:mod:`.native`), in PyTorch otherwise.
 """
 
 from __future__ import annotations
@@ -35,15 +36,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..geometry import pixel_grid, relative_projection
-from . import compiled
+from . import native
 from .ray_field import mlp
-
-COMPILE_MIN_PIXELS = 1_000_000
-"""Images of at least this many pixels run :func:`ncc_profile_dense` with a compiled kernel by
-default (:mod:`.compiled`, ``RAYMVS_COMPILE=auto``, where a compiler is found): at 1600x1200 the
-kernel saves ~1.5-1.9 s per view against ~10 s of compilation the first time on a machine and
-~3-5 s per process after; at 640x512 ~0.3 s per view against ~14 s / ~4 s, a gain only for runs
-of dozens of views (``RAYMVS_COMPILE=1``; benchmarks/RESULTS.md, session 27)."""
 
 BAND_ROWS = 64
 """Rows of the reference image scored at a time by :func:`ncc_profile_dense`: one band's warps
@@ -157,7 +151,7 @@ def ncc_profile_dense(
             ones do not depend on it).
         samples: n, the depths tried; radius, top, min_std: window radius, sources averaged,
             flattest reference window scored.
-        scores_out: optional (n, H, W) float32 tensor to write the scores into.
+        scores_out: optional (n, H, W) contiguous float32 tensor to write the scores into.
     Returns: scores (n, H, W) float32 at t = linspace(-1, 1, n), and the reference windows'
     standard deviation (H, W) (:func:`mask_flat` sets the flat windows' scores to -1).
     """
@@ -183,21 +177,14 @@ def ncc_profile_dense(
         scores = torch.full((samples, H, W), -1.0, device=dev)
     else:
         scores = scores_out.fill_(-1.0)
-    fused = compiled.kernel(
-        _offset_scores,
-        dev,
-        pays=H * W >= COMPILE_MIN_PIXELS,
-        label=f"the NCC search of {W}x{H} images with {S} source(s)",
-    )
     inputs = (src, ref, rays, b, depth, span, valid, inv_count, mean_r, std_r)
-    if fused is not None:
-        try:
-            _profile_in_fixed_bands(fused, scores, *inputs, offsets, r, top, min_var)
-        except Exception as error:  # no working compiler: the eager loop
-            compiled.failed(_offset_scores, error)
-            fused = None
-            scores.fill_(-1.0)
-    if fused is None:
+    lib = native.library(dev)
+    if lib is not None:  # the same loop in C (native.py)
+        native.ncc_profile(
+            lib, scores, ref[0, 0], src[:, 0], rays, b.reshape(S, 3), depth, span, valid,
+            inv_count, mean_r, std_r, offsets, r, top, min_var, BAND_ROWS,
+        )  # fmt: skip
+    else:
         _profile_in_cropped_bands(scores, *inputs, offsets, r, top, min_var)
     scores.masked_fill_(~valid.unsqueeze(0), -1.0)
     return scores, std_r
@@ -222,7 +209,7 @@ def _profile_in_cropped_bands(
 ) -> None:
     """:func:`ncc_profile_dense`'s band loop in eager PyTorch: each band cropped to the columns
     of its pixels to score, every depth offset's arithmetic into buffers allocated once per band
-    (the same numbers as :func:`_offset_scores`, to float rounding)."""
+    (the numbers of ``kernels/ncc_search.c``, to float rounding)."""
     S = src.shape[0]
     H, W = depth.shape
     dev = depth.device
@@ -270,91 +257,6 @@ def _profile_in_cropped_bands(
             seen = (g[..., 0].abs() <= 1) & (g[..., 1].abs() <= 1) & (z[:, iy, ix] > 0)
             ncc = torch.where(seen & (var_w > min_var), ncc, -1.0)
             scores[k, y0:y1, x0:x1] = _mean_of_best(ncc, top)
-
-
-def _offset_scores(
-    q0: torch.Tensor,
-    dq: torch.Tensor,
-    t: torch.Tensor,
-    src: torch.Tensor,
-    ref: torch.Tensor,
-    inside: torch.Tensor,
-    inv_count: torch.Tensor,
-    mean_r: torch.Tensor,
-    std_r: torch.Tensor,
-    radius: int,
-    top: int,
-    min_var: float,
-) -> torch.Tensor:
-    """The scores at one depth offset t of a band of rows, as :func:`ncc_profile_dense`'s eager
-    loop computes them, written as one function of tensors for :mod:`.compiled` to fuse.
-
-    Args: over the band's pixels with a halo of r = ``radius`` on every side (h = rows + 2r,
-        w = columns + 2r): q0, dq (S, 3, h, w) the projections at the window depth and their
-        change per unit t (grid_sample's coordinates folded in); t a 0-dim tensor; src
-        (S, 1, H, W) the source images; ref (1, 1, h, w) the reference; inside (h, w) 1 on
-        image pixels, 0 on the halo outside the image. Over the band's pixels (rows, columns):
-        inv_count, mean_r, std_r. radius, top, min_var as in the eager loop.
-    Returns: (rows, columns) the mean of the ``top`` best sources' NCC (-1: not comparable).
-    """
-    r = radius
-    q = q0 + dq * t
-    z = q[:, 2]
-    grid = (q[:, :2] / z.clamp(min=1e-6).unsqueeze(1) - 1).permute(0, 2, 3, 1)
-    warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-    warped = warped * inside
-    x = torch.cat([warped, warped * warped, warped * ref], 1)  # (S, 3, h, w)
-    rows, cols = x.shape[-2] - 2 * r, x.shape[-1] - 2 * r
-    stats = _window_sums(x, r, slice(0, rows), slice(0, cols)) * inv_count
-    mean_w = stats[:, 0]
-    var_w = (stats[:, 1] - mean_w * mean_w).clamp(min=0)
-    ncc = (stats[:, 2] - mean_w * mean_r) / (std_r * var_w.sqrt()).clamp(min=1e-6)
-    g = grid[:, r : r + rows, r : r + cols]
-    seen = (g[..., 0].abs() <= 1) & (g[..., 1].abs() <= 1) & (z[:, r : r + rows, r : r + cols] > 0)
-    return _mean_of_best(torch.where(seen & (var_w > min_var), ncc, -1.0), top)
-
-
-def _profile_in_fixed_bands(
-    fused,
-    scores,
-    src,
-    ref,
-    rays,
-    b,
-    depth,
-    span,
-    valid,
-    inv_count,
-    mean_r,
-    std_r,
-    offsets,
-    r,
-    top,
-    min_var,
-) -> None:
-    """:func:`ncc_profile_dense`'s band loop with the compiled :func:`_offset_scores`: every band
-    the same shape (whole rows, the image padded below to a multiple of :data:`BAND_ROWS`), so
-    that one compilation serves every band of the image, and of every image of its width."""
-    H, W = depth.shape
-    band = BAND_ROWS
-    extra = -H % band  # rows below the image, so that the last band is as tall as the others
-    pad = (r, r, r, r + extra)
-    q0_all = F.pad(rays * depth + b, pad, mode="replicate")  # halo values: masked by inside
-    dq_all = F.pad(rays * span, pad, mode="replicate")
-    ref_all = F.pad(ref, pad)
-    inside_all = F.pad(torch.ones(H, W, device=depth.device), pad)
-    inner = [F.pad(m, (0, 0, 0, extra), value=1.0) for m in (inv_count, mean_r, std_r)]
-    for y0 in range(0, H, band):
-        y1 = min(H, y0 + band)
-        if not bool(valid[y0:y1].any()):
-            continue
-        halo = slice(y0, y0 + band + 2 * r)  # the band's rows in the padded images
-        q0, dq = q0_all[..., halo, :].contiguous(), dq_all[..., halo, :].contiguous()
-        box_ref, inside = ref_all[..., halo, :].contiguous(), inside_all[halo].contiguous()
-        inv, mr, sr = (m[y0 : y0 + band].contiguous() for m in inner)
-        for k in range(len(offsets)):
-            out = fused(q0, dq, offsets[k], src, box_ref, inside, inv, mr, sr, r, top, min_var)
-            scores[k, y0:y1] = out[: y1 - y0]
 
 
 def ncc_profile_rays(
