@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 from _planes import look_at
-from test_ncc_refine import H, W
+from test_ncc_refine import H, W, scene
 from test_photo_search import RADIUS, N, plane_inputs
 
 from raymvs_cli.inference import inference_layout
@@ -17,6 +17,7 @@ from raymvs_cli.models import native
 from raymvs_cli.models.config import ModelConfig
 from raymvs_cli.models.cost_volume import CostVolume, depth_hypotheses
 from raymvs_cli.models.photo_search import ncc_profile_dense
+from raymvs_cli.models.ray_ncc import grey_images, ray_ncc
 from raymvs_cli.models.raymvsnet import RayMVSNet
 
 needs_compiler = pytest.mark.skipif(native.find_compiler() is None, reason="no C compiler")
@@ -62,6 +63,40 @@ def test_the_native_ncc_search_equals_the_pytorch_one(monkeypatch, valid, top, s
     torch.testing.assert_close(fast, eager, rtol=0, atol=1e-4)
     assert (fast[:, mask] > -1).float().mean() > 0.5  # most scored, not all -1
     assert not torch.equal(fast, eager) or sources == 2  # it did run another code path
+
+
+@needs_compiler
+@pytest.mark.parametrize("top, sources", [(2, 2), (2, 4), (1, 3)])
+def test_the_native_ray_ncc_equals_the_pytorch_one(monkeypatch, top, sources):
+    images, Ks, T, gt = scene()
+    grey = grey_images(images)
+    picks = [1 + i % 2 for i in range(sources - 2)]  # extra sources: the real ones with noise
+    noise = 0.05 * torch.randn(grey[picks].shape, generator=torch.Generator().manual_seed(1))
+    grey, Ks, T = (
+        torch.cat([grey, grey[picks] + noise]),
+        torch.cat([Ks, Ks[picks]]),
+        T[[0, 1, 2] + picks],
+    )
+    g = torch.Generator().manual_seed(0)
+    R = 400
+    uv = torch.rand(2, R, 2, generator=g) * torch.tensor([W + 4.0, H + 4.0]) - 2  # fractional,
+    d = gt[uv[..., 1].long().clamp(0, H - 1), uv[..., 0].long().clamp(0, W - 1)]  # some outside
+    depths = d[:, None] * torch.linspace(0.8, 1.2, 7)[None, :, None]  # (2, 7, R)
+    depths[1, 0, :5] = -3.0  # behind the sources
+    args = (grey.expand(2, *grey.shape), Ks.expand(2, *Ks.shape), T.expand(2, *T.shape), uv, depths)
+    monkeypatch.setenv("RAYMVS_COMPILE", "0")
+    eager = ray_ncc(*args, radius=2, top=top)
+    monkeypatch.setenv("RAYMVS_COMPILE", "1")
+    with torch.no_grad():
+        fast = ray_ncc(*args, radius=2, top=top)
+    assert fast.shape == eager.shape == (2, 7, R)
+    torch.testing.assert_close(fast, eager, rtol=0, atol=1e-4)
+    assert (fast[1, 0, :5] == -1).all()
+    assert 0.05 < (eager == -1).float().mean() < 0.9  # both: windows seen and not seen
+    # with gradients through the depths (training), the PyTorch code runs
+    grad_depths = depths.clone().requires_grad_()
+    ray_ncc(*args[:4], grad_depths, radius=2, top=top).sum().backward()
+    assert grad_depths.grad is not None
 
 
 def volume_inputs(B: int = 2, V: int = 4, C: int = 16, h: int = 20, w: int = 24):

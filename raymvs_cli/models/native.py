@@ -58,7 +58,7 @@ FLAGS = (
 )
 """How the kernels are compiled: for this machine's CPU (the cache is keyed on it)."""
 
-SOURCES = ("cost_volume.c", "ncc_search.c")
+SOURCES = ("cost_volume.c", "ncc_search.c", "ray_ncc.c")
 """The kernels' sources, in ``raymvs_cli/models/kernels/``."""
 
 _lock = threading.Lock()
@@ -154,6 +154,8 @@ def _load() -> ctypes.CDLL:
     lib.raymvs_cost_volume.restype = i
     lib.raymvs_ncc_profile.argtypes = [p] * 11 + [i, p] + [i] * 5 + [f, i, i]
     lib.raymvs_ncc_profile.restype = i
+    lib.raymvs_ray_ncc.argtypes = [p] * 8 + [i] * 11 + [f, i]
+    lib.raymvs_ray_ncc.restype = i
     return lib
 
 
@@ -261,6 +263,42 @@ def ncc_profile(
         S, H, W, radius, top, min_var, band_rows, torch.get_num_threads(),
     )  # fmt: skip
     _check(rc, "NCC search")
+
+
+def ray_ncc(
+    lib: ctypes.CDLL,
+    src: torch.Tensor,
+    A: torch.Tensor,
+    b: torch.Tensor,
+    pix: torch.Tensor,
+    depths: torch.Tensor,
+    ref: torch.Tensor,
+    ref_std: torch.Tensor,
+    corners: list[int],
+    top: int,
+    min_std: float,
+) -> torch.Tensor:
+    """The ray samples' NCC of one reference (``kernels/ray_ncc.c``).
+
+    Args: src (S, H, W) grey sources; A (S, 3, 3), b (S, 3): a reference pixel p at depth d
+        lands at A p d + b in source s (homogeneous, grid_sample's coordinates); pix (R, P, 2)
+        each ray's window pixels; depths (K, R); ref (R, P) the reference windows' grey levels
+        minus their mean, ref_std (R,) their standard deviation; corners: the 4 window pixels
+        whose projections decide whether a source sees the window; top, min_std as in
+        ``ray_ncc.ray_ncc``.
+    Returns: (K, R) float32 scores.
+    """
+    S, H, W = src.shape
+    R, P, _ = pix.shape
+    K = depths.shape[0]
+    flat = [x.float().contiguous() for x in (src, A, b, pix, depths, ref, ref_std)]
+    out = torch.empty(K, R)
+    rc = lib.raymvs_ray_ncc(
+        *map(_ptr, flat), _ptr(out), S, H, W, K, R, P, *corners, top, min_std,
+        torch.get_num_threads(),
+    )  # fmt: skip
+    _check(rc, "ray NCC")
+    return out
 
 
 class NativeCostVolume(CostVolume):

@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from ..geometry import relative_projection
+from . import native
 
 _LUMA = (0.299, 0.587, 0.114)
 
@@ -119,10 +120,35 @@ def ray_ncc(
     # the window's corners: q_z is affine over the window and the window's image is the convex
     # hull of its corners' images, so the window is seen whole where its corners are
     corners = torch.tensor([0, n - 1, P - n, P - 1], device=uv.device)
-    scores = []
+    projections = []  # (A, b) of each source, grid_sample's coordinates folded in
     for s in range(1, V):
         A, b = relative_projection(Kd[:, 0], Td[:, 0], Kd[:, s], Td[:, s])
-        A, b = (to_grid @ A).float(), (b @ to_grid.T).float()
+        projections.append(((to_grid @ A).float(), (b @ to_grid.T).float()))
+    lib = native.library(uv.device)
+    if lib is not None and not (torch.is_grad_enabled() and depths.requires_grad):
+        A, b = (
+            torch.stack(x, 1) for x in zip(*projections, strict=True)
+        )  # (B, S, 3, 3), (B, S, 3)
+        return torch.stack(
+            [
+                native.ray_ncc(
+                    lib,
+                    g[i, 1:, 0],
+                    A[i],
+                    b[i],
+                    pix[i],
+                    depths[i],
+                    ref[i],
+                    ref_std[i],
+                    corners.tolist(),
+                    top,
+                    min_std,
+                )  # fmt: skip
+                for i in range(B)
+            ]
+        )
+    scores = []
+    for s, (A, b) in enumerate(projections, 1):
         rays = hom @ A.transpose(1, 2)[:, None]  # (B, R, P, 3) per unit depth
         q = rays[:, None] * d + b[:, None, None, None]  # (B, K, R, P, 3) at depth d
         grid = q[..., :2] / q[..., 2:].clamp(min=1e-6)
