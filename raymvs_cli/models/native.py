@@ -1,17 +1,19 @@
 """Native CPU kernels for the depth stage's gather-bound loops (a speed trick for inference, not
 another function).
 
-Two steps of a view's depth spend most of their time reading pixels at computed positions: the
-coarse stage's cost volume (every source's features at 96 planes' homographies) and the NCC
-search (every source's grey levels at every pixel's depth offsets, then window sums). In eager
-PyTorch each is a chain of whole-tensor operations, one pass over memory per operation. The C
-loops in ``kernels/`` do the same arithmetic (no fused multiply-adds; the window sums added in
-the same order) a few rows or planes at a time, in the CPU's cache: the cost volume of a
-640x512 view ~5x faster, the NCC search ~3x (benchmarks/RESULTS.md, session 28). The numbers
-are the eager code's to float rounding.
+Three steps of a view's depth spend most of their time reading pixels at computed positions:
+the coarse stage's cost volume (every source's features at 96 planes' homographies), the NCC
+refinement's search (every source's grey levels at every pixel's depth offsets, then window
+sums) and the NCC of the ray stage's samples (a window per sample and source). In eager PyTorch
+each is a chain of whole-tensor operations, one pass over memory per operation. The C loops in
+``kernels/`` do the same arithmetic (no fused multiply-adds; sums added in the same order) a
+few rows, planes or rays at a time, in the CPU's cache, on threads of their own that do not
+spin: at 640x512 the cost volume ~5x faster, the NCC search ~3x, the ray samples' NCC ~4x, a
+whole view ~1.5x (benchmarks/RESULTS.md, session 28). The numbers are the PyTorch code's to
+float rounding.
 
 The kernels are compiled once per machine with the C compiler found (``$CC``, ``cc``, ``gcc``
-or ``clang``; about a second) into ``~/.cache/raymvs/native`` (or ``$XDG_CACHE_HOME/raymvs/
+or ``clang``; about a second, logged) into ``~/.cache/raymvs/native`` (or ``$XDG_CACHE_HOME/raymvs/
 native``), and loaded from there by every later run. Without a compiler, or if compiling fails,
 the eager code runs (one warning, the same results to float rounding).
 
