@@ -63,6 +63,9 @@ FLAGS = (
 SOURCES = ("cost_volume.c", "ncc_search.c", "ray_ncc.c")
 """The kernels' sources, in ``raymvs_cli/models/kernels/``."""
 
+HEADERS = ("grid_sample.h",)
+"""What they include from there (part of the cache key)."""
+
 _lock = threading.Lock()
 _state: dict[str, object] = {}
 """This process's library (``"lib"``), or the reason it is unavailable (``"failed"``)."""
@@ -131,7 +134,7 @@ def _load() -> ctypes.CDLL:
     key = hashlib.sha256()
     for part in (compiler, *FLAGS, platform.machine(), _cpu_flags()):
         key.update(part.encode() + b"\0")
-    for src in sources:
+    for src in sources + [kernels / name for name in HEADERS]:
         key.update(src.read_bytes())
     target = cache_dir() / f"raymvs_kernels_{key.hexdigest()[:20]}.so"
     if not target.exists():

@@ -11,11 +11,10 @@
    sums and scores in the CPU's cache, in one pass per band and offset instead of a pass over
    memory per tensor operation. Threads take bands in turn. Returns 0, -1 on bad arguments,
    -2 when memory runs out. */
-#include <math.h>
 #include <pthread.h>
 #include <stdint.h>
-#include <stdlib.h>
-#include <string.h>
+
+#include "grid_sample.h"
 
 typedef struct {
     const float *ref, *src, *rays, *b, *depth, *span, *inv_count, *mean_r, *std_r, *offsets;
@@ -28,16 +27,12 @@ typedef struct {
 } ncc_job_t;
 
 /* One row of a band warped into a source at depth offset t: the source's grey level there
-   (bilinear, zeros outside, as grid_sample with align_corners), its square, its product with
-   the reference; seen: whether the point projects inside the source, in front of it. The source
-   image is zero-padded by 2 pixels (img points at its first image pixel), so the four corners
-   are read without branches. */
+   (grid_sample.h), its square, its product with the reference; seen: whether the point
+   projects inside the source, in front of it. */
 static void warp_row(const ncc_job_t *j, const float *img, const float *rx, const float *ry,
                      const float *rz, float bx, float by, float bz, size_t row, int w, float t,
                      float *o0, float *o1, float *o2, uint8_t *seen) {
-    const int H = j->H, W = j->W, pw = W + 4;
-    const float sx = 0.5f * (W - 1), sy = 0.5f * (H - 1);
-    const float hix = W + 0.5f, hiy = H + 0.5f;
+    const int H = j->H, W = j->W;
     const float *depth = j->depth + row, *span = j->span + row, *ref = j->ref + row;
     for (int x = 0; x < w; x++) {
         const float d = depth[x], sp = span[x];
@@ -46,14 +41,7 @@ static void warp_row(const ncc_job_t *j, const float *img, const float *rx, cons
         const float qz = (rz[x] * d + bz) + (rz[x] * sp) * t;
         const float zc = qz > 1e-6f ? qz : 1e-6f;
         const float gx = qx / zc - 1.0f, gy = qy / zc - 1.0f;
-        float ix = (gx + 1.0f) * sx, iy = (gy + 1.0f) * sy;
-        ix = ix < -1.5f ? -1.5f : (ix > hix ? hix : ix);
-        iy = iy < -1.5f ? -1.5f : (iy > hiy ? hiy : iy);
-        const float fx = floorf(ix), fy = floorf(iy);
-        const int i00 = ((int)fy) * pw + (int)fx;
-        const float ex = ix - fx, ey = iy - fy, cx = fx + 1.0f - ix, cy = fy + 1.0f - iy;
-        const float val = cx * cy * img[i00] + ex * cy * img[i00 + 1] + cx * ey * img[i00 + pw] +
-                          ex * ey * img[i00 + pw + 1];
+        const float val = grid_sample(img, H, W, gx, gy);
         o0[x] = val;
         o1[x] = val * val;
         o2[x] = val * ref[x];
@@ -102,7 +90,7 @@ static void *ncc_worker(void *arg) {
                 const size_t HW = (size_t)H * W;
                 const float *rx = j->rays + (size_t)s * 3 * HW, *ry = rx + HW, *rz = ry + HW;
                 const float bx = j->b[3 * s], by = j->b[3 * s + 1], bz = j->b[3 * s + 2];
-                const float *img = j->src + (size_t)s * (H + 4) * (W + 4) + 2 * (W + 4) + 2;
+                const float *img = padded_image(j->src, s, H, W);
                 float *p0 = pad + (size_t)s * 3 * pplane, *p1 = p0 + pplane, *p2 = p1 + pplane;
                 for (int y = 0; y < h; y++) {
                     const size_t row = (size_t)(ya + y) * W + xa;
@@ -202,13 +190,8 @@ int raymvs_ncc_profile(const float *ref, const float *src, const float *rays, co
     if (S < 1 || S > 64 || band_rows < 1 || radius < 1 || top < 1) return -1;
     if (threads < 1) threads = 1;
     if (threads > 64) threads = 64;
-    const size_t pad_plane = (size_t)(H + 4) * (W + 4);
-    float *padded = calloc((size_t)S * pad_plane, sizeof(float));
+    float *padded = pad_images(src, S, H, W);
     if (!padded) return -2;
-    for (int s = 0; s < S; s++)
-        for (int y = 0; y < H; y++)
-            memcpy(padded + s * pad_plane + (size_t)(y + 2) * (W + 4) + 2,
-                   src + ((size_t)s * H + y) * W, sizeof(float) * W);
     ncc_job_t j = {ref, padded, rays, b, depth, span, inv_count, mean_r, std_r, offsets, valid,
                    scores, S, H, W, radius, top, n, band_rows, (H + band_rows - 1) / band_rows,
                    min_var, 0, 0};

@@ -11,10 +11,9 @@
    The same arithmetic as the PyTorch code (to float rounding: no fused multiply-adds, the
    window's sums added in the same order), one ray at a time in the CPU's cache. Threads take
    blocks of rays in turn. Returns 0, -1 on bad arguments, -2 when memory runs out. */
-#include <math.h>
 #include <pthread.h>
-#include <stdlib.h>
-#include <string.h>
+
+#include "grid_sample.h"
 
 #define MAX_SOURCES 64
 #define MAX_WINDOW 1024
@@ -30,25 +29,11 @@ typedef struct {
     int next; /* the next block of rays to take (shared by the threads) */
 } ray_job_t;
 
-/* bilinear sample of a zero-padded (by 2 pixels) image at grid coordinates (gx, gy) */
-static inline float sample(const float *img, int H, int W, float gx, float gy) {
-    const int pw = W + 4;
-    float ix = (gx + 1.0f) * (0.5f * (W - 1)), iy = (gy + 1.0f) * (0.5f * (H - 1));
-    ix = ix < -1.5f ? -1.5f : (ix > W + 0.5f ? W + 0.5f : ix);
-    iy = iy < -1.5f ? -1.5f : (iy > H + 0.5f ? H + 0.5f : iy);
-    const float fx = floorf(ix), fy = floorf(iy);
-    const int i00 = ((int)fy) * pw + (int)fx;
-    const float ex = ix - fx, ey = iy - fy, cx = fx + 1.0f - ix, cy = fy + 1.0f - iy;
-    return cx * cy * img[i00] + ex * cy * img[i00 + 1] + cx * ey * img[i00 + pw] +
-           ex * ey * img[i00 + pw + 1];
-}
-
 static void *ray_worker(void *arg) {
     ray_job_t *j = (ray_job_t *)arg;
     const int S = j->S, H = j->H, W = j->W, K = j->K, R = j->R, P = j->P;
     float rays[3 * MAX_WINDOW], vals[MAX_WINDOW], gx[MAX_WINDOW], gy[MAX_WINDOW];
     float scores[MAX_SOURCES];
-    const size_t plane = (size_t)(H + 4) * (W + 4);
     const float inv_p = 1.0f / (float)P;
     for (;;) {
         const int block = __atomic_fetch_add(&j->next, 1, __ATOMIC_RELAXED);
@@ -62,7 +47,7 @@ static void *ray_worker(void *arg) {
                 const float d = j->depths[(size_t)k * R + r];
                 for (int s = 0; s < S; s++) {
                     const float *A = j->A + 9 * s, *b = j->b + 3 * s;
-                    const float *img = j->src + s * plane + 2 * (W + 4) + 2;
+                    const float *img = padded_image(j->src, s, H, W);
                     /* projections per unit depth (the same at every sample: recomputed, as
                        cheap as a read) and at d */
                     for (int p = 0; p < P; p++) {
@@ -83,7 +68,7 @@ static void *ray_worker(void *arg) {
                         const int p = j->corners[c];
                         inside &= vals[p] > 1e-6f && fabsf(gx[p]) <= 1.0f && fabsf(gy[p]) <= 1.0f;
                     }
-                    for (int p = 0; p < P; p++) vals[p] = sample(img, H, W, gx[p], gy[p]);
+                    for (int p = 0; p < P; p++) vals[p] = grid_sample(img, H, W, gx[p], gy[p]);
                     float sum = 0.0f, sq = 0.0f, cov = 0.0f;
                     for (int p = 0; p < P; p++) sum += vals[p];
                     for (int p = 0; p < P; p++) sq += vals[p] * vals[p];
@@ -124,13 +109,8 @@ int raymvs_ray_ncc(const float *src, const float *A, const float *b, const float
         return -1;
     if (threads < 1) threads = 1;
     if (threads > MAX_THREADS) threads = MAX_THREADS;
-    const size_t plane = (size_t)(H + 4) * (W + 4);
-    float *padded = calloc((size_t)S * plane, sizeof(float));
+    float *padded = pad_images(src, S, H, W);
     if (!padded) return -2;
-    for (int s = 0; s < S; s++)
-        for (int y = 0; y < H; y++)
-            memcpy(padded + s * plane + (size_t)(y + 2) * (W + 4) + 2,
-                   src + ((size_t)s * H + y) * W, sizeof(float) * W);
     ray_job_t j = {padded, A, b, pix, depths, ref, ref_std, out, S, H, W, K, R, P, top,
                    {c0, c1, c2, c3}, min_std, 0};
     pthread_t tid[MAX_THREADS];
