@@ -130,6 +130,9 @@ def test_the_native_cost_volume_equals_the_pytorch_one(monkeypatch):
     assert fast.is_contiguous(memory_format=torch.channels_last_3d)  # the U-Net's layout
     torch.testing.assert_close(fast, reference, rtol=1e-5, atol=1e-5)
     assert (reference > 0).float().mean() > 0.5
+    with torch.no_grad():  # one source
+        one = native.NativeCostVolume()(feats[:, :2], K[:, :2], T[:, :2], hyp)
+        torch.testing.assert_close(one, CostVolume()(feats[:, :2], K[:, :2], T[:, :2], hyp))
     # with gradients (training), and for a reference alone, the PyTorch code runs
     grad_feats = feats.clone().requires_grad_()
     trained = native.NativeCostVolume()(grad_feats, K, T, hyp)
@@ -151,6 +154,39 @@ def test_inference_swaps_in_the_native_cost_volume_only_where_it_runs(monkeypatc
     assert type(model.cost_volume) is native.NativeCostVolume
     assert not list(model.cost_volume.parameters())  # no weights to carry
     assert set(model.state_dict()) == set(RayMVSNet(ModelConfig()).state_dict())
+
+
+@needs_compiler
+def test_the_kernels_give_the_same_numbers_on_any_number_of_threads(monkeypatch):
+    """Each output is computed whole by one thread (a band, a plane, a block of rays), so the
+    results do not depend on how many there are."""
+    monkeypatch.setenv("RAYMVS_COMPILE", "1")
+    feats, K, T, hyp = volume_inputs()
+    images, Ks, Ts, gt = scene()
+    uv = torch.rand(1, 300, 2, generator=torch.Generator().manual_seed(2)) * torch.tensor(
+        [W - 1.0, H - 1.0]
+    )
+    depths = (
+        gt[uv[..., 1].long(), uv[..., 0].long()][:, None] * torch.tensor([0.9, 1.0, 1.1])[:, None]
+    )
+    grey = grey_images(images)[None]
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for n in (1, 3):
+            torch.set_num_threads(n)
+            with torch.no_grad():
+                results.append(
+                    (
+                        native.NativeCostVolume()(feats, K, T, hyp),
+                        profile(torch.ones(H, W, dtype=torch.bool))[0],
+                        ray_ncc(grey, Ks[None], Ts[None], uv, depths),
+                    )
+                )
+    finally:
+        torch.set_num_threads(threads)
+    for one, three in zip(*results, strict=True):
+        assert torch.equal(one, three)
 
 
 def test_without_a_compiler_the_pytorch_code_runs_with_one_warning(monkeypatch, caplog):
