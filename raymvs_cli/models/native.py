@@ -63,7 +63,7 @@ FLAGS = (
 SOURCES = ("cost_volume.c", "ncc_search.c", "ray_ncc.c")
 """The kernels' sources, in ``raymvs_cli/models/kernels/``."""
 
-HEADERS = ("grid_sample.h",)
+HEADERS = ("grid_sample.h", "parallel.h")
 """What they include from there (part of the cache key)."""
 
 _lock = threading.Lock()

@@ -177,7 +177,6 @@ def ncc_profile_dense(
         scores = torch.full((samples, H, W), -1.0, device=dev)
     else:
         scores = scores_out.fill_(-1.0)
-    inputs = (src, ref, rays, b, depth, span, valid, inv_count, mean_r, std_r)
     lib = native.library(dev)
     if lib is not None:  # the same loop in C (native.py)
         native.ncc_profile(
@@ -185,7 +184,10 @@ def ncc_profile_dense(
             inv_count, mean_r, std_r, offsets, r, top, min_var, BAND_ROWS,
         )  # fmt: skip
     else:
-        _profile_in_cropped_bands(scores, *inputs, offsets, r, top, min_var)
+        _profile_in_cropped_bands(
+            scores, src, ref, rays, b, depth, span, valid, inv_count, mean_r, std_r,
+            offsets, r, top, min_var,
+        )  # fmt: skip
     scores.masked_fill_(~valid.unsqueeze(0), -1.0)
     return scores, std_r
 

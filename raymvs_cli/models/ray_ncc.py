@@ -126,24 +126,14 @@ def ray_ncc(
         projections.append(((to_grid @ A).float(), (b @ to_grid.T).float()))
     lib = native.library(uv.device)
     if lib is not None and not (torch.is_grad_enabled() and depths.requires_grad):
-        A, b = (
-            torch.stack(x, 1) for x in zip(*projections, strict=True)
-        )  # (B, S, 3, 3), (B, S, 3)
+        # (B, S, 3, 3), (B, S, 3)
+        A, b = (torch.stack(x, 1) for x in zip(*projections, strict=True))
+        args = (corners.tolist(), top, min_std)
         return torch.stack(
             [
                 native.ray_ncc(
-                    lib,
-                    g[i, 1:, 0],
-                    A[i],
-                    b[i],
-                    pix[i],
-                    depths[i],
-                    ref[i],
-                    ref_std[i],
-                    corners.tolist(),
-                    top,
-                    min_std,
-                )  # fmt: skip
+                    lib, g[i, 1:, 0], A[i], b[i], pix[i], depths[i], ref[i], ref_std[i], *args
+                )
                 for i in range(B)
             ]
         )

@@ -11,11 +11,11 @@
    convolutions take on the CPU. Threads take planes in turn. Returns 0, or -1 on bad
    arguments. */
 #include <math.h>
-#include <pthread.h>
 #include <stddef.h>
 
+#include "parallel.h"
+
 #define MAX_CHANNELS 256
-#define MAX_THREADS 256
 
 typedef struct {
     const float *ref, *src, *A, *b, *planes;
@@ -30,7 +30,7 @@ static void *volume_worker(void *arg) {
     const float umax = ws - 0.5f, vmax = hs - 0.5f;
     float sum[MAX_CHANNELS], sq[MAX_CHANNELS];
     for (;;) {
-        const int d = __atomic_fetch_add(&j->next, 1, __ATOMIC_RELAXED);
+        const int d = take_piece(&j->next);
         if (d >= j->D) break;
         const float depth = j->planes[d];
         for (int y = 0; y < h; y++) {
@@ -82,14 +82,7 @@ int raymvs_cost_volume(const float *ref, const float *src, const float *A, const
                        const float *planes, float *out, int S, int C, int D, int h, int w,
                        int hs, int ws, int threads) {
     if (C < 1 || C > MAX_CHANNELS || S < 0 || D < 1 || h < 1 || w < 1) return -1;
-    if (threads < 1) threads = 1;
-    if (threads > MAX_THREADS) threads = MAX_THREADS;
     volume_job_t j = {ref, src, A, b, planes, out, S, C, D, h, w, hs, ws, 0};
-    pthread_t tid[MAX_THREADS];
-    int started = 1;
-    for (int t = 1; t < threads; t++, started++)
-        if (pthread_create(&tid[t], 0, volume_worker, &j)) break;
-    volume_worker(&j);
-    for (int t = 1; t < started; t++) pthread_join(tid[t], 0);
+    run_workers(volume_worker, &j, threads);
     return 0;
 }

@@ -11,10 +11,10 @@
    sums and scores in the CPU's cache, in one pass per band and offset instead of a pass over
    memory per tensor operation. Threads take bands in turn. Returns 0, -1 on bad arguments,
    -2 when memory runs out. */
-#include <pthread.h>
 #include <stdint.h>
 
 #include "grid_sample.h"
+#include "parallel.h"
 
 typedef struct {
     const float *ref, *src, *rays, *b, *depth, *span, *inv_count, *mean_r, *std_r, *offsets;
@@ -65,7 +65,7 @@ static void *ncc_worker(void *arg) {
         return 0;
     }
     for (;;) {
-        const int band = __atomic_fetch_add(&j->next, 1, __ATOMIC_RELAXED);
+        const int band = take_piece(&j->next);
         if (band >= j->nbands) break;
         const int y0 = band * R, y1 = y0 + R < H ? y0 + R : H;
         int x0 = W, x1 = -1;  /* the columns of the band's pixels to score */
@@ -188,19 +188,12 @@ int raymvs_ncc_profile(const float *ref, const float *src, const float *rays, co
                 const float *offsets, int n, float *scores, int S, int H, int W, int radius,
                 int top, float min_var, int band_rows, int threads) {
     if (S < 1 || S > 64 || band_rows < 1 || radius < 1 || top < 1) return -1;
-    if (threads < 1) threads = 1;
-    if (threads > 64) threads = 64;
     float *padded = pad_images(src, S, H, W);
     if (!padded) return -2;
     ncc_job_t j = {ref, padded, rays, b, depth, span, inv_count, mean_r, std_r, offsets, valid,
                    scores, S, H, W, radius, top, n, band_rows, (H + band_rows - 1) / band_rows,
                    min_var, 0, 0};
-    pthread_t tid[64];
-    int started = 1;
-    for (int t = 1; t < threads; t++, started++)
-        if (pthread_create(&tid[t], 0, ncc_worker, &j)) break;
-    ncc_worker(&j);
-    for (int t = 1; t < started; t++) pthread_join(tid[t], 0);
+    run_workers(ncc_worker, &j, threads);
     free(padded);
     return j.failed ? -2 : 0;
 }

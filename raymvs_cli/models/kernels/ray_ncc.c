@@ -11,13 +11,12 @@
    The same arithmetic as the PyTorch code (to float rounding: no fused multiply-adds, the
    window's sums added in the same order), one ray at a time in the CPU's cache. Threads take
    blocks of rays in turn. Returns 0, -1 on bad arguments, -2 when memory runs out. */
-#include <pthread.h>
 
 #include "grid_sample.h"
+#include "parallel.h"
 
 #define MAX_SOURCES 64
 #define MAX_WINDOW 1024
-#define MAX_THREADS 256
 #define RAYS_PER_BLOCK 64
 
 typedef struct {
@@ -36,7 +35,7 @@ static void *ray_worker(void *arg) {
     float scores[MAX_SOURCES];
     const float inv_p = 1.0f / (float)P;
     for (;;) {
-        const int block = __atomic_fetch_add(&j->next, 1, __ATOMIC_RELAXED);
+        const int block = take_piece(&j->next);
         const int r0 = block * RAYS_PER_BLOCK;
         if (r0 >= R) break;
         const int r1 = r0 + RAYS_PER_BLOCK < R ? r0 + RAYS_PER_BLOCK : R;
@@ -107,18 +106,11 @@ int raymvs_ray_ncc(const float *src, const float *A, const float *b, const float
                    int top, float min_std, int threads) {
     if (S < 1 || S > MAX_SOURCES || P < 1 || P > MAX_WINDOW || top < 1 || H < 1 || W < 1)
         return -1;
-    if (threads < 1) threads = 1;
-    if (threads > MAX_THREADS) threads = MAX_THREADS;
     float *padded = pad_images(src, S, H, W);
     if (!padded) return -2;
     ray_job_t j = {padded, A, b, pix, depths, ref, ref_std, out, S, H, W, K, R, P, top,
                    {c0, c1, c2, c3}, min_std, 0};
-    pthread_t tid[MAX_THREADS];
-    int started = 1;
-    for (int t = 1; t < threads; t++, started++)
-        if (pthread_create(&tid[t], 0, ray_worker, &j)) break;
-    ray_worker(&j);
-    for (int t = 1; t < started; t++) pthread_join(tid[t], 0);
+    run_workers(ray_worker, &j, threads);
     free(padded);
     return 0;
 }
