@@ -37,15 +37,15 @@ import numpy as np
 import torch
 
 from raymvs_cli.config import preset
-from raymvs_cli.depth_range import with_depth_ranges
-from raymvs_cli.executors import LocalExecutor, ViewWork, supplied_predictor
-from raymvs_cli.fusion import fuse_views
+from raymvs_cli.core.sparse import SparsePoints
+from raymvs_cli.core.types import View
 from raymvs_cli.io.images import write_image
 from raymvs_cli.io.mvsnet import write_pair
+from raymvs_cli.mvs.depth_range import with_depth_ranges
+from raymvs_cli.mvs.executors import LocalExecutor, ViewWork, supplied_predictor
+from raymvs_cli.mvs.fusion import fuse_views
+from raymvs_cli.mvs.view_selection import select_views
 from raymvs_cli.pipeline import PreparedViews, views_to_json
-from raymvs_cli.sparse import SparsePoints
-from raymvs_cli.types import View
-from raymvs_cli.view_selection import select_views
 
 FACADE_Y = 5.0  # the facade is the plane y = 5; cameras on the x axis look along +y
 

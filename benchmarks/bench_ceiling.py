@@ -55,11 +55,11 @@ def view_rays(
     """Per reference view: {mode: {"centre", "final", "sdf": |error| mm, "interval": mm}}."""
     import torch
 
-    from raymvs_cli.depth import load_image
     from raymvs_cli.io.pfm import read_pfm
     from raymvs_cli.io.scene import load_mvsnet_scene
     from raymvs_cli.models.cost_volume import hypothesis_interval
-    from raymvs_cli.models.feature_cache import extract_per_view
+    from raymvs_cli.mvs.depth import load_image
+    from raymvs_cli.mvs.feature_cache import extract_per_view
 
     scene = load_mvsnet_scene(scene_dir)
     n = len(scene.views)

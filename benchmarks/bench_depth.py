@@ -177,7 +177,7 @@ def staged_forward(model, images, K, cam_from_world, depth_min, depth_max, ray_c
     (B, V, 4, 4), depth_min / depth_max (B,)).
     Returns: (depth (B, H, W), {"features", "coarse", "ray"} seconds).
     """
-    from raymvs_cli.models.sparse_rays import predict_full_image
+    from raymvs_cli.mvs.sparse_rays import predict_full_image
 
     spent = {"features": 0.0, "coarse": 0.0}
     model.extract_features = timed(spent, "features", model.extract_features)
@@ -223,7 +223,7 @@ def measure_size(
     import torch
 
     from raymvs_cli.models.cost_volume import hypothesis_interval
-    from raymvs_cli.models.sparse_rays import predict_full_image
+    from raymvs_cli.mvs.sparse_rays import predict_full_image
 
     set_threads(threads)
     DEVICE["type"] = torch.device(device).type
@@ -319,8 +319,8 @@ def scene_inputs(scene_dir: Path, ref: int, views: int, width: int, height: int)
     """Reference ``ref`` of an MVSNet-layout scene and its best ``views - 1`` sources (pair.txt),
     photos resized to width x height: (images (V, H, W, 3) uint8, K (V, 3, 3),
     cam_from_world (V, 4, 4), (depth_min, depth_max))."""
-    from raymvs_cli.depth import load_image
     from raymvs_cli.io.scene import load_mvsnet_scene
+    from raymvs_cli.mvs.depth import load_image
 
     scene = load_mvsnet_scene(scene_dir)
     if not 0 <= ref < len(scene.views):
@@ -337,7 +337,7 @@ def staged_predict(model, images, K, cam_from_world, depth_min, depth_max, optio
     """``inference.predict_depth`` with ``options``, timed by stage (the model's
     ``extract_features`` / ``coarse_stage`` / ``ray_stage`` and ``inference.ncc_refine`` where
     they run; "other" is the rest). Returns (result maps, seconds per stage)."""
-    import raymvs_cli.inference as inference
+    import raymvs_cli.mvs.inference as inference
 
     spent = {"features": 0.0, "coarse": 0.0, "ray": 0.0, "ncc": 0.0}
     model.extract_features = timed(spent, "features", model.extract_features)
@@ -370,7 +370,7 @@ def measure_preset(args: argparse.Namespace, width: int, height: int) -> dict[st
     model, weights_info = load_model(args.weights, args.device)
     # the model reconstruct's predictor runs (pipeline.model_predictor): batch norms folded,
     # where the revision under test has that (an older one in an A/B run does not)
-    import raymvs_cli.inference as inference
+    import raymvs_cli.mvs.inference as inference
 
     if hasattr(inference, "fold_batch_norms"):
         model = inference.fold_batch_norms(model)

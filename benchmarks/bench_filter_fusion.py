@@ -14,10 +14,10 @@ import numpy as np
 import torch
 
 from raymvs_cli.config import preset
-from raymvs_cli.filtering import filter_view
-from raymvs_cli.fusion import depth_to_points
+from raymvs_cli.core.types import View
+from raymvs_cli.mvs.filtering import filter_view
+from raymvs_cli.mvs.fusion import depth_to_points
 from raymvs_cli.synthetic.cameras import look_at as synth_look_at
-from raymvs_cli.types import View
 
 W, H = 640, 512
 

@@ -176,8 +176,8 @@ def make_predictor(model, config):
 # ---- the measurement (in a subprocess) ------------------------------------------------------
 def measure(args: argparse.Namespace, scene_dir: Path) -> dict[str, Any]:
     from raymvs_cli.commands._progress import RichProgress
-    from raymvs_cli.console import setup_logging
-    from raymvs_cli.errors import RaymvsError
+    from raymvs_cli.core.console import setup_logging
+    from raymvs_cli.core.errors import RaymvsError
 
     setup_logging(quiet=True)
     set_threads(args.threads)

@@ -13,9 +13,9 @@ scale_range=(1, 1)))`` - seeds the weights never saw (checked against the weight
 metadata), photo textures held out from training, cached under ``benchmarks/_data/scenes/``.
 
 (a) Depth: on ``--ref-views`` reference views per scene (spread over the rig), each with its
-    best ``--depth-views - 1`` GT sources (``pair.txt``), ``raymvs_cli.inference.predict_depth``;
+    best ``--depth-views - 1`` GT sources (``pair.txt``), ``raymvs_cli.mvs.inference.predict_depth``;
     the coarse depth (upsampled 1/4 map), the final ray-field depth (``l``) and the SDF zero
-    crossing are scored with ``raymvs_cli.metrics.depth_metrics`` against the exact GT depth:
+    crossing are scored with ``raymvs_cli.evaluation.metrics.depth_metrics`` against the exact GT depth:
     thresholds 1, 2, 4 mm and 1, 2 coarse depth intervals; pixel-weighted over all views.
 (b) Fused cloud: ``raymvs_cli.pipeline.reconstruct`` twice per scene, with the GT cameras
     (``mvsnet_scene=``) and from the images alone (SfM). The SfM cameras (``work/views.json``)
@@ -142,14 +142,14 @@ def evaluate_depth(
     num_depth: int | None = None,
 ):
     """Per reference view: depth_metrics of the coarse / final / SDF depth (and of the
-    NCC-refined one with ``ncc``, :class:`~raymvs_cli.ncc_refine.NccOptions` fields), and the
+    NCC-refined one with ``ncc``, :class:`~raymvs_cli.mvs.ncc_refine.NccOptions` fields), and the
     time (every pixel refined; ``ray_stride`` > 1 as the presets; planes with
     ``depth_spacing``, ``num_depth`` of them)."""
-    from raymvs_cli.depth import load_image, network_size
-    from raymvs_cli.inference import predict_depth
+    from raymvs_cli.evaluation.metrics import depth_metrics
     from raymvs_cli.io.pfm import read_pfm
     from raymvs_cli.io.scene import load_mvsnet_scene
-    from raymvs_cli.metrics import depth_metrics
+    from raymvs_cli.mvs.depth import load_image, network_size
+    from raymvs_cli.mvs.inference import predict_depth
 
     scene = load_mvsnet_scene(scene_dir)
     n = len(scene.views)
@@ -235,7 +235,7 @@ def evaluate_clouds(
     scores (see the module docstring). With ``conf_thresholds``, the same depth maps are
     filtered and fused again at each confidence threshold (the depth maps and SfM are reused
     from the work folder): ``entry["by_conf_threshold"]``."""
-    from raymvs_cli.errors import RaymvsError
+    from raymvs_cli.core.errors import RaymvsError
     from raymvs_cli.evaluation.align import apply_similarity
     from raymvs_cli.evaluation.cloud import evaluate_cloud, summarize_distances
     from raymvs_cli.io.ply import read_ply
@@ -453,8 +453,8 @@ def mean_clouds(scenes: list[dict], modes: tuple[str, ...] = MODES) -> dict[str,
 
 
 def main() -> None:
-    from raymvs_cli.console import setup_logging
-    from raymvs_cli.metrics import format_depth_table, merge_depth_metrics
+    from raymvs_cli.core.console import setup_logging
+    from raymvs_cli.evaluation.metrics import format_depth_table, merge_depth_metrics
     from raymvs_cli.pipeline import predictor_options
 
     args = parse_args()

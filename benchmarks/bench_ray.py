@@ -52,7 +52,7 @@ def _workers_ready(ray, count: int, config) -> float:
     """Seconds until ``count`` model-holding workers (the shipped weights) are ready."""
     import functools
 
-    from raymvs_cli.distributed import ViewWorker
+    from raymvs_cli.mvs.distributed import ViewWorker
     from raymvs_cli.pipeline import default_predictor, predictor_options
 
     make = functools.partial(default_predictor, None, **predictor_options(config))

@@ -80,7 +80,7 @@ def render(xyz, rgb, normals, views, out_dir: Path) -> None:
     """``front.png`` (``raymvs view``'s viewpoint from the work folder's cameras) and
     ``camera0.png`` (the first camera's)."""
     from raymvs_cli.commands.view import _cameras
-    from raymvs_cli.render import RenderCamera, render_png
+    from raymvs_cli.viz.render import RenderCamera, render_png
 
     centres, ups = _cameras(out_dir / "work")
     render_png(out_dir / "front.png", xyz, rgb, normals, cam_centres=centres, cam_ups=ups)

@@ -221,7 +221,7 @@ class StageClock:
 def measure(args: argparse.Namespace) -> dict[str, Any]:
     """run_sfm on one scene with the options in ``args`` (the child process's work)."""
     from raymvs_cli.config import DepthConfig, SfMConfig
-    from raymvs_cli.sfm import run_sfm
+    from raymvs_cli.sfm.run import run_sfm
 
     # undistorted as reconstruct does: to the depth stage's size
     base = SfMConfig(num_threads=args.threads, undistort_max_size=DepthConfig().max_size)

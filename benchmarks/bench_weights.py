@@ -77,10 +77,10 @@ def evaluate_real(
 ) -> list[dict[str, Any]]:
     """Per reference view: relative depth error at the view's sparse points."""
     from raymvs_cli.config import ViewSelectionConfig
-    from raymvs_cli.depth import load_image
-    from raymvs_cli.inference import predict_depth
     from raymvs_cli.io.scene import load_mvsnet_scene
-    from raymvs_cli.view_selection import prune_sources
+    from raymvs_cli.mvs.depth import load_image
+    from raymvs_cli.mvs.inference import predict_depth
+    from raymvs_cli.mvs.view_selection import prune_sources
 
     scene = load_mvsnet_scene(scene_dir)
     n = len(scene.views)
@@ -175,7 +175,7 @@ def main() -> None:
         raise SystemExit(f"not a scene with sparse/visibility.npy: {', '.join(map(str, missing))}")
     results = []
     from raymvs_cli.config import DepthConfig
-    from raymvs_cli.metrics import merge_depth_metrics
+    from raymvs_cli.evaluation.metrics import merge_depth_metrics
 
     photo = DepthConfig().ncc_options() if args.photo else None
     photo = photo.to_dict() if photo else None

@@ -10,10 +10,10 @@ Python API (see :mod:`raymvs_cli.api`)::
 The names below are imported on first use, so ``import raymvs_cli`` (and ``raymvs --help``)
 stays light: torch, OpenCV and pycolmap load only when a reconstruction needs them. Importing the
 package sets ``GOMP_SPINCOUNT=1000`` unless the user set it or ``OMP_WAIT_POLICY``, or torch is
-already loaded (:mod:`raymvs_cli.threads`: torch's idle threads then sleep after a short spin
+already loaded (:mod:`raymvs_cli.core.threads`: torch's idle threads then sleep after a short spin
 instead of a long one, so raymvs stays fast beside other CPU-bound work), and it raises the C
 allocator's thresholds for handing freed memory back to the kernel unless the user tuned them
-(:mod:`raymvs_cli.memory`: fewer page faults per depth map).
+(:mod:`raymvs_cli.core.memory`: fewer page faults per depth map).
 """
 
 from __future__ import annotations
@@ -21,11 +21,11 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from .memory import keep_freed_memory
-from .threads import short_spin
+from .core.memory import keep_freed_memory
+from .core.threads import short_spin
 
-short_spin()  # before torch loads: see raymvs_cli.threads
-keep_freed_memory()  # freed tensors' pages stay mapped: see raymvs_cli.memory
+short_spin()  # before torch loads: see raymvs_cli.core.threads
+keep_freed_memory()  # freed tensors' pages stay mapped: see raymvs_cli.core.memory
 
 __version__ = "0.1.0"
 
@@ -37,8 +37,8 @@ _LAZY: dict[str, str] = {
     "preset": "raymvs_cli.config",
     "PRESETS": "raymvs_cli.config",
     "RunSummary": "raymvs_cli.pipeline",
-    "RaymvsError": "raymvs_cli.errors",
-    "poisson_mesh": "raymvs_cli.mesh",
+    "RaymvsError": "raymvs_cli.core.errors",
+    "poisson_mesh": "raymvs_cli.mvs.mesh",
 }
 
 __all__ = [
@@ -56,8 +56,8 @@ __all__ = [
 if TYPE_CHECKING:  # for type checkers and IDEs; at run time __getattr__ imports on demand
     from .api import reconstruct, resolve_config
     from .config import PRESETS, ReconstructConfig, preset
-    from .errors import RaymvsError
-    from .mesh import poisson_mesh
+    from .core.errors import RaymvsError
+    from .mvs.mesh import poisson_mesh
     from .pipeline import RunSummary
 
 

@@ -20,8 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from .config import ReconstructConfig, preset
+from .core.progress import ProgressFn, no_progress
 from .pipeline import RunSummary
-from .progress import ProgressFn, no_progress
 
 __all__ = ["reconstruct", "default_work_dir", "resolve_config"]
 
@@ -132,7 +132,7 @@ def reconstruct(
         masks: folder of one mask per photo (as ``--masks``).
         fps, max_frames: with a video as ``images``: frames kept per second, at most so many.
         executor: ``"local"`` (this process) or ``"ray"`` (one task per view on a Ray
-            cluster, the extra ``raymvs[ray]``; see :mod:`raymvs_cli.distributed`).
+            cluster, the extra ``raymvs[ray]``; see :mod:`raymvs_cli.mvs.distributed`).
         ray_address: with ``"ray"``: the cluster (None: ``RAY_ADDRESS``, else a local Ray
             started for the run; a Ray already initialised in this process is used).
         cpus_per_task: with ``"ray"`` on CPUs: CPUs (torch threads) per depth worker.

@@ -4,7 +4,7 @@ Each command lives in ``raymvs_cli/commands/<name>.py`` and exposes a click comm
 ``command``; they are imported lazily so that ``raymvs --help`` stays fast (torch is heavy).
 Errors: a :class:`RaymvsError` (or any other exception) becomes one line on stderr and exit
 status 1; a full disk too. Ctrl-C, SIGTERM and SIGHUP end a command with one line and exit
-status 128 + the signal number, the work kept resumable (:mod:`raymvs_cli.signals`).
+status 128 + the signal number, the work kept resumable (:mod:`raymvs_cli.core.signals`).
 ``--debug`` shows the traceback instead.
 """
 
@@ -18,9 +18,9 @@ import click
 from rich.markup import escape
 
 from . import __version__
-from .console import console, setup_logging
-from .errors import RaymvsError
-from .signals import Interrupted, handle_stop_signals, stop_message
+from .core.console import console, setup_logging
+from .core.errors import RaymvsError
+from .core.signals import Interrupted, handle_stop_signals, stop_message
 
 # command name -> one-line help shown by `raymvs --help` (module raymvs_cli.commands.<name>)
 COMMANDS: dict[str, str] = {

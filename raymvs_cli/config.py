@@ -2,7 +2,7 @@
 
 Every field says what it does and its unit; why a default is what it is, with the measurements,
 is in benchmarks/RESULTS.md. Configs are immutable; derive variants with ``with_overrides`` or
-``with_settings`` (:mod:`raymvs_cli.settings`), which fail loudly on a typo::
+``with_settings`` (:mod:`raymvs_cli.core.settings`), which fail loudly on a typo::
 
     config = preset("default").with_overrides(max_size=1200, num_src=3)
     config = preset("default").with_settings(["max_reproj_error=2"])  # reconstruct --set
@@ -25,9 +25,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+from .core.settings import Settings, parse_setting, parse_value
 from .models.config import DEPTH_SPACINGS
-from .ncc_refine import NCC_FROM, NccOptions
-from .settings import Settings, parse_setting, parse_value
+from .mvs.ncc_refine import NCC_FROM, NccOptions
 
 _CAMERA_MODES = ("auto", "per_image", "per_folder", "single")
 _SAMPLE_MODES = ("nearest", "bilinear")
@@ -82,7 +82,7 @@ class SfMConfig(Settings):
     and on 11 photos of 12 MP it registered all 11 with wrong cameras (benchmarks/RESULTS.md,
     sessions 16 and 17)."""
     guided_matcher: str = "raymvs"
-    """Who runs guided matching: ``raymvs`` (:mod:`raymvs_cli.guided_matching`: COLMAP matches
+    """Who runs guided matching: ``raymvs`` (:mod:`raymvs_cli.sfm.guided_matching`: COLMAP matches
     and verifies the pairs without guidance, then each verified pair is matched again inside
     its epipolar geometry, visiting only the features that agree with it) or ``colmap``
     (COLMAP's own, which scores every feature pair: ~5x the time of the guided step). The same
@@ -258,7 +258,7 @@ class DepthConfig(Settings):
     stage's samples around it, finer; the coarse stage's time grows with them."""
     ncc_refine: bool = True
     """Refine the network's depth by a normalised cross-correlation search along each ray
-    (raymvs_cli/ncc_refine.py): where the photos show texture and agree, the depth moves to the
+    (raymvs_cli/mvs/ncc_refine.py): where the photos show texture and agree, the depth moves to the
     best-matching offset; elsewhere it stays the network's."""
     ncc_from: str = "field"
     """NCC refinement: where it searches. "network": around the network's final depth;

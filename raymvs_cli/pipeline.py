@@ -18,8 +18,8 @@ interrupted run resumes where it stopped. The work folder is meant to be inspect
 
 Cameras come from SfM on the photos, from an existing COLMAP model (``colmap_model``) or from
 an MVSNet scene (``mvsnet_scene``: cams + pair.txt, SfM skipped). ``images_dir`` may be a video
-instead of a folder: its sharpest frames become the photos (:mod:`raymvs_cli.video`), matched
-sequentially. With ``masks_dir`` (:mod:`raymvs_cli.masks`) the masked pixels of each photo get
+instead of a folder: its sharpest frames become the photos (:mod:`raymvs_cli.io.video`), matched
+sequentially. With ``masks_dir`` (:mod:`raymvs_cli.io.masks`) the masked pixels of each photo get
 no SfM features and no depth, so they are never fused.
 """
 
@@ -42,19 +42,19 @@ import cv2
 import numpy as np
 
 from .config import ReconstructConfig
-from .depth import Predictor
-from .depth_range import with_depth_ranges
-from .errors import RaymvsError
-from .executors import EXECUTORS, LocalExecutor, ViewWork, supplied_predictor
-from .fusion import fuse_views
+from .core.errors import RaymvsError
+from .core.progress import ProgressFn, no_progress
+from .core.types import View
 from .io.atomic import atomic_write_text
 from .io.images import IMAGE_EXTENSIONS, list_images
 from .io.lock import folder_lock
+from .io.masks import VIEW_MASKS, check_masks, view_masks_of_photos
 from .io.mvsnet import write_pair
-from .masks import VIEW_MASKS, check_masks, view_masks_of_photos
-from .progress import ProgressFn, no_progress
-from .types import View
-from .view_selection import prune_sources, select_views
+from .mvs.depth import Predictor
+from .mvs.depth_range import with_depth_ranges
+from .mvs.executors import EXECUTORS, LocalExecutor, ViewWork, supplied_predictor
+from .mvs.fusion import fuse_views
+from .mvs.view_selection import prune_sources, select_views
 
 log = logging.getLogger(__name__)
 
@@ -152,9 +152,9 @@ def model_predictor(model: Any, **options: Any) -> Predictor:
     computed once, not once per reference view it serves (as reference or source). The
     predictor runs a copy of the model with its batch norms folded into the convolutions
     (``inference.fold_batch_norms``: the same function, faster)."""
-    from .inference import fold_batch_norms, predict_depth
-    from .models.feature_cache import FeatureCache
-    from .models.native import compile_mode
+    from .mvs.feature_cache import FeatureCache
+    from .mvs.inference import fold_batch_norms, predict_depth
+    from .native.kernels import compile_mode
 
     compile_mode()  # a bad RAYMVS_COMPILE is an error before any work, not at the first view
     return functools.partial(
@@ -236,7 +236,7 @@ def input_masks(
         if folder.is_dir():
             photos = {p.name: p for p in list_images(folder) if p.stem.isdigit()}
     else:
-        from . import sfm
+        from .sfm import run as sfm
 
         if images_dir is None:
             raise RaymvsError("an image folder is needed (or an MVSNet scene)")
@@ -296,7 +296,7 @@ def prepare_views(
         if masks:
             prepared.masks = view_masks_of_photos(scene.views, masks, mask_dir)
     else:
-        from . import sfm
+        from .sfm import run as sfm
 
         if images_dir is None:
             raise RaymvsError("an image folder is needed (or an MVSNet scene)")
@@ -461,10 +461,10 @@ def reconstruct(
         overwrite: recompute cached SfM and depth maps.
         predictor: depth predictor (default: RayMVSNet with ``weights``); see depth.Predictor.
         progress: progress callback.
-        masks_dir: one mask per photo (:mod:`raymvs_cli.masks`): masked pixels get no SfM
+        masks_dir: one mask per photo (:mod:`raymvs_cli.io.masks`): masked pixels get no SfM
             features and no depth, so they are never fused.
-        fps, max_frames: frames taken from a video (:func:`raymvs_cli.video.extract_frames`).
-        executor: where the per-view depth and filter tasks run (:mod:`raymvs_cli.executors`):
+        fps, max_frames: frames taken from a video (:func:`raymvs_cli.io.video.extract_frames`).
+        executor: where the per-view depth and filter tasks run (:mod:`raymvs_cli.mvs.executors`):
             "local" (this process) or "ray" (a Ray cluster, the extra ``raymvs[ray]``; the
             work folder must be on storage every node sees).
         ray_address: with "ray": the cluster to join (None: ``RAY_ADDRESS``, else a Ray
@@ -475,7 +475,7 @@ def reconstruct(
         RaymvsError: bad input (bad masks included), unwritable output or an executor that
             cannot run (checked before the long work).
     """
-    from .video import MIN_FRAMES, check_video, is_video
+    from .io.video import MIN_FRAMES, check_video, is_video
 
     runner = make_executor(executor, ray_address, cpus_per_task)
     out_ply, work_dir = Path(out_ply), Path(work_dir)
@@ -526,7 +526,7 @@ def reconstruct(
 
 
 def make_executor(name: str, ray_address: str | None = None, cpus_per_task: int = 1):
-    """The executor called ``name`` (see :data:`raymvs_cli.executors.EXECUTORS`).
+    """The executor called ``name`` (see :data:`raymvs_cli.mvs.executors.EXECUTORS`).
 
     Raises:
         RaymvsError: an unknown name, or "ray" without Ray installed (the extra's name).
@@ -534,7 +534,7 @@ def make_executor(name: str, ray_address: str | None = None, cpus_per_task: int 
     if name == "local":
         return LocalExecutor()
     if name == "ray":
-        from .distributed import RayExecutor
+        from .mvs.distributed import RayExecutor
 
         return RayExecutor(ray_address, cpus_per_task)
     raise RaymvsError(f"unknown executor {name!r}; expected one of {', '.join(EXECUTORS)}")
@@ -586,7 +586,7 @@ def _reconstruct(
     work_dir.mkdir(parents=True, exist_ok=True)
     sfm_inputs = None
     if video is not None:
-        from .video import extract_frames, frames_identity
+        from .io.video import extract_frames, frames_identity
 
         images_dir = work_dir / "frames"
         with timer("frames"):

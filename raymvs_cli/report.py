@@ -32,8 +32,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .core.types import View
 from .io.images import image_size, read_image, write_image
-from .types import View
 
 log = logging.getLogger(__name__)
 
@@ -201,10 +201,10 @@ def _depth_tiles(work_dir: Path, view: View) -> tuple[np.ndarray | None, np.ndar
     depth = _read_png(depth_dir / f"{view.name}.png")
     conf = _read_png(depth_dir / f"{view.name}_conf.png")
     if depth is None or conf is None:
-        from .depth import confidence_to_rgb
-        from .errors import RaymvsError
+        from .core.errors import RaymvsError
         from .io.pfm import read_pfm
-        from .visualize import colorize_depth
+        from .mvs.depth import confidence_to_rgb
+        from .viz.colormaps import colorize_depth
 
         try:
             if depth is None:
@@ -222,7 +222,7 @@ def _cloud_picture(
     cloud: Mapping[str, np.ndarray] | None, views: Sequence[View], seed: int = 0
 ) -> np.ndarray:
     """The cloud as ``raymvs view --png`` draws it (from the photos' side), CLOUD_W x CLOUD_H."""
-    from .render import auto_camera, render_points
+    from .viz.render import auto_camera, render_points
 
     if cloud is None or len(cloud["xyz"]) == 0:
         return _message_tile(CLOUD_W, CLOUD_H, "no points", BACKGROUND)
@@ -309,7 +309,7 @@ def make_report(
             size = None if view is None else (view.width, view.height)
             picture = read_thumbnail(Path(photo), tw, size)
             if view is not None and view.name in masks:
-                from .masks import read_mask, resize_mask
+                from .io.masks import read_mask, resize_mask
 
                 keep = resize_mask(read_mask(masks[view.name]), *picture.shape[1::-1])
                 picture = np.where(keep[..., None], picture, picture // 4).astype(np.uint8)

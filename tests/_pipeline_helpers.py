@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 from _planes import look_at, plane_depth
 
+from raymvs_cli.core.types import View
 from raymvs_cli.io.images import write_image
 from raymvs_cli.io.scene import write_mvsnet_scene
-from raymvs_cli.types import View
 
 
 class PlanePredictor:

@@ -9,12 +9,12 @@ import pytest
 import torch
 from _planes import look_at
 
-from raymvs_cli.inference import RAY_CHUNK, predict_depth
 from raymvs_cli.models.config import ModelConfig
 from raymvs_cli.models.epipolar_transformer import attention_cf
-from raymvs_cli.models.feature_cache import FeatureCache
 from raymvs_cli.models.raymvsnet import RayMVSNet
-from raymvs_cli.ncc_refine import NccOptions, ncc_refine
+from raymvs_cli.mvs.feature_cache import FeatureCache
+from raymvs_cli.mvs.inference import RAY_CHUNK, predict_depth
+from raymvs_cli.mvs.ncc_refine import NccOptions, ncc_refine
 
 pytestmark = [
     pytest.mark.cuda,

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 
 from raymvs_cli.config import DepthConfig
-from raymvs_cli.depth import infer_view, load_depth, network_size, run_depth
-from raymvs_cli.errors import RaymvsError
+from raymvs_cli.core.errors import RaymvsError
+from raymvs_cli.core.types import View
 from raymvs_cli.io.images import write_image
-from raymvs_cli.types import View
+from raymvs_cli.mvs.depth import infer_view, load_depth, network_size, run_depth
 
 
 def test_network_size():

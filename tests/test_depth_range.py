@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 
 from raymvs_cli.config import DepthRangeConfig
-from raymvs_cli.depth_range import estimate_depth_ranges, robust_depth_range
-from raymvs_cli.errors import RaymvsError
-from raymvs_cli.sparse import SparsePoints
-from raymvs_cli.types import View
+from raymvs_cli.core.errors import RaymvsError
+from raymvs_cli.core.sparse import SparsePoints
+from raymvs_cli.core.types import View
+from raymvs_cli.mvs.depth_range import estimate_depth_ranges, robust_depth_range
 
 K = np.array([[100.0, 0, 49.5], [0, 100.0, 49.5], [0, 0, 1]])
 CFG = DepthRangeConfig()

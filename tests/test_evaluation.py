@@ -10,7 +10,7 @@ from scipy.io import savemat
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from raymvs_cli.errors import RaymvsError
+from raymvs_cli.core.errors import RaymvsError
 from raymvs_cli.evaluation.align import align_cams, apply_similarity, decompose_similarity, umeyama
 from raymvs_cli.evaluation.cloud import evaluate_cloud, median_spacing, min_spacing_filter
 from raymvs_cli.evaluation.depth_eval import error_curve, evaluate_depth_dir, plot_error_curves
@@ -227,8 +227,8 @@ def test_voxel_thin_means():
 
 # ---- depth folders --------------------------------------------------------------------------
 def _depth_scene(root):
+    from raymvs_cli.core.types import View
     from raymvs_cli.io.scene import write_mvsnet_scene
-    from raymvs_cli.types import View
 
     K = np.array([[10.0, 0, 3.5], [0, 10.0, 2.5], [0, 0, 1]])
     views = [

@@ -6,8 +6,8 @@ import torch
 from _planes import look_at, plane_depth, project
 
 from raymvs_cli.config import FilterConfig, preset
-from raymvs_cli.filtering import filter_depth, filter_view, reproject_source
-from raymvs_cli.types import View
+from raymvs_cli.core.types import View
+from raymvs_cli.mvs.filtering import filter_depth, filter_view, reproject_source
 
 K = np.array([[50.0, 0, 15.5], [0, 50.0, 11.5], [0, 0, 1]])
 W, H = 32, 24

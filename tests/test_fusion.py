@@ -3,7 +3,7 @@ import torch
 from _planes import look_at, plane_depth
 
 from raymvs_cli.config import FusionConfig
-from raymvs_cli.fusion import (
+from raymvs_cli.mvs.fusion import (
     PointCloud,
     depth_normals,
     depth_to_points,

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import torch
 
-from raymvs_cli.geometry import (
+from raymvs_cli.core.geometry import (
     fetch_point_features,
     homography_warp,
     pixel_grid,
@@ -13,8 +13,8 @@ from raymvs_cli.geometry import (
     sample_image,
     unproject_depth,
 )
+from raymvs_cli.core.types import View
 from raymvs_cli.synthetic.cameras import look_at as synth_look_at
-from raymvs_cli.types import View
 
 
 def look_at(center, target):

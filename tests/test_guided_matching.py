@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from raymvs_cli.guided_matching import candidate_pairs, epipole, guided_matches
+from raymvs_cli.sfm.guided_matching import candidate_pairs, epipole, guided_matches
 
 W, H = 1000, 800
 K = np.array([[900.0, 0, 500], [0, 900, 400], [0, 0, 1]])

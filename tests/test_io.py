@@ -11,7 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from raymvs_cli.errors import RaymvsError
+from raymvs_cli.core.errors import RaymvsError
+from raymvs_cli.core.types import View
 from raymvs_cli.io import dtu
 from raymvs_cli.io.atomic import atomic_save_torch, atomic_write, atomic_write_bytes
 from raymvs_cli.io.images import (
@@ -25,7 +26,6 @@ from raymvs_cli.io.mvsnet import MVSNetCam, read_cam, read_pair, write_cam, writ
 from raymvs_cli.io.pfm import read_pfm, write_pfm
 from raymvs_cli.io.ply import read_ply, write_ply
 from raymvs_cli.io.scene import load_mvsnet_scene, write_mvsnet_scene
-from raymvs_cli.types import View
 
 # The first camera of MVSNet's DTU training set, as the file looks (1/4 resolution intrinsics).
 DTU_CAM_0 = """extrinsic

@@ -1,4 +1,4 @@
-"""The C allocator keeps freed memory (raymvs_cli/memory.py): fewer page faults, the user's own
+"""The C allocator keeps freed memory (raymvs_cli/core/memory.py): fewer page faults, the user's own
 allocator settings left alone."""
 
 import os
@@ -14,7 +14,7 @@ pytestmark = pytest.mark.skipif(
 PROBE = """
 import ctypes, resource
 {first}
-from raymvs_cli.memory import keep_freed_memory
+from raymvs_cli.core.memory import keep_freed_memory
 libc = ctypes.CDLL("libc.so.6")
 libc.malloc.restype = ctypes.c_void_p
 libc.free.argtypes = (ctypes.c_void_p,)

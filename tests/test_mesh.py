@@ -9,11 +9,11 @@ import pytest
 from scipy.spatial import cKDTree
 from test_pipeline_errors import assert_one_line_error, run_cli
 
-from raymvs_cli.errors import RaymvsError
+from raymvs_cli.core.errors import RaymvsError
 from raymvs_cli.io.images import read_image
 from raymvs_cli.io.ply import read_ply, read_ply_comments, read_ply_mesh, write_mesh_ply, write_ply
-from raymvs_cli.mesh import estimate_normals, poisson_mesh
-from raymvs_cli.render import RenderCamera, look_at, render_mesh
+from raymvs_cli.mvs.mesh import estimate_normals, poisson_mesh
+from raymvs_cli.viz.render import RenderCamera, look_at, render_mesh
 
 R = 2.0  # sphere radius
 RED, BLUE = (220, 30, 30), (30, 30, 220)

@@ -9,7 +9,7 @@ import pytest
 import torch
 from rich.console import Console
 
-from raymvs_cli.metrics import depth_metrics, format_depth_table, merge_depth_metrics
+from raymvs_cli.evaluation.metrics import depth_metrics, format_depth_table, merge_depth_metrics
 
 # GT 3x4 with two holes (0 and nan); errors at the 10 valid pixels are listed in ERR.
 GT = np.array(

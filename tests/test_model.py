@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from raymvs_cli.geometry import fetch_point_features, homography_warp
+from raymvs_cli.core.geometry import fetch_point_features, homography_warp
 from raymvs_cli.models.config import ModelConfig
 from raymvs_cli.models.cost_volume import CostVolume, regress_depth
 from raymvs_cli.models.epipolar_transformer import EpipolarTransformer
 from raymvs_cli.models.losses import raymvsnet_loss, sdf_ground_truth
 from raymvs_cli.models.ray_field import RayField, sdf_zero_crossing
 from raymvs_cli.models.raymvsnet import RayMVSNet
-from raymvs_cli.models.sparse_rays import predict_full_image
+from raymvs_cli.mvs.sparse_rays import predict_full_image
 from raymvs_cli.synthetic.cameras import look_at as synth_look_at
 
 
@@ -325,11 +325,7 @@ def test_confidence_gate_skips_only_pixels_the_filter_would_drop():
 
 @pytest.mark.parametrize("spacing", ["depth", "inverse"])
 def test_depth_spacings_hypotheses_indices_and_intervals_agree(spacing):
-    from raymvs_cli.models.cost_volume import (
-        depth_hypotheses,
-        depth_to_index,
-        hypothesis_interval,
-    )
+    from raymvs_cli.models.cost_volume import depth_hypotheses, depth_to_index, hypothesis_interval
 
     dmin, dmax = torch.tensor([100.0], dtype=torch.float64), torch.tensor([1500.0]).double()
     hyp = depth_hypotheses(dmin, dmax, 48, spacing)
@@ -373,7 +369,7 @@ def test_depth_spacing_is_an_inference_time_choice():
 def test_the_number_of_planes_is_an_inference_time_choice():
     """More coarse planes at inference: the planes are finer, the ray stage samples +- the same
     number of (finer) intervals, and the confidence stays the mass of the same depth span."""
-    from raymvs_cli.inference import predict_depth
+    from raymvs_cli.mvs.inference import predict_depth
 
     torch.manual_seed(0)
     model = RayMVSNet(ModelConfig(unet_base_channels=8, num_depth=16)).eval()
@@ -406,7 +402,7 @@ def test_the_number_of_planes_is_an_inference_time_choice():
 
 
 def test_predict_depth_refines_in_intervals_of_the_chosen_spacing():
-    from raymvs_cli.inference import predict_depth
+    from raymvs_cli.mvs.inference import predict_depth
 
     torch.manual_seed(0)
     model = RayMVSNet().eval()
@@ -554,8 +550,8 @@ def test_geometry_stays_float32_under_bf16_autocast():
 def test_feature_cache_reuses_features_and_changes_nothing():
     """Each image goes through the 2D U-Net once however many references it serves; the depth
     maps equal the uncached ones; a changed image is recomputed; memory stays bounded."""
-    from raymvs_cli.inference import predict_depth
-    from raymvs_cli.models.feature_cache import FeatureCache
+    from raymvs_cli.mvs.feature_cache import FeatureCache
+    from raymvs_cli.mvs.inference import predict_depth
 
     torch.manual_seed(0)
     model = RayMVSNet(ModelConfig(unet_base_channels=8, num_depth=16)).eval()
@@ -609,7 +605,7 @@ def test_folding_the_batch_norms_keeps_the_function_and_the_model():
     """``inference.fold_batch_norms``: a copy without the norms that follow convolutions (2D
     and 3D, plain and transposed), whose coarse stage and features equal the model's in eval
     mode; the model itself keeps its norms and parameters (it may still be trained)."""
-    from raymvs_cli.inference import fold_batch_norms
+    from raymvs_cli.mvs.inference import fold_batch_norms
 
     torch.manual_seed(0)
     model = RayMVSNet(ModelConfig(unet_base_channels=8, num_depth=16))

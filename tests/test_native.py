@@ -1,4 +1,4 @@
-"""The native CPU kernels (raymvs_cli/models/native.py): the same numbers as the PyTorch code
+"""The native CPU kernels (raymvs_cli/native/kernels.py): the same numbers as the PyTorch code
 they stand in for, and the PyTorch code wherever they are off or cannot be built."""
 
 from __future__ import annotations
@@ -12,13 +12,13 @@ from _planes import look_at
 from test_ncc_refine import H, W, scene
 from test_photo_search import RADIUS, N, plane_inputs
 
-from raymvs_cli.inference import inference_layout
-from raymvs_cli.models import native
 from raymvs_cli.models.config import ModelConfig
 from raymvs_cli.models.cost_volume import CostVolume, depth_hypotheses
-from raymvs_cli.models.photo_search import ncc_profile_dense
-from raymvs_cli.models.ray_ncc import grey_images, ray_ncc
+from raymvs_cli.models.extensions.photo_search import ncc_profile_dense
+from raymvs_cli.models.extensions.ray_ncc import grey_images, ray_ncc
 from raymvs_cli.models.raymvsnet import RayMVSNet
+from raymvs_cli.mvs.inference import inference_layout
+from raymvs_cli.native import kernels as native
 
 needs_compiler = pytest.mark.skipif(native.find_compiler() is None, reason="no C compiler")
 
@@ -195,7 +195,7 @@ def test_without_a_compiler_the_pytorch_code_runs_with_one_warning(monkeypatch, 
     monkeypatch.setattr(native, "_state", {})  # as in a new process
     monkeypatch.setattr(native, "find_compiler", lambda: None)
     monkeypatch.setenv("RAYMVS_COMPILE", "auto")
-    with caplog.at_level(logging.WARNING, logger="raymvs_cli.models.native"):
+    with caplog.at_level(logging.WARNING, logger="raymvs_cli.native.kernels"):
         first, _ = profile(sparse_valid())
         second, _ = profile(sparse_valid())
     torch.testing.assert_close(first, eager, rtol=0, atol=0)
@@ -215,7 +215,7 @@ def test_a_failing_compilation_says_why_and_leaves_nothing_behind(monkeypatch, t
     script.chmod(0o755)
     monkeypatch.setenv("CC", str(script))
     monkeypatch.setenv("RAYMVS_COMPILE", "auto")
-    with caplog.at_level(logging.WARNING, logger="raymvs_cli.models.native"):
+    with caplog.at_level(logging.WARNING, logger="raymvs_cli.native.kernels"):
         assert native.library() is None
     assert "broken-cc failed: cc1: error: bad flag" in caplog.records[-1].message
     assert list((tmp_path / "raymvs" / "native").iterdir()) == []  # no half-written library

@@ -1,4 +1,4 @@
-"""NCC refinement of the depth (raymvs_cli/ncc_refine.py) on exactly rendered textured planes."""
+"""NCC refinement of the depth (raymvs_cli/mvs/ncc_refine.py) on exactly rendered textured planes."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 from _planes import look_at, plane_depth
 
-from raymvs_cli.ncc_refine import INTERVAL_PLANES, NccOptions, ncc_refine
+from raymvs_cli.mvs.ncc_refine import INTERVAL_PLANES, NccOptions, ncc_refine
 
 H, W = 96, 128
 K = np.array([[110.0, 0, 63.5], [0, 110.0, 47.5], [0, 0, 1]])
@@ -85,7 +85,7 @@ def test_refinement_leaves_textureless_masked_and_invalid_pixels_alone():
 def test_bands_and_masks_do_not_change_the_result(monkeypatch):
     """Scoring in row bands cropped to the pixels to refine is the whole-image computation, bit
     for bit, and a mask only selects pixels: the others' scores do not depend on it."""
-    import raymvs_cli.models.photo_search as photo_search
+    import raymvs_cli.models.extensions.photo_search as photo_search
 
     images = torch.cat([scene()[0], scene()[0][1:2].flip(-1)])  # a 4th view, to use top-2 of 3
     Ks = torch.as_tensor(np.stack([K] * 4), dtype=torch.float32)
@@ -110,7 +110,7 @@ def test_bands_and_masks_do_not_change_the_result(monkeypatch):
 
 
 def test_mean_of_best_is_topk():
-    from raymvs_cli.ncc_refine import _mean_of_best
+    from raymvs_cli.mvs.ncc_refine import _mean_of_best
 
     x = torch.randn(5, 7, 9)
     x[2, 0, 0] = x[4, 0, 0]  # ties
@@ -176,9 +176,9 @@ def test_options_are_checked(bad):
 
 
 def test_predict_depth_refines_and_keeps_the_network_depth():
-    from raymvs_cli.inference import predict_depth
     from raymvs_cli.models.config import ModelConfig
     from raymvs_cli.models.raymvsnet import RayMVSNet
+    from raymvs_cli.mvs.inference import predict_depth
 
     torch.manual_seed(0)
     model = RayMVSNet(ModelConfig(unet_base_channels=8, num_depth=16)).eval()
@@ -204,7 +204,7 @@ def test_predict_depth_refines_and_keeps_the_network_depth():
 
 @pytest.mark.parametrize("radius, size", [(1, (5, 7)), (3, (20, 31)), (3, (4, 4)), (5, (9, 30))])
 def test_box_mean_matches_brute_force_at_borders(radius, size):
-    from raymvs_cli.ncc_refine import _box, _window_count
+    from raymvs_cli.mvs.ncc_refine import _box, _window_count
 
     H, W = size
     x = torch.rand(2, 3, H, W, generator=torch.Generator().manual_seed(radius))

@@ -1,4 +1,4 @@
-"""The photometric search along the ray and its gate (raymvs_cli/models/photo_search.py)."""
+"""The photometric search along the ray and its gate (raymvs_cli/models/extensions/photo_search.py)."""
 
 from __future__ import annotations
 
@@ -8,16 +8,16 @@ from test_model import toy_batch
 from test_ncc_refine import H, W, scene
 
 from raymvs_cli.models.config import ModelConfig
-from raymvs_cli.models.losses import raymvsnet_loss
-from raymvs_cli.models.photo_search import (
+from raymvs_cli.models.extensions.photo_search import (
     mask_flat,
     ncc_profile_dense,
     ncc_profile_rays,
     profile_summary,
 )
-from raymvs_cli.models.ray_ncc import grey_images
+from raymvs_cli.models.extensions.ray_ncc import grey_images
+from raymvs_cli.models.losses import raymvsnet_loss
 from raymvs_cli.models.raymvsnet import RayMVSNet
-from raymvs_cli.models.sparse_rays import predict_full_image
+from raymvs_cli.mvs.sparse_rays import predict_full_image
 
 N, RADIUS = 17, 3
 
@@ -148,8 +148,8 @@ def test_the_refinement_from_the_field_skips_the_photo_search(stride, gated):
     the photo search) and the refinement searches around that depth."""
     import numpy as np
 
-    from raymvs_cli.inference import predict_depth
-    from raymvs_cli.ncc_refine import INTERVAL_PLANES, NccOptions
+    from raymvs_cli.mvs.inference import predict_depth
+    from raymvs_cli.mvs.ncc_refine import INTERVAL_PLANES, NccOptions
 
     torch.manual_seed(0)
     model = photo_model(unet_base_channels=8, num_depth=16).eval()

@@ -319,7 +319,7 @@ def test_set_overrides_a_setting_and_refiltering_reuses_depth(tmp_path, capsys, 
 
 
 def test_debug_and_quiet_may_follow_the_command(tmp_path, capsys, fake_weights):
-    from raymvs_cli.errors import RaymvsError
+    from raymvs_cli.core.errors import RaymvsError
 
     # --debug after the command: the exception itself (a traceback), not the one-line error
     with pytest.raises(RaymvsError, match="image folder not found"):

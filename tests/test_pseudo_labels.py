@@ -4,15 +4,15 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from raymvs_cli.errors import RaymvsError
-from raymvs_cli.filtering import mask_to_rgb
+from raymvs_cli.core.errors import RaymvsError
+from raymvs_cli.core.types import View
 from raymvs_cli.io.images import write_image
 from raymvs_cli.io.pfm import read_pfm, write_pfm
 from raymvs_cli.io.scene import load_mvsnet_scene
+from raymvs_cli.mvs.filtering import mask_to_rgb
 from raymvs_cli.pipeline import PreparedViews, views_to_json
-from raymvs_cli.pseudo_labels import export_pseudo_labels
 from raymvs_cli.train import MVSDataset
-from raymvs_cli.types import View
+from raymvs_cli.train.pseudo_labels import export_pseudo_labels
 
 H, W = 48, 64  # the depth maps' size; the photos are twice as large
 

@@ -23,11 +23,11 @@ from _pipeline_helpers import PlanePredictor, plane_scene
 from test_pipeline_errors import assert_one_line_error, run_cli
 
 from raymvs_cli.config import preset
-from raymvs_cli.errors import RaymvsError
+from raymvs_cli.core.errors import RaymvsError
+from raymvs_cli.core.signals import Interrupted, handle_stop_signals
 from raymvs_cli.io.pfm import read_pfm
 from raymvs_cli.io.ply import read_ply
 from raymvs_cli.pipeline import reconstruct
-from raymvs_cli.signals import Interrupted, handle_stop_signals
 
 TESTS = Path(__file__).resolve().parent
 CONFIG = preset("default").with_overrides(num_src=3, max_size=48)

@@ -8,8 +8,8 @@ from test_model import toy_batch
 from test_ncc_refine import H, W, scene
 
 from raymvs_cli.models.config import ModelConfig
+from raymvs_cli.models.extensions.ray_ncc import grey_images, ray_ncc
 from raymvs_cli.models.losses import raymvsnet_loss
-from raymvs_cli.models.ray_ncc import grey_images, ray_ncc
 from raymvs_cli.models.raymvsnet import RayMVSNet
 
 
@@ -75,7 +75,7 @@ def test_the_ncc_model_starts_as_the_model_it_grows_from_and_trains():
 
 
 def test_the_scores_are_the_ncc_of_each_window_and_a_window_leaving_a_source_scores_minus_one():
-    from raymvs_cli.geometry import relative_projection
+    from raymvs_cli.core.geometry import relative_projection
 
     images, Ks, T, gt = scene()
     grey = grey_images(images)[None].double()  # (1, V, 1, H, W)
@@ -126,7 +126,7 @@ def test_the_scores_are_the_ncc_of_each_window_and_a_window_leaving_a_source_sco
 
 
 def test_a_coarser_scale_averages_blocks_and_keeps_the_geometry():
-    from raymvs_cli.models.ray_ncc import at_scale
+    from raymvs_cli.models.extensions.ray_ncc import at_scale
 
     images, Ks, T, gt = scene()
     grey = grey_images(images)[None]  # (1, V, 1, H, W)

@@ -1,4 +1,4 @@
-"""One override mechanism for every config (raymvs_cli/settings.py)."""
+"""One override mechanism for every config (raymvs_cli/core/settings.py)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from raymvs_cli.config import DepthConfig, FilterConfig, SfMConfig, preset
+from raymvs_cli.core.settings import Settings, parse_setting, parse_value
 from raymvs_cli.models.config import ModelConfig
 from raymvs_cli.models.cost_volume import UNet3D
 from raymvs_cli.models.losses import LossWeights
-from raymvs_cli.settings import Settings, parse_setting, parse_value
 from raymvs_cli.train import TrainConfig
 
 

@@ -7,10 +7,10 @@ import pytest
 from _pipeline_helpers import render_textured_scene, synthetic_photos, umeyama
 from _planes import look_at
 
-from raymvs_cli import sfm
 from raymvs_cli.config import SfMConfig
-from raymvs_cli.errors import RaymvsError
+from raymvs_cli.core.errors import RaymvsError
 from raymvs_cli.io.images import read_image, write_image
+from raymvs_cli.sfm import run as sfm
 
 CFG = SfMConfig(num_threads=1, guided_matching=True)  # every pair guided, as before issue 24
 AUTO = SfMConfig(num_threads=1, guided_matching=None)
@@ -402,7 +402,7 @@ def test_sequential_matching_beyond_exhaustive_max_images(photos, tmp_path, monk
 def test_masks_keep_features_out_and_are_undistorted_like_the_photos(photos, tmp_path):
     """SfM with masks: no keypoint where a photo's mask is zero; the views' masks follow the
     photos' undistortion (a mask made from a photo matches that photo undistorted)."""
-    from raymvs_cli.masks import check_masks, read_mask
+    from raymvs_cli.io.masks import check_masks, read_mask
 
     images, gt_views = photos
     h, w = read_image(images / "00000000.png").shape[:2]

@@ -1,4 +1,4 @@
-"""Pair selection by image retrieval (raymvs_cli.retrieval) and its use in SfM."""
+"""Pair selection by image retrieval (raymvs_cli.sfm.retrieval) and its use in SfM."""
 
 import json
 
@@ -7,8 +7,9 @@ import pycolmap
 import pytest
 from _pipeline_helpers import synthetic_photos, umeyama
 
-from raymvs_cli import retrieval, sfm
 from raymvs_cli.config import SfMConfig
+from raymvs_cli.sfm import retrieval
+from raymvs_cli.sfm import run as sfm
 
 
 def test_tfidf_hand_computed():

@@ -18,7 +18,7 @@ except Exception as exc:  # noqa: BLE001 - ImportError / OSError of its shared l
 pytestmark = pytest.mark.skipif(_O3D is not None, reason=f"open3d unavailable: {_O3D}")
 
 from raymvs_cli.synthetic import textures  # noqa: E402
-from raymvs_cli.synthetic.generate import (  # noqa: E402
+from raymvs_cli.synthetic.generate import (
     SynthConfig,
     generate_dataset,
     generate_scene,
@@ -88,7 +88,7 @@ def test_gt_depth_reprojects_exactly_between_views(scene):
     X = oA[None] + dA[ok, None] * dirA[ok]  # world points seen by A (camera z = 1 directions)
     checked = 0
     for b in (1, 2):
-        from raymvs_cli.types import View
+        from raymvs_cli.core.types import View
 
         vb = View("b", None, Ks[b], Ts[b], 160, 128)
         uv, z = project(vb, X)
@@ -182,8 +182,8 @@ def test_pairs_sorted_best_first_without_self(scene):
 def test_pair_score_hand_computed():
     """Two cameras 2 m apart looking at a wall 1 m away share points at ~90 deg -> tiny
     scores; a third camera 5 deg away scores ~1 per shared point."""
+    from raymvs_cli.core.types import View
     from raymvs_cli.synthetic.cameras import look_at
-    from raymvs_cli.types import View
 
     K = np.array([[20.0, 0, 7.5], [0, 20.0, 7.5], [0, 0, 1]])
     target = np.zeros(3)

@@ -1,4 +1,4 @@
-"""Thread pools (raymvs_cli/threads.py): the OpenMP waiting policy set before torch loads, the
+"""Thread pools (raymvs_cli/core/threads.py): the OpenMP waiting policy set before torch loads, the
 thread count from --threads / OMP_NUM_THREADS."""
 
 import os
@@ -11,7 +11,7 @@ import torch
 from click.testing import CliRunner
 
 from raymvs_cli.commands._config import threads_option
-from raymvs_cli.threads import colmap_threads, requested_threads
+from raymvs_cli.core.threads import colmap_threads, requested_threads
 
 PROBE = "import os, sys; {first}import raymvs_cli; print(os.environ.get('GOMP_SPINCOUNT'))"
 

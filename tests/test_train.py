@@ -385,7 +385,7 @@ def test_export_loads_strictly_and_reproduces_outputs(tmp_path):
 
 
 def test_corrupt_or_mismatched_weights_give_clear_errors(tmp_path):
-    from raymvs_cli.errors import RaymvsError
+    from raymvs_cli.core.errors import RaymvsError
 
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
@@ -450,7 +450,7 @@ def test_train_cli_fine_tunes_from_weights(mini_dtu, tmp_path):
     """--init-from takes the model config of the weights it starts from; --freeze without it,
     or a broken weights file, is a one-line error."""
     from raymvs_cli.cli import cli
-    from raymvs_cli.errors import RaymvsError
+    from raymvs_cli.core.errors import RaymvsError
     from raymvs_cli.models.raymvsnet import RayMVSNet
 
     torch.manual_seed(0)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from test_pipeline_errors import assert_one_line_error, run_cli
 
-from raymvs_cli import video
-from raymvs_cli.errors import RaymvsError
-from raymvs_cli.video import extract_frames, select_frames, sharpness, spread
+from raymvs_cli.core.errors import RaymvsError
+from raymvs_cli.io import video
+from raymvs_cli.io.video import extract_frames, select_frames, sharpness, spread
 
 RATE = 10.0  # frames per second of the test clips
 SIZE = (96, 64)  # (W, H)

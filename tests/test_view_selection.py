@@ -3,9 +3,14 @@ import pytest
 from _planes import look_at
 
 from raymvs_cli.config import ViewSelectionConfig
-from raymvs_cli.sparse import SparsePoints
-from raymvs_cli.types import View
-from raymvs_cli.view_selection import _pairs_within_tracks, prune_sources, select_views, view_scores
+from raymvs_cli.core.sparse import SparsePoints
+from raymvs_cli.core.types import View
+from raymvs_cli.mvs.view_selection import (
+    _pairs_within_tracks,
+    prune_sources,
+    select_views,
+    view_scores,
+)
 
 
 def G(theta, theta0=5.0):

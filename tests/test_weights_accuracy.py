@@ -17,8 +17,8 @@ from functools import lru_cache
 import numpy as np
 import torch
 
-from raymvs_cli.inference import predict_depth
 from raymvs_cli.models.cost_volume import hypothesis_interval
+from raymvs_cli.mvs.inference import predict_depth
 from raymvs_cli.synthetic.generate import SynthConfig, generate_scene, seen_scene_seeds
 from raymvs_cli.weights import load_weights
 

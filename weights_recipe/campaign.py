@@ -31,8 +31,8 @@ sys.path.insert(0, str(HERE))
 
 from recipe import render  # noqa: E402
 
+from raymvs_cli.core.signals import Interrupted, handle_stop_signals  # noqa: E402
 from raymvs_cli.models.config import ModelConfig  # noqa: E402
-from raymvs_cli.signals import Interrupted, handle_stop_signals  # noqa: E402
 from raymvs_cli.train import TrainConfig, Trainer, build_datasets  # noqa: E402
 
 log = logging.getLogger("campaign")

@@ -30,12 +30,12 @@ import torch
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from raymvs_cli.inference import predict_depth  # noqa: E402
+from raymvs_cli.evaluation.metrics import depth_metrics, format_depth_table, merge_depth_metrics  # noqa: E402
 from raymvs_cli.io.images import read_image  # noqa: E402
 from raymvs_cli.io.pfm import read_pfm  # noqa: E402
 from raymvs_cli.io.scene import load_mvsnet_scene  # noqa: E402
-from raymvs_cli.metrics import depth_metrics, format_depth_table, merge_depth_metrics  # noqa: E402
 from raymvs_cli.models.config import ModelConfig  # noqa: E402
+from raymvs_cli.mvs.inference import predict_depth  # noqa: E402
 from raymvs_cli.train import TrainConfig, Trainer, build_datasets  # noqa: E402
 from raymvs_cli.weights import DEFAULT_WEIGHTS, export_weights, load_weights  # noqa: E402
 

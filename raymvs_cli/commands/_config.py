@@ -12,7 +12,7 @@ from ..config import PRESETS, ReconstructConfig, preset
 
 def _use_threads(ctx: click.Context, param: click.Parameter, value: int | None) -> None:
     if value is not None:
-        from ..threads import use_threads
+        from ..core.threads import use_threads
 
         use_threads(value)
 

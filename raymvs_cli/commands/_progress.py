@@ -6,7 +6,7 @@ from types import TracebackType
 
 from rich.progress import TaskID
 
-from ..console import make_progress
+from ..core.console import make_progress
 
 
 class RichProgress:

@@ -18,8 +18,8 @@ from pathlib import Path
 import click
 import numpy as np
 
-from ..console import console
-from ..errors import RaymvsError
+from ..core.console import console
+from ..core.errors import RaymvsError
 from ._config import build_config, config_options, network_options
 from ._progress import RichProgress
 
@@ -182,10 +182,10 @@ def command(
     The depth is computed exactly as reconstruct computes it with the same preset and --set
     overrides; ray plots show the nearest pixel on which the ray stage ran.
     """
-    from ..depth import depth_view, infer_view, mask_maps, write_maps
     from ..io.lock import folder_lock
+    from ..io.masks import read_mask, resize_mask
     from ..io.pfm import read_pfm
-    from ..masks import read_mask, resize_mask
+    from ..mvs.depth import depth_view, infer_view, mask_maps, write_maps
     from ..pipeline import (
         check_writable,
         default_predictor,
@@ -195,7 +195,7 @@ def command(
         prepare_views,
         resolve_device,
     )
-    from ..sfm import photo_sizes
+    from ..sfm.run import photo_sizes
 
     if not source.exists():
         raise RaymvsError(f"{source}: not found")

@@ -14,8 +14,8 @@ import click
 import numpy as np
 from rich.table import Table
 
-from ..console import console
-from ..errors import RaymvsError
+from ..core.console import console
+from ..core.errors import RaymvsError
 
 # ---- option parsing ------------------------------------------------------------------------
 
@@ -147,7 +147,7 @@ def _cloud_tables(result: dict, title: str, units: str) -> list[Table]:
 def _write_error_cloud(path: Path, dist, max_err: float) -> None:
     """Prediction coloured by accuracy distance (``path``), GT by completeness (``*_gt.ply``)."""
     from ..io.ply import write_ply
-    from ..visualize import colorize_error
+    from ..viz.colormaps import colorize_error
 
     def colours(d: np.ndarray, used: np.ndarray) -> np.ndarray:
         rgb = colorize_error(np.minimum(d, max_err), max_err)
@@ -405,7 +405,7 @@ def tanks_command(
 
 def _per_view_table(per_view: dict[str, dict], title: str) -> Table:
     """One row per view, one column per metric."""
-    from ..metrics import format_metric, label_metric
+    from ..evaluation.metrics import format_metric, label_metric
 
     keys = list(next(iter(per_view.values())))
     table = Table(title=title)
@@ -473,8 +473,8 @@ def depth_command(
     with error below each threshold, one line per PRED_DIR.
     """
     from ..evaluation.depth_eval import evaluate_depth_dir, plot_error_curves
+    from ..evaluation.metrics import format_depth_table
     from ..io.scene import read_gt_meta
-    from ..metrics import format_depth_table
 
     labels = [p.name or str(p) for p in pred_dirs]
     if len(set(labels)) != len(labels):

@@ -1,6 +1,6 @@
 """``raymvs mesh CLOUD.ply MESH.ply``: a coloured triangle mesh from a fused point cloud.
 
-Thin: read the cloud, make normals if it has none, call :func:`raymvs_cli.mesh.poisson_mesh`,
+Thin: read the cloud, make normals if it has none, call :func:`raymvs_cli.mvs.mesh.poisson_mesh`,
 write the mesh atomically, print one summary line.
 """
 
@@ -12,8 +12,8 @@ from pathlib import Path
 
 import click
 
-from ..console import console
-from ..errors import RaymvsError
+from ..core.console import console
+from ..core.errors import RaymvsError
 
 CAMERAS_COMMENT = "raymvs cameras: "
 """Header comment of a mesh naming the cameras folder of its cloud (relative to the mesh)."""
@@ -83,7 +83,7 @@ def make_mesh(
     """The work of ``raymvs mesh`` (also ``raymvs reconstruct --mesh``): CLOUD.ply -> MESH.ply,
     with a progress line and a one-line summary."""
     from ..io.ply import read_ply, write_mesh_ply
-    from ..mesh import MIN_POINTS, estimate_normals, poisson_mesh
+    from ..mvs.mesh import MIN_POINTS, estimate_normals, poisson_mesh
     from ._progress import RichProgress
 
     if not cloud.exists():

@@ -11,8 +11,8 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from ..console import console
-from ..errors import RaymvsError
+from ..core.console import console
+from ..core.errors import RaymvsError
 from ._config import build_config, config_options, network_options
 from ._progress import RichProgress
 
@@ -136,7 +136,7 @@ def command(
         raise click.UsageError(f"expected IMAGES OUT.ply, got {len(paths)} paths")
     if out_ply.suffix.lower() != ".ply":
         raise click.UsageError(f"OUT must be a .ply file, got {out_ply}")
-    from ..video import is_video
+    from ..io.video import is_video
 
     clip = images is not None and is_video(images)
     if (fps is not None or max_frames is not None) and not clip:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from ..console import console
+from ..core.console import console
 from ._progress import RichProgress
 
 

@@ -10,8 +10,8 @@ from typing import Any
 
 import click
 
-from ..console import console, make_progress
-from ..errors import RaymvsError
+from ..core.console import console, make_progress
+from ..core.errors import RaymvsError
 from ._config import threads_option
 
 logger = logging.getLogger(__name__)
@@ -187,7 +187,7 @@ def command(
             raise RaymvsError("--data-root is required (or --generate N for synthetic data)")
         source = None
         if dataset == "pseudo":  # the work folder's kept depths, as an MVSNet scene
-            from ..pseudo_labels import export_pseudo_labels
+            from ..train.pseudo_labels import export_pseudo_labels
 
             source = str(Path(data_root).resolve())
             data_root = export_pseudo_labels(data_root, out_dir / "pseudo_labels")
@@ -222,7 +222,7 @@ def command(
             result = trainer.fit(on_step)
         last = result["history"][-1]["val"] if result["history"] else {}
         if last:
-            from ..metrics import format_depth_table
+            from ..evaluation.metrics import format_depth_table
 
             console.print(format_depth_table(last, title="validation (last epoch)"))
         console.print(f"done: {result['steps']} steps; checkpoints in {out_dir}")

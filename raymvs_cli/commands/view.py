@@ -10,8 +10,8 @@ from pathlib import Path
 import click
 import numpy as np
 
-from ..console import console, status
-from ..errors import RaymvsError
+from ..core.console import console, status
+from ..core.errors import RaymvsError
 
 
 def _parse_rgb(ctx, param, value: str) -> tuple[int, int, int]:
@@ -167,7 +167,7 @@ def command(
     A PLY with faces (from `raymvs mesh`) is drawn as a shaded surface with its vertex colours.
     """
     from ..io.ply import read_ply_mesh
-    from ..render import auto_camera, render_mesh, render_points
+    from ..viz.render import auto_camera, render_mesh, render_points
 
     cloud = read_ply_mesh(ply)
     if len(cloud["xyz"]) == 0:

@@ -4,7 +4,7 @@ For every view of the scene (MVSNet layout) with GT depth ``depths/{id:08d}.pfm`
 prediction ``pred_dir/{name}.pfm`` (``name`` = image stem, e.g. ``00000012``):
 
 - the prediction is resized to the GT size with nearest-neighbour sampling if needed;
-- :func:`raymvs_cli.metrics.depth_metrics` over the valid GT pixels (``gt > 0``), with the
+- :func:`raymvs_cli.evaluation.metrics.depth_metrics` over the valid GT pixels (``gt > 0``), with the
   *coarse interval* ``(depth_max - depth_min) / 47`` of the view's cam-file depth range, i.e.
   the spacing of RayMVSNet's 48 coarse depth planes, for ``pct_lt_1int`` / ``pct_lt_2int``;
 - the errors of all views are pooled for the overall numbers (exact pooled median) and for the
@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import RaymvsError
-from ..metrics import depth_metrics
+from ..core.errors import RaymvsError
+from .metrics import depth_metrics
 
 logger = logging.getLogger(__name__)
 
@@ -121,7 +121,7 @@ def evaluate_depth_dir(
         errors.append(err.astype(np.float32))
         intervals.append(np.full(len(err), iv, dtype=np.float32))
         if error_png_dir is not None:
-            from ..visualize import write_error_png
+            from ..viz.colormaps import write_error_png
 
             write_error_png(Path(error_png_dir) / f"{view.name}_error.png", pred, gt, 2 * iv)
     if not per_view:

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import RaymvsError
+from ..core.errors import RaymvsError
 from .cloud import DTU_THRESHOLDS, CloudDistances, evaluate_cloud
 
 DTU_DOWNSAMPLE = 0.2

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..errors import RaymvsError
+from ..core.errors import RaymvsError
 from .cloud import CloudDistances
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}

@@ -5,7 +5,7 @@
 - ``mvsnet``: MVSNet camera files and ``pair.txt``.
 - ``images``: photos as uint8 RGB, EXIF orientation applied.
 - ``ply``: point clouds (binary writer; ASCII / binary reader).
-- ``scene``: the MVSNet scene layout <-> :class:`raymvs_cli.types.Scene`.
+- ``scene``: the MVSNet scene layout <-> :class:`raymvs_cli.core.types.Scene`.
 - ``dtu``: MVSNet's preprocessed DTU training layout.
 
 Import from the submodules (``from raymvs_cli.io.pfm import read_pfm``); this package imports

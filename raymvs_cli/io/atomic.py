@@ -15,7 +15,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from ..errors import RaymvsError
+from ..core.errors import RaymvsError
 
 # mkstemp creates files with mode 0600; give the final file the usual umask-based mode instead.
 _UMASK = os.umask(0)

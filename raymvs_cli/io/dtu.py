@@ -12,7 +12,7 @@
 
 Cameras: the files' intrinsics are for 160x128. Like MVSNet, we simply multiply fx, fy, cx, cy
 (and the skew) by 4 to get K for the 640x512 images. Under the integer-pixel-centre convention of
-:mod:`raymvs_cli.types` the exact rescale would be ``cx' = 4 cx + 1.5``; the 1.5 px offset is part
+:mod:`raymvs_cli.core.types` the exact rescale would be ``cx' = 4 cx + 1.5``; the 1.5 px offset is part
 of the dataset's convention (its low-resolution depth maps were produced with it) and is kept, so
 that K, images and depths stay consistent with what MVSNet-family networks were trained on. With
 this convention low-resolution pixel ``i`` corresponds to full-resolution pixel ``4 i``, which is
@@ -38,8 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import RaymvsError
-from ..types import Scene, View
+from ..core.errors import RaymvsError
+from ..core.types import Scene, View
 from .images import read_image, write_image
 from .mvsnet import MVSNetCam, read_cam, read_pair, write_cam, write_pair
 from .pfm import read_pfm, write_pfm

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import RaymvsError
+from ..core.errors import RaymvsError
 from .atomic import atomic_write_bytes
 
 logger = logging.getLogger(__name__)

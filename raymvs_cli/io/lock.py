@@ -20,7 +20,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from ..errors import RaymvsError
+from ..core.errors import RaymvsError
 
 log = logging.getLogger(__name__)
 LOCK_NAME = ".raymvs.lock"

@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import RaymvsError
-from ..types import View
+from ..core.errors import RaymvsError
+from ..core.types import View
 from .atomic import atomic_write_text
 
 # Rotation rows of real cam files are printed with ~6 significant digits.

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import RaymvsError
+from ..core.errors import RaymvsError
 from .atomic import atomic_write_bytes
 
 _WHITESPACE = b" \t\r\n\x0b\x0c"

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import RaymvsError
+from ..core.errors import RaymvsError
 from .atomic import atomic_write
 
 _PLY_TYPES = {

@@ -1,4 +1,4 @@
-"""The MVSNet scene layout: load it into a :class:`~raymvs_cli.types.Scene`, or write one.
+"""The MVSNet scene layout: load it into a :class:`~raymvs_cli.core.types.Scene`, or write one.
 
 Layout (as in MVSNet's DTU / Tanks&Temples test sets)::
 
@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import RaymvsError
-from ..types import Scene, View
+from ..core.errors import RaymvsError
+from ..core.types import Scene, View
 from .atomic import atomic_write_text
 from .images import image_size, list_images, write_image
 from .mvsnet import MVSNetCam, read_cam, read_pair, write_cam, write_pair

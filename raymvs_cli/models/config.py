@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from ..settings import Settings
+from ..core.settings import Settings
 
 RAY_MODELS = ("lstm", "transformer", "avgpool", "maxpool")
 DEPTH_SPACINGS = ("depth", "inverse")

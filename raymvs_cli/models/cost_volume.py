@@ -21,7 +21,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..geometry import homography_warp
+from ..core.geometry import homography_warp
 
 
 def depth_hypotheses(

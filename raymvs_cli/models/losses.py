@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from ..settings import Settings
+from ..core.settings import Settings
 from .ray_field import normalized_positions
 
 

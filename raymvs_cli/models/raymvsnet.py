@@ -19,7 +19,7 @@ Inputs are padded internally to a multiple of 16 pixels and outputs cropped back
 size works. :meth:`RayMVSNet.forward` is the model as the paper describes it: the coarse stage on
 the whole image and the ray stage on the rays it is given (all pixels by default). Inference
 accelerations that change which rays run (the confidence gate, the ray stride and the
-interpolation between strided rays, chunking) live in :mod:`raymvs_cli.models.sparse_rays`.
+interpolation between strided rays, chunking) live in :mod:`raymvs_cli.mvs.sparse_rays`.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..geometry import fetch_point_features, pixel_grid
+from ..core.geometry import fetch_point_features, pixel_grid
 from .config import DEPTH_SPACINGS, ModelConfig
 from .cost_volume import (
     CostVolume,
@@ -42,10 +42,10 @@ from .cost_volume import (
     regress_depth,
 )
 from .epipolar_transformer import EpipolarTransformer, view_summary
+from .extensions.photo_search import PhotoGate, mask_flat, ncc_profile_rays, profile_summary
+from .extensions.ray_ncc import at_scale, grey_images, pooled_grey, ray_ncc
 from .feature_unet import FeatureUNet
-from .photo_search import PhotoGate, mask_flat, ncc_profile_rays, profile_summary
 from .ray_field import RayField, normalized_positions, sdf_zero_crossing
-from .ray_ncc import at_scale, grey_images, pooled_grey, ray_ncc
 
 PAD_MULTIPLE = 16
 QUARTER = 4
@@ -303,7 +303,7 @@ class RayMVSNet(nn.Module):
             grey_pooled: the coarser grey images of ``ncc_scales`` by scale (see
                 :meth:`pooled_greys`); a scale not given is pooled here.
             photo: with ``photo_search``, optionally the search's summary of these rays
-                (:func:`~raymvs_cli.models.photo_search.profile_summary` of the dense profile,
+                (:func:`~raymvs_cli.models.extensions.photo_search.profile_summary` of the dense profile,
                 as inference computes it for all pixels at once); None: computed here.
             keep_ray_feature: also return "ray_feature", c_K (B, R, C), for inference that
                 fills in pixels between rays (models/sparse_rays.py).
@@ -556,7 +556,7 @@ class RayMVSNet(nn.Module):
             images: (B, V, 3, H, W) in [0, 1]; K: (B, V, 3, 3) in pixels of these images;
             cam_from_world: (B, V, 4, 4); depth_min, depth_max: (B,).
             rays: optional (B, R) flat pixel indices (v * W + u) to evaluate; None: every pixel
-                (in one pass: for large images use :mod:`raymvs_cli.models.sparse_rays`).
+                (in one pass: for large images use :mod:`raymvs_cli.mvs.sparse_rays`).
             coarse_noise: training noise on the coarse depth, in coarse intervals.
             depth_spacing: spacing of the depth planes, "depth" (uniform) or "inverse" (None:
                 the config's, as trained).

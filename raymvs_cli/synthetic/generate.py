@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import RaymvsError
-from ..progress import ProgressFn
-from ..types import View
+from ..core.errors import RaymvsError
+from ..core.progress import ProgressFn
+from ..core.types import View
 from .cameras import CAMERA_LAYOUTS, make_rig
 from .render import Renderer, jitter_lights, lighting_variants, random_sensor
 from .scene import World, random_world
@@ -587,7 +587,7 @@ def generate_dataset(
 
     Args:
         progress: ``progress("synthetic scenes", done, total)`` after each scene (skipped
-            ones count as done), see :mod:`raymvs_cli.progress`.
+            ones count as done), see :mod:`raymvs_cli.core.progress`.
 
     Returns:
         The scene directories, in scene order.

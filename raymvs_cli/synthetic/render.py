@@ -24,7 +24,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from ..errors import RaymvsError
+from ..core.errors import RaymvsError
 from .scene import Light, World
 from .textures import sample_triplanar
 

@@ -1,6 +1,6 @@
 """Training RayMVSNet.
 
-- config.py: ``TrainConfig`` (a :class:`~raymvs_cli.settings.Settings` dataclass), ``FREEZABLE``.
+- config.py: ``TrainConfig`` (a :class:`~raymvs_cli.core.settings.Settings` dataclass), ``FREEZABLE``.
 - dataset.py: ``MVSDataset`` (DTU / MVSNet layouts) and ``build_datasets`` (train / val split).
 - rays.py: which rays the ray stage is trained and validated on.
 - trainer.py: ``Trainer`` (steps, validation, checkpoints, resume) and the ``learning_rate``

@@ -1,4 +1,4 @@
-"""Training configuration: one frozen :class:`~raymvs_cli.settings.Settings` dataclass.
+"""Training configuration: one frozen :class:`~raymvs_cli.core.settings.Settings` dataclass.
 
 ``TrainConfig.from_dict`` reads the ``[train]`` table of a TOML file or a run folder's
 ``config.json`` (lists become tuples, the nested ``loss`` table becomes :class:`LossWeights`);
@@ -12,8 +12,8 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..core.settings import Settings
 from ..models.losses import LossWeights
-from ..settings import Settings
 
 logger = logging.getLogger(__name__)
 

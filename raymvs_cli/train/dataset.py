@@ -29,12 +29,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..errors import RaymvsError
+from ..core.errors import RaymvsError
+from ..core.types import View
 from ..io import dtu as dtu_io
 from ..io.images import read_image
 from ..io.pfm import read_pfm
 from ..io.scene import load_mvsnet_scene
-from ..types import View
 
 if TYPE_CHECKING:
     from .config import TrainConfig

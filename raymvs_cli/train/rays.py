@@ -17,7 +17,7 @@ import math
 
 import torch
 
-from ..geometry import pixel_grid
+from ..core.geometry import pixel_grid
 from ..models.config import ModelConfig
 from ..models.cost_volume import hypothesis_interval
 

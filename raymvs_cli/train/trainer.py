@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..errors import RaymvsError
+from ..core.errors import RaymvsError
+from ..evaluation.metrics import depth_metrics, merge_depth_metrics
 from ..io.atomic import atomic_save_torch, atomic_write_text
-from ..metrics import depth_metrics, merge_depth_metrics
 from ..models.config import ModelConfig
 from ..models.losses import raymvsnet_loss
 from ..models.raymvsnet import RayMVSNet, sample_map

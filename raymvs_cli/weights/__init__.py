@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from ..errors import RaymvsError
+from ..core.errors import RaymvsError
 from ..io.atomic import atomic_save_torch
 from ..models.config import ModelConfig
 from ..models.raymvsnet import RayMVSNet

@@ -10,7 +10,7 @@ stage waits for all views. An executor runs these tasks and returns a :class:`Pe
 
 - :class:`LocalExecutor` runs them in this process, all depth tasks then all filter tasks (the
   photo of the next view decoded in a thread while a view is filtered);
-- :class:`raymvs_cli.distributed.RayExecutor` runs them on a Ray cluster (``--executor ray``,
+- :class:`raymvs_cli.mvs.distributed.RayExecutor` runs them on a Ray cluster (``--executor ray``,
   the optional extra ``raymvs[ray]``).
 
 Both write the same files under the same cache records (:func:`depth.view_record`), so a run
@@ -35,13 +35,13 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .config import ReconstructConfig
+from ..config import ReconstructConfig
+from ..core.progress import ProgressFn, no_progress
+from ..core.types import View
+from ..io.images import read_image, write_image
 from .depth import DepthStats, Predictor, load_depth, network_size, run_depth
 from .filtering import filter_view, mask_to_rgb
 from .fusion import PointCloud, depth_to_points
-from .io.images import read_image, write_image
-from .progress import ProgressFn, no_progress
-from .types import View
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +49,7 @@ EXECUTORS = ("local", "ray")
 """Names accepted by ``reconstruct(..., executor=...)`` and ``--executor``."""
 
 PredictorFactory = Callable[[str], Predictor]
-"""``factory(device) -> predictor`` (see :data:`raymvs_cli.depth.Predictor`); picklable when
+"""``factory(device) -> predictor`` (see :data:`raymvs_cli.mvs.depth.Predictor`); picklable when
 the work runs on other processes (a ``functools.partial`` of a module-level function)."""
 
 Timer = Callable[[str], AbstractContextManager]

@@ -37,10 +37,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .config import DepthRangeConfig
-from .errors import RaymvsError
-from .sparse import SparsePoints
-from .types import View
+from ..config import DepthRangeConfig
+from ..core.errors import RaymvsError
+from ..core.sparse import SparsePoints
+from ..core.types import View
 
 log = logging.getLogger(__name__)
 

@@ -35,9 +35,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from . import geometry
-from .config import FilterConfig
-from .types import View
+from ..config import FilterConfig
+from ..core import geometry
+from ..core.types import View
 
 log = logging.getLogger(__name__)
 

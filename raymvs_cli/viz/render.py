@@ -564,7 +564,7 @@ def render_png(
     Returns:
         the camera used.
     """
-    from .io.images import write_image
+    from ..io.images import write_image
 
     if camera is None:
         camera = auto_camera(xyz, width, height, normals=normals, **view)

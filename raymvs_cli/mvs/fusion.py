@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .config import FusionConfig
+from ..config import FusionConfig
 
 log = logging.getLogger(__name__)
 
@@ -254,7 +254,7 @@ def fuse_views(
     Returns:
         the number of points written.
     """
-    from .io.ply import write_ply_chunks
+    from ..io.ply import write_ply_chunks
 
     clouds = list(clouds)
     if config.voxel_size > 0 or config.outlier_neighbors > 0:

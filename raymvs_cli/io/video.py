@@ -32,10 +32,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import RaymvsError
-from .io.atomic import atomic_write_text
-from .io.images import IMAGE_EXTENSIONS, write_image
-from .progress import ProgressFn, no_progress
+from ..core.errors import RaymvsError
+from ..core.progress import ProgressFn, no_progress
+from .atomic import atomic_write_text
+from .images import IMAGE_EXTENSIONS, write_image
 
 log = logging.getLogger(__name__)
 

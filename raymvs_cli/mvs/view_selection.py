@@ -18,9 +18,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .config import ViewSelectionConfig
-from .sparse import SparsePoints
-from .types import View
+from ..config import ViewSelectionConfig
+from ..core.sparse import SparsePoints
+from ..core.types import View
 
 log = logging.getLogger(__name__)
 

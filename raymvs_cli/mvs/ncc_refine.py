@@ -21,7 +21,7 @@ deviation >= ``min_std`` of the grey range); every other pixel keeps its depth. 
 consistency filter downstream then sees depths that agree across views to a fraction of a
 pixel, as the photos allow.
 
-Pure torch (CPU or GPU) on the arrays :func:`raymvs_cli.inference.predict_depth` already
+Pure torch (CPU or GPU) on the arrays :func:`raymvs_cli.mvs.inference.predict_depth` already
 holds: a function of (images, cameras, depth), like the depth stage itself.
 """
 
@@ -31,18 +31,15 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from .models.photo_search import (  # noqa: F401 - _box, _mean_of_best, _window_count re-exported
-    _box,
-    _mean_of_best,
-    _window_count,
+from ..models.extensions.photo_search import (
     ncc_profile_dense,
     parabola_peak,
     source_rays,
 )
-from .models.ray_ncc import grey_images
+from ..models.extensions.ray_ncc import grey_images
 
 NCC_FROM = ("network", "field")
-"""Where the depth stage's NCC refinement starts (``raymvs_cli.inference.predict_depth``'s
+"""Where the depth stage's NCC refinement starts (``raymvs_cli.mvs.inference.predict_depth``'s
 ``ncc_from``): the network's final depth, or its ray field's depth (before the photo gate)."""
 
 INTERVAL_PLANES = 48

@@ -9,12 +9,12 @@ The only module that imports pycolmap. Steps of :func:`run_sfm` (each cached in 
    photo ``NAME``, written here in COLMAP's pixel order).
 3. Matching (``pairing``): exhaustive below ``retrieval_min_images`` photos; up to
    ``exhaustive_max_images`` each photo with its most similar photos by image retrieval
-   (:mod:`raymvs_cli.retrieval`, a visual vocabulary of the photos' own descriptors; the pairs
+   (:mod:`raymvs_cli.sfm.retrieval`, a visual vocabulary of the photos' own descriptors; the pairs
    in ``match_pairs.txt``); sequential beyond. Guided matching on, off, or auto
    (``guided_matching``; ``matches.done`` records the pairing and which pairs ran guided):
    by default COLMAP matches and verifies without guidance, then every verified pair is
    matched again inside its epipolar geometry (:func:`rematch_guided`,
-   :mod:`raymvs_cli.guided_matching`); ``guided_matcher="colmap"``: COLMAP's own.
+   :mod:`raymvs_cli.sfm.guided_matching`); ``guided_matcher="colmap"``: COLMAP's own.
 4. Incremental mapping; the model with the most registered images is kept (``sparse/``). In
    auto mode, when images stay unregistered, the verified pairs of those images are matched
    again with guided matching (``guided_scope``; ``guided_pairs.txt``) and step 4 runs again.
@@ -22,7 +22,7 @@ The only module that imports pycolmap. Steps of :func:`run_sfm` (each cached in 
    pair's RANSAC is seeded and the mapper runs on one thread.
 5. Undistortion to PINHOLE cameras (``dense/images``, ``dense/sparse``), so depth inference
    runs on undistorted photos.
-6. Conversion, once, to :class:`~raymvs_cli.types.View` (COLMAP's principal point is shifted by
+6. Conversion, once, to :class:`~raymvs_cli.core.types.View` (COLMAP's principal point is shifted by
    -0.5: raymvs puts pixel centres at integer coordinates) and :class:`SparsePoints`.
 
 COLMAP's own log (glog) goes to ``work/sfm/colmap.log.<time>``, not to the terminal.
@@ -45,18 +45,18 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from .config import SfMConfig
-from .errors import RaymvsError
+from ..config import SfMConfig
+from ..core.errors import RaymvsError
+from ..core.progress import ProgressFn, no_progress
+from ..core.signals import reclaim
+from ..core.sparse import SparsePoints
+from ..core.threads import colmap_threads
+from ..core.types import View
+from ..io.atomic import atomic_write_text
+from ..io.images import IMAGE_EXTENSIONS, exif_orientation, read_image, write_upright_copy
+from ..io.masks import file_digest, photo_mask, write_mask, write_view_mask
 from .guided_matching import guided_matches
-from .io.atomic import atomic_write_text
-from .io.images import IMAGE_EXTENSIONS, exif_orientation, read_image, write_upright_copy
-from .masks import file_digest, photo_mask, write_mask, write_view_mask
-from .progress import ProgressFn, no_progress
 from .retrieval import retrieval_pairs
-from .signals import reclaim
-from .sparse import SparsePoints
-from .threads import colmap_threads
-from .types import View
 
 log = logging.getLogger(__name__)
 reclaim()  # importing pycolmap installed glog's SIGTERM handler: a running command takes it back
@@ -859,7 +859,7 @@ def rematch_guided(
     config: SfMConfig,
     progress: ProgressFn = no_progress,
 ) -> int:
-    """Guided matching by :mod:`raymvs_cli.guided_matching` of the verified pairs in
+    """Guided matching by :mod:`raymvs_cli.sfm.guided_matching` of the verified pairs in
     ``database`` (``pairs``: only these ``(name1, name2)``; None: all): each pair's inlier
     matches are replaced by the guided matches under its verified F (or H), with COLMAP's
     default matching and verification tolerances. A pair whose guided matches are fewer than

@@ -38,9 +38,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .errors import RaymvsError
-from .io.atomic import atomic_write_text
-from .io.images import (
+from ..core.errors import RaymvsError
+from .atomic import atomic_write_text
+from .images import (
     apply_exif_orientation,
     exif_orientation,
     image_size,
@@ -246,7 +246,7 @@ def view_masks_of_photos(
     each photo's mask. COLMAP views get theirs from ``sfm.undistort_masks``.
 
     Args:
-        views: :class:`~raymvs_cli.types.View` list; a view's photo is its ``image_path``.
+        views: :class:`~raymvs_cli.core.types.View` list; a view's photo is its ``image_path``.
         masks: ``{photo file name: mask file}`` (:func:`check_masks`).
     Returns:
         ``{view name: mask PNG in out_dir}``.

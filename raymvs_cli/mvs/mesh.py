@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import RaymvsError
-from .progress import ProgressFn, no_progress
+from ..core.errors import RaymvsError
+from ..core.progress import ProgressFn, no_progress
 
 log = logging.getLogger(__name__)
 

@@ -6,7 +6,7 @@ the coarse stage's cost volume (every source's features at 96 planes' homographi
 refinement's search (every source's grey levels at every pixel's depth offsets, then window
 sums) and the NCC of the ray stage's samples (a window per sample and source). In eager PyTorch
 each is a chain of whole-tensor operations, one pass over memory per operation. The C loops in
-``kernels/`` do the same arithmetic (no fused multiply-adds; sums added in the same order) a
+``src/`` do the same arithmetic (no fused multiply-adds; sums added in the same order) a
 few rows, planes or rays at a time, in the CPU's cache, on threads of their own that do not
 spin: at 640x512 the cost volume ~5x faster, the NCC search ~3x, the ray samples' NCC ~4x, a
 whole view ~1.5x (benchmarks/RESULTS.md, session 28). The numbers are the PyTorch code's to
@@ -37,8 +37,8 @@ from pathlib import Path
 
 import torch
 
-from ..geometry import relative_projection
-from .cost_volume import CostVolume
+from ..core.geometry import relative_projection
+from ..models.cost_volume import CostVolume
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +61,7 @@ FLAGS = (
 """How the kernels are compiled: for this machine's CPU (the cache is keyed on it)."""
 
 SOURCES = ("cost_volume.c", "ncc_search.c", "ray_ncc.c")
-"""The kernels' sources, in ``raymvs_cli/models/kernels/``."""
+"""The kernels' sources, in ``raymvs_cli/native/src/``."""
 
 HEADERS = ("grid_sample.h", "parallel.h")
 """What they include from there (part of the cache key)."""
@@ -129,7 +129,7 @@ def _load() -> ctypes.CDLL:
     compiler = find_compiler()
     if compiler is None:
         raise RuntimeError("no C compiler found (set CC, or install gcc or clang)")
-    kernels = Path(__file__).with_name("kernels")
+    kernels = Path(__file__).with_name("src")
     sources = [kernels / name for name in SOURCES]
     key = hashlib.sha256()
     for part in (compiler, *FLAGS, platform.machine(), _cpu_flags()):

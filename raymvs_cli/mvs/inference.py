@@ -2,8 +2,8 @@
 
 :func:`predict_depth` takes the reference (index 0) and its sources as arrays, runs RayMVSNet under
 ``torch.inference_mode()`` over the whole image (with the ray gate and stride of
-:mod:`raymvs_cli.models.sparse_rays`), optionally refines its depth by the NCC search of
-:mod:`raymvs_cli.ncc_refine`, and returns numpy maps. It holds no global state, so a
+:mod:`raymvs_cli.mvs.sparse_rays`), optionally refines its depth by the NCC search of
+:mod:`raymvs_cli.mvs.ncc_refine`, and returns numpy maps. It holds no global state, so a
 distributed engine (e.g. Ray) can call it per reference view on any worker.
 """
 
@@ -16,12 +16,12 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from .models import native
-from .models.cost_volume import CostVolume, hypothesis_interval
-from .models.feature_cache import FeatureCache
-from .models.raymvsnet import RayMVSNet
-from .models.sparse_rays import predict_full_image
+from ..models.cost_volume import CostVolume, hypothesis_interval
+from ..models.raymvsnet import RayMVSNet
+from ..native import kernels as native
+from .feature_cache import FeatureCache
 from .ncc_refine import INTERVAL_PLANES, NCC_FROM, NccOptions, ncc_refine
+from .sparse_rays import predict_full_image
 
 OUTPUT_KEYS = {
     "depth": "depth",
@@ -124,21 +124,21 @@ def predict_depth(
         depth_min, depth_max: depth range of the reference view.
         device: where to run (default: the model's device).
         ray_chunk, min_confidence, ray_stride, feature_cache: see
-            :func:`raymvs_cli.models.sparse_rays.predict_full_image` (0 and 1: the ray stage on
+            :func:`raymvs_cli.mvs.sparse_rays.predict_full_image` (0 and 1: the ray stage on
             every pixel); ray_chunk None: :data:`RAY_CHUNK` of the device type.
         ncc: refine the network's depth by an NCC search along each ray
-            (:mod:`raymvs_cli.ncc_refine`; an :class:`NccOptions` or its fields as a dict);
+            (:mod:`raymvs_cli.mvs.ncc_refine`; an :class:`NccOptions` or its fields as a dict);
             None: the network's depth as it is.
         depth_spacing: spacing of the coarse depth planes, "depth" or "inverse" (None: as the
             weights were trained).
-        ncc_from: where the NCC refinement starts (:data:`~raymvs_cli.ncc_refine.NCC_FROM`):
+        ncc_from: where the NCC refinement starts (:data:`~raymvs_cli.mvs.ncc_refine.NCC_FROM`):
             "network", the network's depth; "field", the ray field's own depth: with weights
             that have the photo search, the network then stops at the ray field (no photo
             search, no gate: the refinement takes their place) and "depth_network" is the
             field's depth. Without the photo search both are the same.
         num_depth: coarse depth planes (None: as the weights were trained). The NCC
             refinement's ranges are in intervals of
-            :data:`~raymvs_cli.ncc_refine.INTERVAL_PLANES` planes whatever ``num_depth``.
+            :data:`~raymvs_cli.mvs.ncc_refine.INTERVAL_PLANES` planes whatever ``num_depth``.
     Returns numpy float32 maps (H, W): "depth", "confidence", "depth_sdf", "coarse_depth",
     "coarse_confidence", "ray_start", "ray_end", and "sdf" (K, H, W); with the NCC refinement
     also "depth_network" (the depth before refinement), "ncc_score" (best NCC) and

@@ -25,7 +25,7 @@ one step that holds both:
 Two implementations of step 1 compute the same numbers: :func:`ncc_profile_rays` for a few
 rays (training, any batch), and :func:`ncc_profile_dense` for every pixel of an image, which
 warps whole source images per t and sums windows with separable box filters, in bands of rows
-that stay in the CPU cache (inference; also the NCC refinement of raymvs_cli/ncc_refine.py);
+that stay in the CPU cache (inference; also the NCC refinement of raymvs_cli/mvs/ncc_refine.py);
 on the CPU that loop runs in C where it can be compiled (:mod:`.native`), in PyTorch otherwise.
 """
 
@@ -35,9 +35,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..geometry import pixel_grid, relative_projection
-from . import native
-from .ray_field import mlp
+from ...core.geometry import pixel_grid, relative_projection
+from ...native import kernels as native
+from ..ray_field import mlp
 
 BAND_ROWS = 64
 """Rows of the reference image scored at a time by :func:`ncc_profile_dense`: one band's warps

@@ -26,14 +26,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import RaymvsError
-from .io.atomic import atomic_write_text
-from .io.images import read_image
-from .io.pfm import read_pfm
-from .io.scene import write_mvsnet_scene
-from .masks import file_digest
-from .pipeline import load_prepared
-from .progress import ProgressFn, no_progress
+from ..core.errors import RaymvsError
+from ..core.progress import ProgressFn, no_progress
+from ..io.atomic import atomic_write_text
+from ..io.images import read_image
+from ..io.masks import file_digest
+from ..io.pfm import read_pfm
+from ..io.scene import write_mvsnet_scene
+from ..pipeline import load_prepared
 
 
 def _labels(work_dir: Path, name: str) -> tuple[Path, Path] | None:

@@ -25,11 +25,11 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from ..geometry import pixel_grid
-from .cost_volume import hypothesis_interval
+from ..core.geometry import pixel_grid
+from ..models.cost_volume import hypothesis_interval
+from ..models.extensions.photo_search import mask_flat, ncc_profile_dense, profile_summary
+from ..models.raymvsnet import RayMVSNet, ray_maps, sample_map
 from .feature_cache import FeatureCache, extract_per_view
-from .photo_search import mask_flat, ncc_profile_dense, profile_summary
-from .raymvsnet import RayMVSNet, ray_maps, sample_map
 
 
 def predict_full_image(

@@ -5,7 +5,7 @@ resizes the photos so the long side is at most ``max_size`` (sources to the refe
 size, K adjusted exactly by :meth:`View.resized`), calls the predictor and returns its maps. A
 distributed engine can run it per view. :func:`compute_view` is one reference view's whole stage
 (infer, mask, write the maps and the cache record), the unit of work of every executor
-(:mod:`raymvs_cli.executors`); :func:`run_depth` loops over the views, skipping those already on
+(:mod:`raymvs_cli.mvs.executors`); :func:`run_depth` loops over the views, skipping those already on
 disk (:func:`is_cached`, resumable), and writes per view into ``depth_dir``::
 
     {name}.pfm         depth (H, W) at the network resolution, float32
@@ -14,7 +14,7 @@ disk (:func:`is_cached`, resumable), and writes per view into ``depth_dir``::
     {name}_conf.png    confidence as grey levels
 
 The depth map's size defines its camera: ``view.resized(W, H)`` (see :func:`depth_view`).
-With masks (``--masks``, see :mod:`raymvs_cli.masks`), each view's mask is resized to its depth
+With masks (``--masks``, see :mod:`raymvs_cli.io.masks`), each view's mask is resized to its depth
 map (nearest neighbour) and the depth, confidence and extra depth maps are 0 outside it
 (:func:`mask_maps`), so those pixels are never kept by the filter nor fused.
 """
@@ -33,15 +33,15 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .config import DepthConfig
-from .errors import RaymvsError
-from .io.atomic import atomic_write_text
-from .io.images import read_image, write_image
-from .io.pfm import read_pfm, write_pfm
-from .masks import mask_digest, read_mask, resize_mask
-from .progress import ProgressFn, no_progress
-from .types import View
-from .visualize import colorize_depth
+from ..config import DepthConfig
+from ..core.errors import RaymvsError
+from ..core.progress import ProgressFn, no_progress
+from ..core.types import View
+from ..io.atomic import atomic_write_text
+from ..io.images import read_image, write_image
+from ..io.masks import mask_digest, read_mask, resize_mask
+from ..io.pfm import read_pfm, write_pfm
+from ..viz.colormaps import colorize_depth
 
 log = logging.getLogger(__name__)
 

@@ -100,7 +100,7 @@ def write_depth_png(
     vmax: float | None = None,
 ) -> None:
     """Write :func:`colorize_depth` of ``depth`` as a PNG (atomically)."""
-    from .io.images import write_image
+    from ..io.images import write_image
 
     write_image(path, colorize_depth(depth, valid, vmin, vmax))
 
@@ -113,7 +113,7 @@ def write_error_png(
     valid: np.ndarray | None = None,
 ) -> None:
     """Write the depth-error map ``|pred - gt|`` (:func:`colorize_error`, black = no GT) as PNG."""
-    from .io.images import write_image
+    from ..io.images import write_image
 
     err = depth_error_map(pred, gt, valid)
     err[np.isinf(err)] = max_err  # missing prediction: full red

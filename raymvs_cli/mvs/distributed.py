@@ -45,8 +45,12 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from ..core.errors import RaymvsError
+from ..core.progress import ProgressFn, no_progress
+from ..core.signals import STOP_SIGNALS, Interrupted
+from ..core.types import View
+from ..io.images import read_image
 from .depth import DepthStats, compute_view, is_cached, load_depth, view_mask, view_record
-from .errors import RaymvsError
 from .executors import (
     DEPTH_TASK,
     FILTER_TASK,
@@ -57,10 +61,6 @@ from .executors import (
     filter_and_lift_view,
     no_timer,
 )
-from .io.images import read_image
-from .progress import ProgressFn, no_progress
-from .signals import STOP_SIGNALS, Interrupted
-from .types import View
 
 log = logging.getLogger(__name__)
 
@@ -224,7 +224,7 @@ class RayExecutor:
             where = "a local Ray instance" if address == "local" else f"the Ray cluster {address}"
             raise RaymvsError(f"cannot start or join {where}: {_first_line(exc)}") from None
         finally:
-            from .signals import reclaim
+            from ..core.signals import reclaim
 
             reclaim()  # ray.init installs its own SIGTERM handler in the driver
         return True

@@ -10,7 +10,7 @@ appended to F_p (eq. 3), the same on any domain:
    window (invariant to gain and bias) is in [-1, 1]; a source that does not see the window, or a
    flat window, scores -1.
 3. The sample's score is the mean of the ``top`` best sources (occlusion-robust, as the NCC
-   refinement of raymvs_cli/ncc_refine.py).
+   refinement of raymvs_cli/mvs/ncc_refine.py).
 
 The learned field and the classical search then become one step: the ray stage sees, at every
 sample, how well the photos agree there, and can place the zero crossing at the NCC peak where
@@ -27,8 +27,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from ..geometry import relative_projection
-from . import native
+from ...core.geometry import relative_projection
+from ...native import kernels as native
 
 _LUMA = (0.299, 0.587, 0.114)
 
