@@ -9,7 +9,7 @@ measured is what grows with the number of views, not the per-pixel work:
 
 - view selection (``view_selection.select_views``) and depth ranges
   (``depth_range.with_depth_ranges``) on the sparse points;
-- the work-folder index (``pipeline.views_to_json``, ``pairs.txt``);
+- the work-folder index (``io.workdir.views_to_json``, ``pairs.txt``);
 - the local executor's depth stage (cache records, writing 4 files per view), filtering
   (loading each view's and its 8 checking views' depth maps, the masks), lifting and fusion
   into one PLY;
@@ -34,18 +34,23 @@ import tracemalloc
 from pathlib import Path
 
 import numpy as np
-import torch
+
+from raymvs_cli.core.runtime import prepare_process
+
+prepare_process()  # before torch loads, as the command line does
+
+import torch  # noqa: E402
 
 from raymvs_cli.config import preset
 from raymvs_cli.core.sparse import SparsePoints
 from raymvs_cli.core.types import View
 from raymvs_cli.io.images import write_image
 from raymvs_cli.io.mvsnet import write_pair
+from raymvs_cli.io.workdir import PreparedViews, views_to_json
 from raymvs_cli.mvs.depth_range import with_depth_ranges
 from raymvs_cli.mvs.executors import LocalExecutor, ViewWork, supplied_predictor
 from raymvs_cli.mvs.fusion import fuse_views
 from raymvs_cli.mvs.view_selection import select_views
-from raymvs_cli.pipeline import PreparedViews, views_to_json
 
 FACADE_Y = 5.0  # the facade is the plane y = 5; cameras on the x axis look along +y
 

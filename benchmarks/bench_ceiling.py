@@ -58,6 +58,7 @@ def view_rays(
     from raymvs_cli.io.pfm import read_pfm
     from raymvs_cli.io.scene import load_mvsnet_scene
     from raymvs_cli.models.cost_volume import hypothesis_interval
+    from raymvs_cli.models.raymvsnet import RayViews
     from raymvs_cli.mvs.depth import load_image
     from raymvs_cli.mvs.feature_cache import extract_per_view
 
@@ -91,10 +92,8 @@ def view_rays(
             coarse = model.coarse_stage(feats["quarter"], K, T, dmin, dmax, spacing)
             for mode, amp in MODES.items():
                 centre = None if amp is None else gt_r + amp * noise * interval
-                res = model.ray_stage(
-                    feats["full"], K, T, coarse, dmin, dmax, uv, center=centre,
-                    depth_spacing=spacing, grey=feats.get("grey"),
-                )  # fmt: skip
+                views = RayViews(feats["full"], K, T, dmin, dmax, feats.get("grey"))
+                res = model.ray_stage(views, coarse, uv, center=centre, depth_spacing=spacing)
                 start = res["coarse_depth"] if centre is None else centre
                 per_mode[mode] = {
                     "centre": (start - gt_r).abs()[0].numpy(),

@@ -20,7 +20,7 @@ centre), runs one warm-up pass and then ``--repeat`` timed passes of
 3. ``ray_stage`` over chunks of ``--ray-chunk`` rays plus the assembly of the maps: the ray stage.
 
 With ``--preset`` the timed call is what ``reconstruct`` runs per view instead:
-``inference.predict_depth`` with the preset's ``pipeline.predictor_options`` (coarse-confidence
+``inference.predict_depth`` with the preset's ``mvs.predictor.predictor_options`` (coarse-confidence
 gate, ray stride, NCC refinement), split into features / coarse / ray / ncc / other (the
 assembly and the gate's bookkeeping), with a fresh feature cache per pass (a reconstruction
 reuses each image's features about ``views`` times: its features share is the most it can cost).
@@ -63,7 +63,11 @@ from typing import Any
 
 import numpy as np
 
-from raymvs_cli.synthetic.cameras import look_at as synth_look_at
+from raymvs_cli.core.runtime import prepare_process
+
+prepare_process()  # before torch loads, as the command line does (every script imports this one)
+
+from raymvs_cli.synthetic.cameras import look_at as synth_look_at  # noqa: E402
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 DEPTH_RANGE = (500.0, 900.0)  # mm, DTU-like
@@ -362,13 +366,13 @@ def measure_preset(args: argparse.Namespace, width: int, height: int) -> dict[st
     import torch
 
     from raymvs_cli.config import preset
-    from raymvs_cli.pipeline import predictor_options
+    from raymvs_cli.mvs.predictor import predictor_options
 
     if args.threads > 0:
         set_threads(args.threads)
     DEVICE["type"] = torch.device(args.device).type
     model, weights_info = load_model(args.weights, args.device)
-    # the model reconstruct's predictor runs (pipeline.model_predictor): batch norms folded,
+    # the model reconstruct's predictor runs (mvs.predictor.model_predictor): batch norms folded,
     # where the revision under test has that (an older one in an A/B run does not)
     import raymvs_cli.mvs.inference as inference
 

@@ -11,7 +11,12 @@ import argparse
 import time
 
 import numpy as np
-import torch
+
+from raymvs_cli.core.runtime import prepare_process
+
+prepare_process()  # before torch loads, as the command line does
+
+import torch  # noqa: E402
 
 from raymvs_cli.config import preset
 from raymvs_cli.core.types import View

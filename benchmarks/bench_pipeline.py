@@ -87,7 +87,8 @@ def synth_config(views: int, width: int, height: int, supersample: int = 2, layo
 def cached_scene(seed: int, cfg) -> Path:
     """The scene folder (MVSNet layout + ``gt/``) of ``generate_scene(seed, cfg)``, rendered on
     first use under ``benchmarks/_data/scenes/`` (keyed by seed and the whole config)."""
-    from raymvs_cli.synthetic.generate import generate_scene, write_scene
+    from raymvs_cli.synthetic.dataset import write_scene
+    from raymvs_cli.synthetic.generate import generate_scene
 
     digest = hashlib.sha1(json.dumps(asdict(cfg), sort_keys=True).encode()).hexdigest()[:8]
     root = DATA_DIR / "scenes" / f"seed{seed}_{cfg.views}v_{cfg.width}x{cfg.height}_{digest}"
@@ -104,7 +105,7 @@ def cached_scene(seed: int, cfg) -> Path:
 def held_out_check(seeds: list[int], weights_info: dict) -> None:
     """Exit if a seed is one of the weights' training / validation scenes (recipe metadata)."""
     try:
-        from raymvs_cli.synthetic.generate import seen_scene_seeds
+        from raymvs_cli.synthetic.dataset import seen_scene_seeds
     except ImportError:  # an older revision in an A/B run (ab.py): the B side checks the seed
         return
     seen = seen_scene_seeds(
@@ -143,7 +144,7 @@ def run_reconstruct(
 
     Returns (RunSummary, wall seconds, output PLY path).
     """
-    from raymvs_cli.pipeline import reconstruct
+    from raymvs_cli.pipeline import Inputs, RunOptions, reconstruct
 
     out_ply = work / "fused.ply"
     if not reuse and work.exists():
@@ -151,32 +152,23 @@ def run_reconstruct(
     work.mkdir(parents=True, exist_ok=True)
     out_ply.unlink(missing_ok=True)
     t0 = time.perf_counter()
-    summary = reconstruct(
-        None if gt_cameras else scene_dir / "images",
-        out_ply,
-        work / "work",
-        config,
-        device="cpu",
-        mvsnet_scene=scene_dir if gt_cameras else None,
-        overwrite=not reuse,
-        predictor=predictor,
-        progress=progress,
-    )
+    inputs = Inputs(mvsnet_scene=scene_dir) if gt_cameras else Inputs(scene_dir / "images")
+    options = RunOptions(device="cpu", overwrite=not reuse, predictor=predictor, progress=progress)
+    summary = reconstruct(inputs, out_ply, work / "work", config, options)
     return summary, time.perf_counter() - t0, out_ply
 
 
 def make_predictor(model, config):
     """The predictor ``reconstruct`` builds itself, for an already loaded model: the config's
-    coarse-confidence gate and ray stride (``pipeline.predictor_options``), feature cache."""
-    from raymvs_cli.pipeline import model_predictor, predictor_options
+    coarse-confidence gate and ray stride (``mvs.predictor.predictor_options``), feature cache."""
+    from raymvs_cli.mvs.predictor import model_predictor, predictor_options
 
     return model_predictor(model, **predictor_options(config))
 
 
 # ---- the measurement (in a subprocess) ------------------------------------------------------
 def measure(args: argparse.Namespace, scene_dir: Path) -> dict[str, Any]:
-    from raymvs_cli.commands._progress import RichProgress
-    from raymvs_cli.core.console import setup_logging
+    from raymvs_cli.core.console import RichProgress, setup_logging
     from raymvs_cli.core.errors import RaymvsError
 
     setup_logging(quiet=True)

@@ -6,24 +6,33 @@ Usage::
                                        [--depth-views 5] [--max-size N] [--preset default]
                                        [--threads 2] [--weights PATH] [--cameras both|gt]
                                        [--ray-stride N] [--conf-thresholds T ...]
-                                       [--out JSON] [--quick]
+                                       [--no-icp] [--out JSON] [--quick]
 
 Scenes: ``generate_scene(seed, SynthConfig(views, 640, 512, texture_split="test",
 scale_range=(1, 1)))`` - seeds the weights never saw (checked against the weights' recipe
 metadata), photo textures held out from training, cached under ``benchmarks/_data/scenes/``.
 
 (a) Depth: on ``--ref-views`` reference views per scene (spread over the rig), each with its
-    best ``--depth-views - 1`` GT sources (``pair.txt``), ``raymvs_cli.mvs.inference.predict_depth``;
-    the coarse depth (upsampled 1/4 map), the final ray-field depth (``l``) and the SDF zero
-    crossing are scored with ``raymvs_cli.evaluation.metrics.depth_metrics`` against the exact GT depth:
-    thresholds 1, 2, 4 mm and 1, 2 coarse depth intervals; pixel-weighted over all views.
+    best ``--depth-views - 1`` GT sources (``pair.txt``),
+    ``raymvs_cli.mvs.inference.predict_depth``; the coarse depth (upsampled 1/4 map), the final
+    ray-field depth (``l``) and the SDF zero crossing are scored with
+    ``raymvs_cli.evaluation.metrics.depth_metrics`` against the exact GT depth: thresholds
+    1, 2, 4 mm and 1, 2 coarse depth intervals; pixel-weighted over all views.
 (b) Fused cloud: ``raymvs_cli.pipeline.reconstruct`` twice per scene, with the GT cameras
     (``mvsnet_scene=``) and from the images alone (SfM). The SfM cameras (``work/views.json``)
     are aligned to the GT cameras by a Umeyama similarity on the camera centres
-    (``raymvs_cli.evaluation.align``) and the SfM cloud is mapped into GT coordinates. Both
-    clouds are scored against the scene's GT points inside its bbox, DTU-style
+    (``raymvs_cli.evaluation.align``), refined by scaled ICP of the SfM cloud against the GT
+    points (``raymvs_cli.evaluation.icp``; ``--no-icp``: the centres' similarity alone), and the
+    SfM cloud is mapped into GT coordinates. The centres' similarity leaves a global rotation
+    that SfM errors shared by every camera cause (a principal point held at the image centre
+    tilts them all alike); ICP takes it out, so the SfM row scores the shape, not the frame.
+    Both alignments are scored (the SfM row and "SfM, centres"; the alignment is post-hoc, one
+    reconstruction gives both), with the ICP correction per scene; the same ICP run on the
+    GT-cameras cloud (reported, never applied) shows how far ICP moves a cloud already in the
+    right frame. Both clouds are scored against the scene's GT points inside its bbox, DTU-style
     (``evaluate_cloud``: downsample 0.2 mm, max_dist 20 mm, thresholds 1, 2, 4 mm): accuracy,
-    completeness, overall (mm), and the SfM / GT-cameras ratio of accuracy and completeness.
+    completeness, overall (mm), and the SfM / GT-cameras ratio of accuracy, completeness and
+    overall.
     A second score, "objects", follows DTU's protocol more closely: its completeness counts the
     GT points above the table only (DTU's ground-plane mask; the table top is the plane z = 0
     of a synthetic scene, and points within ``TABLE_MARGIN`` GT voxels of it are dropped), its
@@ -230,14 +239,19 @@ def evaluate_clouds(
     config,
     modes: tuple[str, ...] = MODES,
     conf_thresholds: tuple[float, ...] = (),
+    icp: bool = True,
 ) -> dict[str, Any]:
     """The reconstructions of one scene (``modes``: GT cameras and / or SfM) and their cloud
     scores (see the module docstring). With ``conf_thresholds``, the same depth maps are
     filtered and fused again at each confidence threshold (the depth maps and SfM are reused
-    from the work folder): ``entry["by_conf_threshold"]``."""
+    from the work folder): ``entry["by_conf_threshold"]``. With ``icp`` the SfM cloud's
+    alignment is refined by ICP (``entry["alignment"]["icp"]``) and the centres' similarity
+    alone is scored too (``entry["centres_only"]``); the GT-cameras cloud gets the same ICP as
+    a check, not applied (``entry["icp_check"]``)."""
     from raymvs_cli.core.errors import RaymvsError
     from raymvs_cli.evaluation.align import apply_similarity
     from raymvs_cli.evaluation.cloud import evaluate_cloud, summarize_distances
+    from raymvs_cli.evaluation.icp import align_to_gt
     from raymvs_cli.io.ply import read_ply
 
     gt_xyz = read_ply(scene_dir / "gt" / "points.ply")["xyz"]
@@ -265,6 +279,10 @@ def evaluate_clouds(
         xyz = read_ply(ply)["xyz"] if summary.points else np.zeros((0, 3), np.float32)
         return xyz if T is None else apply_similarity(xyz, T)
 
+    def refine(xyz: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """``T`` refined by ICP of ``xyz`` (the raw cloud) against the GT points in the bbox."""
+        return align_to_gt(xyz, T, gt_xyz, icp=icp, bbox=bbox)
+
     predictor = make_predictor(model, config)
     out: dict[str, Any] = {"scene": scene_dir.name, "gt_points": len(gt_xyz)}
     for mode in modes:
@@ -286,10 +304,18 @@ def evaluate_clouds(
         T = None  # SfM -> GT similarity
         if not gt_cameras:
             try:
-                T, entry["alignment"] = sfm_to_gt(work / "work", scene_dir)
+                T_centres, entry["alignment"] = sfm_to_gt(work / "work", scene_dir)
             except ValueError as exc:
                 out[mode] = {**entry, "error": f"alignment failed: {exc}"}
                 continue
+            raw = cloud_of(summary, ply, None)
+            T, entry["alignment"]["icp"] = refine(raw, T_centres)
+            entry["alignment"]["gt_from_sfm"] = T.tolist()
+            entry["alignment"]["gt_from_sfm_centres"] = T_centres.tolist()
+            if icp:
+                entry["centres_only"] = score(apply_similarity(raw, T_centres))
+        elif icp and summary.points:  # ICP's own noise on a cloud already in the GT frame
+            entry["icp_check"] = refine(cloud_of(summary, ply, None), np.eye(4))[1]
         entry.update(score(cloud_of(summary, ply, T)))
         for t in conf_thresholds:
             summary, wall, ply = run_reconstruct(
@@ -309,8 +335,14 @@ def evaluate_clouds(
         out[mode] = entry
     gt_c, sfm_c = (out.get(m, {}).get("cloud") for m in MODES)
     if gt_c and sfm_c:
-        out["ratio"] = {k: ratio(sfm_c[k], gt_c[k]) for k in ("accuracy", "completeness")}
+        out["ratio"] = {k: ratio(sfm_c[k], gt_c[k]) for k in RATIO_KEYS}
+        centres_c = out["sfm"].get("centres_only", {}).get("cloud")
+        if centres_c:
+            out["ratio_centres"] = {k: ratio(centres_c[k], gt_c[k]) for k in RATIO_KEYS}
     return out
+
+
+RATIO_KEYS = ("accuracy", "completeness", "overall")
 
 
 def ratio(a: float, b: float) -> float:
@@ -348,6 +380,12 @@ def parse_args() -> argparse.Namespace:
         metavar="T",
         help="(b) also filter and fuse the same depth maps at these confidence thresholds",
     )
+    ap.add_argument(
+        "--no-icp",
+        dest="icp",
+        action="store_false",
+        help="(b) align the SfM cloud by the camera centres' similarity alone (no ICP)",
+    )
     ap.add_argument("--out", type=Path, help="JSON output (default: benchmarks/results/...)")
     ap.add_argument("--quick", action="store_true", help=quick_help(DEFAULTS))
     args = ap.parse_args()
@@ -374,31 +412,70 @@ def cloud_table(scenes: list[dict], mean: dict):
     table.add_column("obj. overall", justify="right")
     table.add_column("SfM/GT acc.", justify="right")
     table.add_column("SfM/GT comp.", justify="right")
+    table.add_column("SfM/GT overall", justify="right")
     table.add_column("SfM reg., rms", justify="right")
     for s in [*scenes, mean]:
+        rows = []  # (label, entry, its scores, ratios)
         for mode in [m for m in MODES if m in s]:
             e = s[mode]
-            c = e.get("cloud", {})
-            o = e.get("cloud_objects", {})
-            r = s.get("ratio", {}) if mode == "sfm" else {}
+            if mode == "gt_cameras":
+                rows.append(("GT", e, e, {}))
+                continue
+            icp_on = "centres_only" in e
+            rows.append(("SfM, ICP" if icp_on else "SfM", e, e, s.get("ratio", {})))
+            if icp_on:
+                rows.append(("SfM, centres", e, e["centres_only"], s.get("ratio_centres", {})))
+        first = True
+        for label, e, scores, r in rows:
+            c = scores.get("cloud", {})
+            o = scores.get("cloud_objects", {})
             extra = ""
-            if mode == "sfm" and "alignment" in e:
+            if label != "GT" and "alignment" in e and scores is e:
                 extra = f"{e['registered']}, {fmt(e['alignment']['centre_rms_mm'])} mm"
             cells = [
-                (f"seed {s['seed']}" if "seed" in s else s["scene"])
-                if mode == "gt_cameras"
-                else "",
-                "GT" if mode == "gt_cameras" else "SfM",
+                (f"seed {s['seed']}" if "seed" in s else s["scene"]) if first else "",
+                label,
                 *(fmt(c.get(k)) for k in ("accuracy", "completeness", "overall")),
                 fmt(c.get("fscore_2"), 1),
                 f"{e['points']:,}" if "points" in e else e.get("error", "-")[:40],
                 fmt(o.get("completeness")),
                 fmt(o.get("overall")),
-                fmt(r.get("accuracy"), 2),
-                fmt(r.get("completeness"), 2),
+                *(fmt(r.get(k), 2) for k in RATIO_KEYS),
                 extra,
             ]
             table.add_row(*cells)
+            first = False
+    return table
+
+
+def icp_table(scenes: list[dict]):
+    """The ICP corrections: applied to the SfM clouds, a check only on the GT-cameras ones."""
+    from rich.table import Table
+
+    table = Table(title="ICP correction of the alignment (SfM: applied; GT cameras: check only)")
+    for col in ("scene", "cameras", "rotation (deg)", "translation (mm)", "scale change (%)"):
+        table.add_column(col, justify="right")
+    for col in ("mean dist. before -> after (mm)", "applied", "seconds"):
+        table.add_column(col, justify="right")
+    for s in scenes:
+        for mode, label in (("gt_cameras", "GT (check)"), ("sfm", "SfM")):
+            e = s.get(mode, {})
+            info = e.get("icp_check") if mode == "gt_cameras" else e.get("alignment", {}).get("icp")
+            if not info or not info.get("ran"):
+                continue
+            if "rotation_deg" not in info:
+                table.add_row(f"seed {s['seed']}", label, info.get("reason", "")[:60])
+                continue
+            table.add_row(
+                f"seed {s['seed']}",
+                label,
+                fmt(info["rotation_deg"], 3),
+                fmt(info["translation"], 3),
+                f"{100 * info['scale_change']:+.3f}",
+                f"{fmt(info['mean_dist_before'], 4)} -> {fmt(info['mean_dist_after'], 4)}",
+                "yes" if info["accepted"] and mode == "sfm" else ("no" if mode == "sfm" else "-"),
+                fmt(info["seconds"], 1),
+            )
     return table
 
 
@@ -432,6 +509,13 @@ def mean_clouds(scenes: list[dict], modes: tuple[str, ...] = MODES) -> dict[str,
     """Mean accuracy / completeness / overall / F@2 per mode over the scored scenes."""
     keys = ("accuracy", "completeness", "overall", "fscore_2")
     ok = [s for s in scenes if all(s[m].get("cloud") for m in modes)]
+
+    def mean_of(entries: list[dict]) -> dict[str, Any]:
+        return {
+            part: {k: float(np.mean([e[part][k] for e in entries])) for k in keys}
+            for part in ("cloud", "cloud_objects")
+        }
+
     out: dict[str, Any] = {"scene": f"mean ({len(ok)})", "scenes_scored": len(ok)}
     for mode in modes:
         out[mode] = {
@@ -443,9 +527,14 @@ def mean_clouds(scenes: list[dict], modes: tuple[str, ...] = MODES) -> dict[str,
             },
             "points": int(np.mean([s[mode]["points"] for s in ok])) if ok else 0,
         }
+    if ok and "sfm" in modes and all("centres_only" in s["sfm"] for s in ok):
+        out["sfm"]["centres_only"] = mean_of([s["sfm"]["centres_only"] for s in ok])
     if ok and len(modes) == 2:
         gt_c, sfm_c = out["gt_cameras"]["cloud"], out["sfm"]["cloud"]
-        out["ratio"] = {k: ratio(sfm_c[k], gt_c[k]) for k in ("accuracy", "completeness")}
+        out["ratio"] = {k: ratio(sfm_c[k], gt_c[k]) for k in RATIO_KEYS}
+        if "centres_only" in out["sfm"]:
+            centres_c = out["sfm"]["centres_only"]["cloud"]
+            out["ratio_centres"] = {k: ratio(centres_c[k], gt_c[k]) for k in RATIO_KEYS}
         out["within_target"] = bool(
             all(np.isfinite(v) and v <= RATIO_TARGET for v in out["ratio"].values())
         )
@@ -490,7 +579,9 @@ def main() -> None:
             clouds.append(
                 {
                     "seed": seed,
-                    **evaluate_clouds(model, scene_dir, config, modes, tuple(args.conf_thresholds)),
+                    **evaluate_clouds(
+                        model, scene_dir, config, modes, tuple(args.conf_thresholds), args.icp
+                    ),
                 }
             )
     depth = {
@@ -509,6 +600,8 @@ def main() -> None:
         highlight=False,
     )
     console.print(cloud_table(clouds, mean))
+    if args.icp:
+        console.print(icp_table(clouds))
     if args.conf_thresholds:
         console.print(threshold_table(clouds, config.filter.conf_threshold))
     console.print(
@@ -538,6 +631,7 @@ def main() -> None:
             "settings": args.set or [],
             "cameras": args.cameras,
             "conf_thresholds": args.conf_thresholds,
+            "icp": args.icp,
             "ray_stride": config.depth.ray_stride,
             "threads": args.threads,
             "cloud_eval": CLOUD,

@@ -33,11 +33,16 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
+
+from raymvs_cli.core.runtime import prepare_process
+
+prepare_process()  # before torch loads, as the command line does
+
+import torch  # noqa: E402
 
 from raymvs_cli.config import preset
 from raymvs_cli.io.ply import read_ply
-from raymvs_cli.pipeline import reconstruct
+from raymvs_cli.pipeline import Inputs, RunOptions, reconstruct
 
 REPO = Path(__file__).resolve().parent.parent
 PHOTOS = REPO / "examples" / "tabletop" / "images"
@@ -53,7 +58,7 @@ def _workers_ready(ray, count: int, config) -> float:
     import functools
 
     from raymvs_cli.mvs.distributed import ViewWorker
-    from raymvs_cli.pipeline import default_predictor, predictor_options
+    from raymvs_cli.mvs.predictor import default_predictor, predictor_options
 
     make = functools.partial(default_predictor, None, **predictor_options(config))
     t = time.perf_counter()
@@ -103,12 +108,11 @@ def main() -> None:
             try:
                 t = time.perf_counter()
                 summary = reconstruct(
-                    PHOTOS,
+                    Inputs(images=PHOTOS),
                     out,
                     work,
                     config,
-                    device="cpu",
-                    executor="local" if cpus is None else "ray",
+                    RunOptions(device="cpu", executor="local" if cpus is None else "ray"),
                 )
                 wall = time.perf_counter() - t
             finally:

@@ -80,7 +80,8 @@ def render(xyz, rgb, normals, views, out_dir: Path) -> None:
     """``front.png`` (``raymvs view``'s viewpoint from the work folder's cameras) and
     ``camera0.png`` (the first camera's)."""
     from raymvs_cli.commands.view import _cameras
-    from raymvs_cli.viz.render import RenderCamera, render_png
+    from raymvs_cli.viz.camera import RenderCamera
+    from raymvs_cli.viz.render import render_png
 
     centres, ups = _cameras(out_dir / "work")
     render_png(out_dir / "front.png", xyz, rgb, normals, cam_centres=centres, cam_ups=ups)
@@ -98,7 +99,8 @@ def render(xyz, rgb, normals, views, out_dir: Path) -> None:
 
 def measure(scene: Path, args: argparse.Namespace, console) -> dict[str, Any]:
     from raymvs_cli.io.ply import read_ply
-    from raymvs_cli.pipeline import load_prepared, reconstruct
+    from raymvs_cli.io.workdir import load_prepared
+    from raymvs_cli.pipeline import Inputs, RunOptions, reconstruct
 
     out_dir = DATA_DIR / "runs" / "bench_real" / scene.name
     if out_dir.exists():
@@ -108,7 +110,11 @@ def measure(scene: Path, args: argparse.Namespace, console) -> dict[str, Any]:
     config = pipeline_config(args.preset, args.threads, None, args.set)
     t0 = time.perf_counter()
     summary = reconstruct(
-        scene / "images", ply, out_dir / "work", config, weights=args.weights, device="cpu"
+        Inputs(scene / "images"),
+        ply,
+        out_dir / "work",
+        config,
+        RunOptions(weights=args.weights, device="cpu"),
     )
     wall = time.perf_counter() - t0
     entry: dict[str, Any] = {

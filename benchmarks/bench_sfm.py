@@ -7,13 +7,16 @@ Usage::
                                    [--pairing auto] [--guided auto] [--guided-scope unregistered]
                                    [--max-image-size N] [--max-features N]
                                    [--retrieval-neighbors N] [--retrieval-sequential N]
-                                   [--retrieval-words N] [--set KEY=VALUE ...] [--out JSON]
+                                   [--retrieval-words N] [--set KEY=VALUE ...]
+                                   [--real [SCENE ...]] [--out JSON]
 
     # 12 MP photos (rendered once, cached; rendering them takes a while)
     python benchmarks/bench_sfm.py --views 11 --size 4000x3000 --supersample 1
     # A/B of one lever: run twice, e.g. --guided on (every pair guided, the old default) vs auto
 
-Steps, per ``--views`` entry N:
+Steps, per ``--views`` entry N (and per real scene of ``--real``, default
+``../shared/data/fountain11``: photos with their true cameras in the MVSNet layout, skipped when
+absent; ``--real`` alone: none):
 
 1. Render the synthetic scene ``generate_scene(seed, SynthConfig(N, width, height, layout,
    texture_split="test", scale_range=(1, 1)))`` (millimetres) and cache it in the MVSNet layout
@@ -33,7 +36,16 @@ Steps, per ``--views`` entry N:
    - camera centres: the similarity (scale, rotation, translation) that best maps the SfM
      centres onto the GT ones in the least-squares sense (Umeyama 1991), then each centre's
      distance to its GT centre, in mm and in % of the GT rig's size (mean distance of the GT
-     centres from their centroid); the rotation error (degrees) under the same similarity;
+     centres from their centroid);
+   - camera orientations: the rotation error (degrees) after the best global rotation (the
+     chordal mean of the per-camera ``R_gt^T R_sfm``: what is left of each camera's orientation
+     once the frame is fitted to the orientations themselves), and, labelled "after the
+     centres' similarity", under the rotation of the centres' fit; the angle between the two
+     global rotations is how far the centres' fit tilts the frame (what a cloud aligned by the
+     camera centres alone carries, and what ICP of the cloud takes out);
+   - intrinsics: each registered camera's focal length against the truth's (the mean of fx and
+     fy), in px and %, and its principal point against the truth's (COLMAP's convention, first
+     pixel centre at 0.5), in px;
    - reprojection of GT points: per registered view up to 2,000 random pixels with GT depth,
      unprojected with the GT camera, mapped into the SfM frame by the inverse similarity and
      projected by the SfM camera (its distortion included); the distance to the pixel they came
@@ -64,10 +76,10 @@ import numpy as np
 from bench_depth import command_line, cpu_model, default_out, parse_size, thread_env, write_json
 from bench_pipeline import DATA_DIR, cached_scene, synth_config
 
+DEFAULT_REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "fountain11"
 GT_POINTS_MAX_PIXELS = 2_000_000
 """Larger renders skip the scene's GT point cloud: rendering 50 views at 12 MP with it ran out of
-24 GiB of memory after 9 minutes (session 21), and the accuracy here uses the GT depth maps
-only."""
+24 GiB of memory after 9 minutes, and the accuracy here uses the GT depth maps only."""
 
 # progress task prefix -> stage name (first match wins)
 STAGES = (
@@ -115,6 +127,40 @@ def rotation_angle_deg(r: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0))))
 
 
+def nearest_rotation(m: np.ndarray) -> np.ndarray:
+    """The rotation closest to the 3x3 matrix ``m`` in the Frobenius norm (SVD projection)."""
+    u, _, vt = np.linalg.svd(m)
+    flip = np.eye(3)
+    flip[2, 2] = np.sign(np.linalg.det(u @ vt)) or 1.0
+    return u @ flip @ vt
+
+
+def stats(values, scale: float = 1.0) -> dict[str, float]:
+    """Median and max of ``values`` times ``scale`` (absolute values)."""
+    a = np.abs(np.asarray(values, dtype=np.float64)) * scale
+    return {"median": float(np.median(a)), "max": float(a.max())}
+
+
+def intrinsics_errors(rec, images, gt) -> dict[str, Any]:
+    """Focal-length and principal-point errors of the registered cameras against GT ``K``."""
+    f_err, f_pct, pp_err, models = [], [], [], set()
+    for name, img, _ in images:
+        cam = rec.cameras[img.camera_id]
+        K = gt[name][1].K
+        f_true = 0.5 * (K[0, 0] + K[1, 1])
+        f_err.append(float(cam.mean_focal_length()) - f_true)
+        f_pct.append(100 * f_err[-1] / f_true)
+        pp = np.array([cam.principal_point_x, cam.principal_point_y])
+        pp_err.append(float(np.linalg.norm(pp - (K[:2, 2] + 0.5))))  # raymvs: centres at 0
+        models.add(str(cam.model_name if isinstance(cam.model_name, str) else cam.model))
+    return {
+        "camera_models": sorted(models),
+        "focal_error_px": {**stats(f_err), "mean_signed": float(np.mean(f_err))},
+        "focal_error_pct": stats(f_pct),
+        "principal_point_error_px": stats(pp_err),
+    }
+
+
 def camera_errors(model_dir: Path, scene_dir: Path, seed: int = 0) -> dict[str, Any]:
     """Centre, rotation and GT-point reprojection errors of a COLMAP model (module step 3)."""
     import pycolmap
@@ -140,6 +186,10 @@ def camera_errors(model_dir: Path, scene_dir: Path, seed: int = 0) -> dict[str, 
     centre_err = np.linalg.norm(s * est_c @ rot.T + t - gt_c, axis=1)
     rig = float(np.linalg.norm(gt_c - gt_c.mean(0), axis=1).mean())
     rot_err = [rotation_angle_deg(gt[name][1].R @ (m[:, :3] @ rot.T).T) for name, _, m in images]
+    # the best global rotation: R_sfm = R_gt Q for every camera if only the frame differed
+    per_cam = [gt[name][1].R.T @ m[:, :3] for name, _, m in images]
+    best = nearest_rotation(np.mean(per_cam, axis=0))
+    rot_err_best = [rotation_angle_deg(q @ best.T) for q in per_cam]
     # the GT points are mapped by a similarity fitted to the cameras' poses, not their centres
     # alone (a centre-only fit's rotation is as uncertain as the centres, ~0.3 deg at 0.5 %
     # centre error, which alone moves points by pixels): per camera its centre and the points
@@ -185,7 +235,11 @@ def camera_errors(model_dir: Path, scene_dir: Path, seed: int = 0) -> dict[str, 
             "median": float(100 * np.median(centre_err) / rig),
             "max": float(100 * centre_err.max() / rig),
         },
+        # after the centres' similarity
         "rotation_error_deg": {"median": float(np.median(rot_err)), "max": float(max(rot_err))},
+        "rotation_error_best_rotation_deg": stats(rot_err_best),
+        "centres_vs_orientations_deg": rotation_angle_deg(rot @ best.T),
+        **intrinsics_errors(rec, images, gt),
         "gt_reprojection_px": {
             "median": float(np.median(all_err)) if len(all_err) else None,
             "p90": float(np.percentile(all_err, 90)) if len(all_err) else None,
@@ -297,6 +351,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--retrieval-sequential", type=int)
     p.add_argument("--retrieval-words", type=int)
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any SfMConfig field")
+    p.add_argument(
+        "--real",
+        nargs="*",
+        type=Path,
+        default=[DEFAULT_REAL],
+        metavar="SCENE",
+        help="real scenes with true cameras, MVSNet layout (default: ../shared/data/fountain11, "
+        "skipped when absent; no value: none)",
+    )
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--scene", help=argparse.SUPPRESS)  # child mode: measure this scene
     return p.parse_args(argv)
@@ -316,17 +379,13 @@ def main() -> None:
         cfg = synth_config(n, width, height, args.supersample, args.layout)
         if width * height > GT_POINTS_MAX_PIXELS:  # SfM's accuracy needs GT depths, not points
             cfg = replace(cfg, gt_points=False)
-        scene_dir = cached_scene(args.seed, cfg)
-        env = {**os.environ, **thread_env(args.threads)}
-        cmd = [sys.executable, __file__, "--scene", str(scene_dir), *sys.argv[1:]]
-        proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-        line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
-        if proc.returncode != 0 or line is None:
-            sys.stderr.write(proc.stdout[-3000:] + proc.stderr[-3000:])
-            rows.append({"views": n, "scene": str(scene_dir), "error": proc.returncode})
+        rows.append(run_child(cached_scene(args.seed, cfg), args.threads, {"views": n}))
+    for scene_dir in args.real:
+        if not ((scene_dir / "images").is_dir() and (scene_dir / "cams").is_dir()):
+            print(f"{scene_dir}: no images/ and cams/ there, skipped", flush=True)
+            rows.append({"scene": str(scene_dir), "skipped": "not found"})
             continue
-        rows.append(json.loads(line[len("RESULT ") :]))
-        print_row(rows[-1])
+        rows.append(run_child(scene_dir.resolve(), args.threads, {"real": True}))
     out = args.out or default_out("bench_sfm", False)
     result = {
         "command": command_line(),
@@ -343,6 +402,20 @@ def main() -> None:
     print(f"wrote {write_json(out, result)}")
 
 
+def run_child(scene_dir: Path, threads: int, tags: dict[str, Any]) -> dict[str, Any]:
+    """:func:`measure` of ``scene_dir`` in a fresh subprocess; its row (printed), or an error."""
+    env = {**os.environ, **thread_env(threads)}
+    cmd = [sys.executable, __file__, "--scene", str(scene_dir), *sys.argv[1:]]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
+    if proc.returncode != 0 or line is None:
+        sys.stderr.write(proc.stdout[-3000:] + proc.stderr[-3000:])
+        return {**tags, "scene": str(scene_dir), "error": proc.returncode}
+    row = {**json.loads(line[len("RESULT ") :]), **tags}
+    print_row(row)
+    return row
+
+
 def print_row(r: dict[str, Any]) -> None:
     sec, acc = r["seconds"], r["accuracy"]
     stages = "  ".join(f"{k} {sec[k]:.1f}" for k in REPORTED if k in sec)
@@ -356,6 +429,22 @@ def print_row(r: dict[str, Any]) -> None:
         f"{centre.get('max', float('nan')):.3f} % of the rig, rotation median "
         f"{acc.get('rotation_error_deg', {}).get('median', float('nan')):.3f} deg, "
         f"GT reprojection median {rep.get('median') or float('nan'):.3f} px",
+        flush=True,
+    )
+    if "rotation_error_best_rotation_deg" not in acc:
+        return
+    nan = float("nan")
+    best, centres = acc["rotation_error_best_rotation_deg"], acc["rotation_error_deg"]
+    f_px, f_pct = acc["focal_error_px"], acc["focal_error_pct"]
+    pp = acc["principal_point_error_px"]
+    print(
+        f"     {Path(r['scene']).name}: rotation error median / max {best['median']:.3f} / "
+        f"{best['max']:.3f} deg after the best global rotation, {centres['median']:.3f} / "
+        f"{centres['max']:.3f} deg after the centres' similarity (the two frames "
+        f"{acc.get('centres_vs_orientations_deg', nan):.3f} deg apart); focal error median "
+        f"{f_px['median']:.2f} px ({f_pct['median']:.3f} %), max {f_px['max']:.2f} px; principal "
+        f"point error median {pp['median']:.2f} px, max {pp['max']:.2f} px "
+        f"({', '.join(acc['camera_models'])})",
         flush=True,
     )
 

@@ -8,24 +8,16 @@ Python API (see :mod:`raymvs_cli.api`)::
     print(f"{summary.points:,} points in {summary.work_dir}")
 
 The names below are imported on first use, so ``import raymvs_cli`` (and ``raymvs --help``)
-stays light: torch, OpenCV and pycolmap load only when a reconstruction needs them. Importing the
-package sets ``GOMP_SPINCOUNT=1000`` unless the user set it or ``OMP_WAIT_POLICY``, or torch is
-already loaded (:mod:`raymvs_cli.core.threads`: torch's idle threads then sleep after a short spin
-instead of a long one, so raymvs stays fast beside other CPU-bound work), and it raises the C
-allocator's thresholds for handing freed memory back to the kernel unless the user tuned them
-(:mod:`raymvs_cli.core.memory`: fewer page faults per depth map).
+stays light: torch, OpenCV and pycolmap load only when a reconstruction needs them. Importing
+the package changes nothing in the process; the settings that must precede torch (how idle
+threads wait, how freed memory is kept) are one explicit call,
+:func:`raymvs_cli.core.runtime.prepare_process`, which ``reconstruct`` and the CLI make.
 """
 
 from __future__ import annotations
 
 import importlib
 from typing import TYPE_CHECKING, Any
-
-from .core.memory import keep_freed_memory
-from .core.threads import short_spin
-
-short_spin()  # before torch loads: see raymvs_cli.core.threads
-keep_freed_memory()  # freed tensors' pages stay mapped: see raymvs_cli.core.memory
 
 __version__ = "0.1.0"
 

@@ -17,11 +17,14 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .config import ReconstructConfig, preset
 from .core.progress import ProgressFn, no_progress
-from .pipeline import RunSummary
+from .core.runtime import prepare_process
+
+if TYPE_CHECKING:  # the pipeline loads torch: imported by reconstruct, after prepare_process
+    from .pipeline import RunSummary
 
 __all__ = ["reconstruct", "default_work_dir", "resolve_config"]
 
@@ -71,7 +74,7 @@ def _progress_fn(progress: bool | ProgressFn) -> tuple[ProgressFn, Any]:
     """(callback, context manager or None) for ``progress``: False = silent, True = rich bars
     on stderr, a callable = called as ``progress(task, done, total)``."""
     if progress is True:
-        from .commands._progress import RichProgress
+        from .core.console import RichProgress
 
         display = RichProgress()
         return display, display
@@ -144,6 +147,7 @@ def reconstruct(
         TypeError: arguments of the wrong type.
         RaymvsError: bad input files or unwritable outputs (as the command line reports them).
     """
+    prepare_process()  # before the pipeline loads torch
     from . import pipeline
 
     out = _optional_path(out_ply, "out_ply")
@@ -171,21 +175,24 @@ def reconstruct(
     if work is None:
         work = default_work_dir(out)
     callback, display = _progress_fn(progress)
-    kwargs = dict(
-        weights=_optional_path(weights, "weights"),
-        device=device,
+    inputs = pipeline.Inputs(
+        images=images_dir,
         colmap_model=model,
         mvsnet_scene=scene,
-        overwrite=bool(overwrite),
-        progress=callback,
-        masks_dir=_optional_path(masks, "masks"),
+        masks=_optional_path(masks, "masks"),
         fps=float(fps),
         max_frames=int(max_frames),
+    )
+    options = pipeline.RunOptions(
+        weights=_optional_path(weights, "weights"),
+        device=device,
+        overwrite=bool(overwrite),
         executor=executor,
         ray_address=None if ray_address is None else str(ray_address),
         cpus_per_task=cpus_per_task,
+        progress=callback,
     )
     if display is None:
-        return pipeline.reconstruct(images_dir, out, work, run_config, **kwargs)
+        return pipeline.reconstruct(inputs, out, work, run_config, options)
     with display:
-        return pipeline.reconstruct(images_dir, out, work, run_config, **kwargs)
+        return pipeline.reconstruct(inputs, out, work, run_config, options)

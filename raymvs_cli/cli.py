@@ -20,6 +20,7 @@ from rich.markup import escape
 from . import __version__
 from .core.console import console, setup_logging
 from .core.errors import RaymvsError
+from .core.runtime import prepare_process
 from .core.signals import Interrupted, handle_stop_signals, stop_message
 
 # command name -> one-line help shown by `raymvs --help` (module raymvs_cli.commands.<name>)
@@ -31,6 +32,7 @@ COMMANDS: dict[str, str] = {
     "evaluate": "Score a reconstruction against ground truth (DTU, GT cloud, Tanks, depth maps).",
     "view": "Render a point cloud to a PNG (or open an interactive window).",
     "mesh": "Fused point cloud -> coloured triangle mesh (screened Poisson, trimmed).",
+    "settings": "List the --set KEY=VALUE settings: type, default and meaning.",
 }
 
 _state = {"debug": False, "quiet": False}
@@ -102,6 +104,7 @@ def _interrupted(exc: BaseException) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Console-script entry point: run the group and turn errors into one-line messages."""
+    prepare_process()  # before any command loads torch
     if "--debug" in (argv if argv is not None else sys.argv[1:]):
         _state["debug"] = True
     try:

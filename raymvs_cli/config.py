@@ -22,16 +22,75 @@ Presets (:func:`preset`):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from .core.settings import Settings, parse_setting, parse_value
 from .models.config import DEPTH_SPACINGS
-from .mvs.ncc_refine import NCC_FROM, NccOptions
 
 _CAMERA_MODES = ("auto", "per_image", "per_folder", "single")
 _SAMPLE_MODES = ("nearest", "bilinear")
 PRINCIPAL_POINT_REFINEMENTS = ("off", "final", "mapping")
+
+
+NCC_FROM = ("network", "field")
+"""Where the depth stage's NCC refinement starts (``mvs.inference.predict_depth``'s
+``ncc_from``): the network's final depth, or its ray field's depth (before the photo gate)."""
+
+INTERVAL_PLANES = 48
+"""The depth stage's refinement measures its ranges (``NccOptions.half_range``, ``min_range``) in
+intervals of this many planes over the view's depth range, spaced as the network's coarse planes:
+the planes of the weights its defaults were tuned with. With weights or settings of more planes
+the search then reaches as far in depth as before."""
+
+
+@dataclass(frozen=True)
+class NccOptions:
+    """The NCC search along each ray that refines the network's depth (:func:`raymvs_cli.mvs.
+    ncc_refine.ncc_refine`, whose docstring explains the search); ``DepthConfig.ncc_*`` set it."""
+
+    half_range: float = 6.0
+    """Search depth d +- half_range coarse intervals (with ``range_px``: at most so many)."""
+    samples: int = 33
+    """Depths tried per pixel (odd: the network's depth is one of them); 33 over +-32 px is a
+    step of 2 px in the most sensitive source."""
+    radius: int = 3
+    """NCC window radius in pixels (7x7 at 3)."""
+    top: int = 2
+    """Mean of this many best-scoring sources per depth (occlusions lose the others)."""
+    min_score: float = 0.1
+    """A peak scoring lower keeps the network's depth."""
+    min_std: float = 0.01
+    """Reference windows flatter than this (grey levels in [0, 1]) keep the network's depth."""
+    range_px: float = 32.0
+    """When > 0, each pixel searches +- this many pixels of epipolar shift in its most sensitive
+    source: its half-range, in coarse intervals, is ``range_px`` over the pixels one interval
+    moves the projection there, clamped to [``min_range``, ``half_range``]; 0: a fixed
+    +- ``half_range`` intervals everywhere."""
+    min_range: float = 2.0
+    """Smallest half-range (coarse intervals) with ``range_px``: the network's own error is in
+    intervals, so at high resolution (many pixels per interval) the search still covers it."""
+
+    def __post_init__(self) -> None:
+        if self.samples < 3 or self.samples % 2 == 0:
+            raise ValueError(f"NccOptions.samples must be odd and >= 3, got {self.samples}")
+        if not self.half_range > 0:
+            raise ValueError(f"NccOptions.half_range must be positive, got {self.half_range}")
+        if self.radius < 1:
+            raise ValueError(f"NccOptions.radius must be >= 1, got {self.radius}")
+        if self.top < 1:
+            raise ValueError(f"NccOptions.top must be >= 1, got {self.top}")
+        if self.range_px < 0:
+            raise ValueError(f"NccOptions.range_px must be >= 0, got {self.range_px}")
+        if self.range_px > 0 and not 0 < self.min_range <= self.half_range:
+            raise ValueError(
+                f"NccOptions.min_range must be in (0, half_range], got {self.min_range}"
+            )
+        if not -1.0 <= self.min_score < 1.0:
+            raise ValueError(f"NccOptions.min_score must be in [-1, 1), got {self.min_score}")
+
+    def to_dict(self) -> dict[str, float | int]:
+        return asdict(self)
 
 
 @dataclass(frozen=True)
@@ -45,8 +104,7 @@ class SfMConfig(Settings):
     undistort_max_size: int = 0
     """Long side of the undistorted photos the depth stage reads (COLMAP's undistorter scales
     the cameras); 0: the photos' own size. ``reconstruct`` sets it to the depth stage's
-    ``max_size``, which never reads more pixels (undistorting 11 photos of 12 MP to full
-    size took 35 s)."""
+    ``max_size`` (the depth stage reads no larger image), so it is not a ``--set`` of its own."""
     pairing: str = "auto"
     """Which image pairs are matched: ``exhaustive`` (all), ``retrieval`` (each photo with its
     ``retrieval_neighbors`` most similar photos by a visual vocabulary built from the photos'
@@ -59,10 +117,8 @@ class SfMConfig(Settings):
     ``retrieval_min_images`` photos) up to this many images, sequential matching beyond (a
     video's frames are matched sequentially: ``reconstruct`` sets 0 for a clip)."""
     retrieval_min_images: int = 60
-    """``auto`` pairing: retrieval from this many photos on, exhaustive below: with 25
-    neighbours retrieval saves little on smaller sets (49 views: 827 of 1,176 pairs) and drops
-    the widest baselines, which pin the focal length (there GT reprojection 1.53 px instead of
-    1.17 px, centre and rotation errors unchanged)."""
+    """``auto`` pairing: retrieval from this many photos on, exhaustive below (on smaller sets
+    retrieval saves few pairs and drops the widest baselines, which pin the focal length)."""
     retrieval_neighbors: int = 25
     """Retrieval: most similar photos each photo is matched with."""
     retrieval_sequential: int = 5
@@ -70,31 +126,12 @@ class SfMConfig(Settings):
     retrieval_words: int = 1024
     """Retrieval: visual words (k-means centres over a sample of the photos' descriptors)."""
     guided_matching: bool | None = True
-    """Re-match pairs guided by their verified epipolar geometry (COLMAP's guided matching):
-    more matches on wide baselines and dark, low-contrast photos (``guided_matcher`` says who
-    runs it; raymvs's: ~1.6x the matching time of a pair on 12 MP photos, COLMAP's ~6x).
-    True: every pair, always; False: never; None (auto): match without it
-    first and, only when mapping leaves images unregistered, match again with it (the pairs
-    of ``guided_scope``) and map again (the model registering more images is kept). True
-    stays the default: auto registered every view of a held-out 49-view scene 1.8x faster, but
-    it triangulates half the sparse points, which narrows the views' depth ranges (use it with
-    ``padding=0.3`` and ``near_padding=0.4``: fused clouds from SfM 1.3 % worse on two scenes),
-    and on 11 photos of 12 MP it registered all 11 with wrong cameras (benchmarks/RESULTS.md,
-    sessions 16 and 17)."""
-    guided_matcher: str = "raymvs"
-    """Who runs guided matching: ``raymvs`` (:mod:`raymvs_cli.sfm.guided_matching`: COLMAP matches
-    and verifies the pairs without guidance, then each verified pair is matched again inside
-    its epipolar geometry, visiting only the features that agree with it) or ``colmap``
-    (COLMAP's own, which scores every feature pair: ~5x the time of the guided step). The same
-    rules, so the same matches up to rounding (benchmarks/RESULTS.md, session 22)."""
-    guided_scope: str = "unregistered"
-    """Auto guided matching: which pairs the guided pass re-matches. ``unregistered``: the
-    verified pairs that involve an image the first model left out (guidance needs a verified
-    geometry, so other pairs would not change), plus pairs with fewer than
-    ``guided_weak_inliers`` inliers; ``all``: every pair."""
-    guided_weak_inliers: int = 0
-    """Auto guided matching with scope ``unregistered``: verified pairs of registered images
-    with fewer inliers than this are re-matched guided too (0: none)."""
+    """Re-match pairs inside their verified epipolar geometry (guided matching,
+    :mod:`raymvs_cli.sfm.guided_matching`): more matches on wide baselines and dark,
+    low-contrast photos. True: every pair; False: never; None (auto): only when mapping leaves
+    images unregistered, the verified pairs of those images, then map again (faster, but fewer
+    sparse points narrow the depth ranges: use it with ``padding=0.3`` and
+    ``near_padding=0.4``)."""
     sequential_overlap: int = 20
     """Sequential matching: match each image with this many following images (plus quadratic)."""
     camera_mode: str = "auto"
@@ -106,9 +143,7 @@ class SfMConfig(Settings):
     global_ba_growth: float = 1.4
     """Incremental mapping: a global bundle adjustment each time the model has grown by this
     factor since the last one, in images or in points (COLMAP's ``ba_global_frames_ratio`` and
-    ``ba_global_points_ratio``; its default is 1.1). 1.4: mapping 100 photos of 12 MP took 248
-    instead of 379 s, 50 of them 107 instead of 133 s, with the same camera errors
-    (benchmarks/RESULTS.md, session 22)."""
+    ``ba_global_points_ratio``, default 1.1): fewer global adjustments, the same cameras."""
     refine_principal_point: str = "off"
     """Whether bundle adjustment moves each camera's principal point off the image centre
     (cropped photos, some renders): ``off`` (COLMAP's default: ill-posed for few or similar
@@ -147,8 +182,6 @@ class SfMConfig(Settings):
             raise ValueError("SfMConfig.min_registered must be >= 2")
         for name, value, valid in (
             ("pairing", self.pairing, ("auto", "exhaustive", "retrieval", "sequential")),
-            ("guided_scope", self.guided_scope, ("unregistered", "all")),
-            ("guided_matcher", self.guided_matcher, ("raymvs", "colmap")),
         ):
             if value not in valid:
                 raise ValueError(
@@ -209,9 +242,6 @@ class DepthRangeConfig(Settings):
     """Robust clamp: the range stays within median * exp(+-clamp_mads * MAD of log depth)..."""
     min_clamp_ratio: float = 2.0
     """...but never tighter than [median / this, median * this]."""
-    min_ratio: float = 1.0
-    """A range with depth_max / depth_min below this is widened to it (about its centre); 1 =
-    off (a compact object's tight range is what makes its depth precise)."""
     near_from_projected: bool = True
     """The near end also takes the low percentile of all sparse points projecting into the
     image (foreground objects with few features of their own stay inside the range)."""
@@ -225,8 +255,8 @@ class DepthRangeConfig(Settings):
             raise ValueError("DepthRangeConfig: paddings must be >= 0")
         if self.clamp_mads <= 0:
             raise ValueError("DepthRangeConfig: clamp_mads must be > 0")
-        if self.min_clamp_ratio < 1 or self.min_ratio < 1:
-            raise ValueError("DepthRangeConfig: min_clamp_ratio and min_ratio must be >= 1")
+        if self.min_clamp_ratio < 1:
+            raise ValueError("DepthRangeConfig: min_clamp_ratio must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -246,8 +276,7 @@ class DepthConfig(Settings):
     """Run the ray stage on every n-th pixel of every n-th row only (1/n^2 of its cost) and
     interpolate its correction of the coarse depth in between; 1: every pixel (the ``strict``
     preset). Depth edges are then refined at 1/n of the resolution; the NCC refinement that
-    follows works on every pixel (on four held-out scenes 5 gave the clouds of 3 at 0.6x of the
-    reconstruction's time, 6 and 7 lost completeness: benchmarks/RESULTS.md, session 23)."""
+    follows works on every pixel."""
     depth_spacing: str = "inverse"
     """Spacing of the coarse depth planes over a view's depth range at inference: "inverse"
     (uniform in 1/depth: near surfaces get finer intervals) or "depth" (uniform, as the shipped
@@ -258,7 +287,7 @@ class DepthConfig(Settings):
     stage's samples around it, finer; the coarse stage's time grows with them."""
     ncc_refine: bool = True
     """Refine the network's depth by a normalised cross-correlation search along each ray
-    (raymvs_cli/mvs/ncc_refine.py): where the photos show texture and agree, the depth moves to the
+    (:mod:`raymvs_cli.mvs.ncc_refine`): where the photos show texture and agree, the depth moves to the
     best-matching offset; elsewhere it stays the network's."""
     ncc_from: str = "field"
     """NCC refinement: where it searches. "network": around the network's final depth;
@@ -391,7 +420,8 @@ class FusionConfig(Settings):
             raise ValueError("FusionConfig: voxel_size, outlier_neighbors must be >= 0")
 
 
-_SECTIONS = ("sfm", "view_selection", "depth_range", "depth", "filter", "fusion")
+SECTIONS = ("sfm", "view_selection", "depth_range", "depth", "filter", "fusion")
+"""The sections of a ReconstructConfig, in the order the stages run."""
 
 
 @dataclass(frozen=True)
@@ -410,17 +440,17 @@ class ReconstructConfig:
     fusion: FusionConfig = field(default_factory=FusionConfig)
 
     def with_overrides(self, **overrides: Any) -> ReconstructConfig:
-        by_field = {f.name: s for s in _SECTIONS for f in fields(getattr(self, s))}
-        unknown = sorted(k for k in overrides if k not in by_field and k not in _SECTIONS)
+        by_field = {f.name: s for s in SECTIONS for f in fields(getattr(self, s))}
+        unknown = sorted(k for k in overrides if k not in by_field and k not in SECTIONS)
         if unknown:
             raise ValueError(
                 f"ReconstructConfig: unknown option(s) {', '.join(unknown)}; valid options: "
-                f"{', '.join(list(_SECTIONS) + sorted(by_field))}"
+                f"{', '.join(list(SECTIONS) + sorted(by_field))}"
             )
-        sections = {s: overrides[s] for s in _SECTIONS if s in overrides}
+        sections = {s: overrides[s] for s in SECTIONS if s in overrides}
         per_section: dict[str, dict[str, Any]] = {}
         for key, value in overrides.items():
-            if key not in _SECTIONS:
+            if key not in SECTIONS:
                 per_section.setdefault(by_field[key], {})[key] = value
         for s, kw in per_section.items():
             sections[s] = sections.get(s, getattr(self, s)).with_overrides(**kw)
@@ -434,7 +464,7 @@ class ReconstructConfig:
         Raises ValueError with a one-line message on a malformed text, an unknown key or a value
         of the wrong type (and, from the sections' checks, on an out-of-range value).
         """
-        by_field = {f.name: f for s in _SECTIONS for f in fields(getattr(self, s))}
+        by_field = {f.name: f for s in SECTIONS for f in fields(getattr(self, s))}
         overrides: dict[str, Any] = {}
         for text in settings:
             key, raw = parse_setting(text)
@@ -447,7 +477,7 @@ class ReconstructConfig:
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested dict (for ``summary.json``)."""
-        return {s: getattr(self, s).to_dict() for s in _SECTIONS}
+        return {s: getattr(self, s).to_dict() for s in SECTIONS}
 
 
 PRESETS: dict[str, ReconstructConfig] = {

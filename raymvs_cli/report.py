@@ -32,8 +32,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .core.errors import RaymvsError
 from .core.types import View
 from .io.images import image_size, read_image, write_image
+from .io.workdir import PreparedViews
 
 log = logging.getLogger(__name__)
 
@@ -222,7 +224,8 @@ def _cloud_picture(
     cloud: Mapping[str, np.ndarray] | None, views: Sequence[View], seed: int = 0
 ) -> np.ndarray:
     """The cloud as ``raymvs view --png`` draws it (from the photos' side), CLOUD_W x CLOUD_H."""
-    from .viz.render import auto_camera, render_points
+    from .viz.camera import auto_camera
+    from .viz.render import render_points
 
     if cloud is None or len(cloud["xyz"]) == 0:
         return _message_tile(CLOUD_W, CLOUD_H, "no points", BACKGROUND)
@@ -338,3 +341,51 @@ def make_report(
     write_image(out, sheet)
     log.info("wrote %s (%dx%d, %d photos)", out, layout.width, layout.height, len(entries))
     return out
+
+
+def report_lines(prepared: PreparedViews, masks_dir, video, images_dir) -> list[str]:
+    """The contact sheet's summary lines on the cameras, masks and video."""
+    lines = []
+    if prepared.source == "sfm":
+        n = len(prepared.registered) + len(prepared.unregistered)
+        lines.append(f"cameras: SfM, {len(prepared.registered)} of {n} photos registered")
+    else:
+        lines.append(f"cameras: {prepared.source}")
+    if prepared.unregistered:
+        shown = ", ".join(prepared.unregistered[:4])
+        more = (
+            f" and {len(prepared.unregistered) - 4} more" if len(prepared.unregistered) > 4 else ""
+        )
+        lines.append(f"not registered: {shown}{more}")
+    if prepared.skipped:
+        lines.append(f"unreadable: {len(prepared.skipped)} photo(s)")
+    if masks_dir is not None:
+        lines.append(f"masks: {masks_dir}")
+    if video is not None:
+        n_frames = len(list(Path(images_dir).glob("frame_*.jpg")))
+        lines.append(f"video: {Path(video).name}, {n_frames} frames")
+    return lines
+
+
+def write_report(work_dir, prepared, images_dir, points_per_view, cloud_ply, lines) -> Path | None:
+    """``work/report.png`` (:func:`make_report`); None, with a warning, when
+    it cannot be made (the cloud is written by then: a failed report does not fail the run)."""
+    from .io.ply import read_ply
+
+    unregistered = {}
+    if images_dir is not None:
+        unregistered = {name: Path(images_dir) / name for name in prepared.unregistered}
+    try:
+        cloud = read_ply(cloud_ply) if cloud_ply is not None else None
+        return make_report(
+            work_dir,
+            prepared.views,
+            points_per_view,
+            unregistered,
+            cloud,
+            lines,
+            prepared.masks,
+        )
+    except (RaymvsError, ValueError, cv2.error) as exc:
+        log.warning("no report.png: %s", exc)
+        return None

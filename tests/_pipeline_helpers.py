@@ -187,7 +187,7 @@ class RoomPredictor:
         self.calls = 0
 
     def align(self):
-        from raymvs_cli.pipeline import load_prepared
+        from raymvs_cli.io.workdir import load_prepared
 
         views = load_prepared(self.work_dir).views
         est = np.stack([v.center for v in views])

@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _pipeline_helpers import PlanePredictor  # noqa: E402
 
-from raymvs_cli import pipeline  # noqa: E402
+from raymvs_cli.mvs import predictor as predictor_stage  # noqa: E402
 from raymvs_cli.cli import main  # noqa: E402
 
 
@@ -45,7 +45,7 @@ def blocking_predictor(marker: Path, mode: str):
 
 if __name__ == "__main__":
     scene, out, marker, mode = sys.argv[1:5]
-    pipeline.default_predictor = lambda weights, device, **kw: blocking_predictor(
+    predictor_stage.default_predictor = lambda weights, device, **kw: blocking_predictor(
         Path(marker), mode
     )
     main(["-q", "reconstruct", "--mvsnet-scene", scene, out, "--set", "save_png=false"])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from _pipeline_helpers import PlanePredictor, plane_scene
 
-from raymvs_cli import pipeline
+from raymvs_cli.mvs import predictor as predictor_stage
 from raymvs_cli.io.ply import read_ply
 
 
@@ -23,7 +23,7 @@ def plane_weights(monkeypatch):
         loaded.append((weights, device, options))
         return PlanePredictor([0, 0, 1], 5.0)
 
-    monkeypatch.setattr(pipeline, "default_predictor", load)
+    monkeypatch.setattr(predictor_stage, "default_predictor", load)
     return loaded
 
 
@@ -109,6 +109,8 @@ def test_import_raymvs_cli_is_light():
         "    raise SystemExit('no AttributeError')\n"
         "from raymvs_cli import reconstruct, ReconstructConfig, preset\n"
         "import raymvs_cli.api, raymvs_cli.config\n"
+        "heavy = sorted({'torch', 'cv2', 'pycolmap', 'open3d'} & set(sys.modules))\n"
+        "assert not heavy, heavy  # the API loads them when it runs, after prepare_process\n"
         "assert reconstruct is raymvs_cli.api.reconstruct\n"
         "assert preset('fast') == raymvs_cli.config.PRESETS['fast']\n"
         "assert isinstance(preset('fast'), ReconstructConfig)\n"

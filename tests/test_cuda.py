@@ -105,7 +105,8 @@ def test_feature_cache_hashes_the_host_copy(monkeypatch):
 
 
 def test_a_training_step_runs_on_the_gpu(tmp_path):
-    """The first step used to fail: torch.multinomial of CUDA weights with a CPU generator."""
+    """A training step on the GPU: the rays are drawn with a generator on the weights' device
+    (torch.multinomial of CUDA weights with a CPU generator fails)."""
     from raymvs_cli.train import TrainConfig, Trainer
 
     class Plane(torch.utils.data.Dataset):

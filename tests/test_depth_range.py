@@ -9,8 +9,7 @@ from raymvs_cli.mvs.depth_range import estimate_depth_ranges, robust_depth_range
 
 K = np.array([[100.0, 0, 49.5], [0, 100.0, 49.5], [0, 0, 1]])
 CFG = DepthRangeConfig()
-NARROW = DepthRangeConfig(min_ratio=1.0, near_padding=0.1)  # no minimum width (the default)
-WIDE = DepthRangeConfig(min_ratio=2.0)
+NARROW = DepthRangeConfig(near_padding=0.1)
 
 
 def _points_at_depths(z, rng):
@@ -65,18 +64,6 @@ def test_flat_scene_gets_a_positive_width():
     assert lo == pytest.approx(9.8) and hi == pytest.approx(10.2)
 
 
-def test_minimum_width_about_the_centre():
-    z = np.linspace(4.0, 6.0, 1001)  # percentiles 4.02 .. 5.98: ratio 1.49
-    assert robust_depth_range(z, CFG) == robust_depth_range(z, NARROW)  # off by default
-    lo, hi = robust_depth_range(z, WIDE)
-    g_lo, g_hi = 4.02 / np.sqrt(2 * 4.02 / 5.98), 5.98 * np.sqrt(2 * 4.02 / 5.98)
-    assert g_hi / g_lo == pytest.approx(2.0)
-    pad = 0.1 * (g_hi - g_lo)
-    assert lo == pytest.approx(g_lo - pad, rel=1e-6) and hi == pytest.approx(g_hi + pad, rel=1e-6)
-    lo2, hi2 = robust_depth_range(np.full(100, 10.0), WIDE)
-    assert np.sqrt(lo2 * hi2) < 10.0 < hi2 and hi2 / lo2 > 2.0
-
-
 def test_tight_cluster_does_not_cut_the_rest_of_the_scene():
     # most points on one textured surface at 5.0, the rest of the scene between 3 and 8: the
     # MAD of log depth is tiny, and 6 MADs alone would keep only ~4.9 .. 5.1
@@ -84,9 +71,9 @@ def test_tight_cluster_does_not_cut_the_rest_of_the_scene():
     z = np.concatenate([rng.normal(5.0, 0.01, 900), rng.uniform(3.0, 8.0, 100)])
     lo, hi = robust_depth_range(z, CFG)
     assert lo < 3.3 and hi > 7.8  # the 1st / 99th percentiles are ~3.5 / ~7.5
-    old = DepthRangeConfig(min_clamp_ratio=1.0, min_ratio=1.0)  # the MAD clamp alone
-    lo_old, hi_old = robust_depth_range(z, old)
-    assert lo_old > 4.5 and hi_old < 5.5
+    clamp_alone = DepthRangeConfig(min_clamp_ratio=1.0)  # the MAD clamp without its floor
+    lo_mad, hi_mad = robust_depth_range(z, clamp_alone)
+    assert lo_mad > 4.5 and hi_mad < 5.5
     assert hi < 11.0  # the floor is a clamp too: at most 2x the median (+ padding)
 
 

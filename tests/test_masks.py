@@ -10,7 +10,7 @@ import pytest
 from _pipeline_helpers import PlanePredictor, plane_scene
 from test_pipeline_errors import assert_one_line_error, run_cli
 
-from raymvs_cli import pipeline
+from raymvs_cli.mvs import predictor as predictor_stage
 from raymvs_cli.core.errors import RaymvsError
 from raymvs_cli.io.images import apply_exif_orientation, inverse_orientation, write_image
 from raymvs_cli.io.masks import (
@@ -53,7 +53,7 @@ def scene(tmp_path):
 @pytest.fixture
 def predictor(monkeypatch):
     pred = PlanePredictor([0, 0, 1], 5.0)
-    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: pred)
+    monkeypatch.setattr(predictor_stage, "default_predictor", lambda w, d, **kw: pred)
     return pred
 
 
@@ -244,7 +244,7 @@ def test_masked_half_is_never_fused(scene, tmp_path, capsys, predictor):
 @pytest.mark.parametrize("case", ["missing", "size", "unreadable", "two", "no folder", "same"])
 def test_bad_masks_are_one_line_errors_before_any_work(scene, tmp_path, capsys, monkeypatch, case):
     loads = []
-    monkeypatch.setattr(pipeline, "default_predictor", lambda *a, **kw: loads.append(1))
+    monkeypatch.setattr(predictor_stage, "default_predictor", lambda *a, **kw: loads.append(1))
     masks = _write_masks(tmp_path / "masks", scene["names"], _left_half())
     expected = {
         "missing": "no mask for 1 of 5 photo(s), e.g. 00000003.png",

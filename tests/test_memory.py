@@ -30,7 +30,8 @@ print(keep_freed_memory(), (resource.getrusage(resource.RUSAGE_SELF).ru_minflt -
 def _faults(env_set: dict[str, str], import_raymvs: bool) -> tuple[str, float]:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("MALLOC_", "GLIBC_TUN"))}
     env.update(env_set)
-    code = PROBE.format(first="import raymvs_cli" if import_raymvs else "")
+    first = "from raymvs_cli.core.runtime import prepare_process; prepare_process()"
+    code = PROBE.format(first=first if import_raymvs else "")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     applied, faults = out.stdout.split()

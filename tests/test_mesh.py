@@ -13,7 +13,8 @@ from raymvs_cli.core.errors import RaymvsError
 from raymvs_cli.io.images import read_image
 from raymvs_cli.io.ply import read_ply, read_ply_comments, read_ply_mesh, write_mesh_ply, write_ply
 from raymvs_cli.mvs.mesh import estimate_normals, poisson_mesh
-from raymvs_cli.viz.render import RenderCamera, look_at, render_mesh
+from raymvs_cli.viz.camera import RenderCamera, look_at
+from raymvs_cli.viz.render import render_mesh
 
 R = 2.0  # sphere radius
 RED, BLUE = (220, 30, 30), (30, 30, 220)
@@ -284,11 +285,11 @@ def test_mesh_command_estimates_missing_normals(tmp_path, capsys):
 def test_reconstruct_mesh_option_meshes_the_fused_cloud(tmp_path, capsys, monkeypatch):
     from _pipeline_helpers import PlanePredictor, plane_scene
 
-    from raymvs_cli import pipeline
+    from raymvs_cli.mvs import predictor as predictor_stage
 
     plane_scene(tmp_path / "scene", width=96, height=80)  # the plane z = 5
     monkeypatch.setattr(
-        pipeline, "default_predictor", lambda w, d, **kw: PlanePredictor([0, 0, 1], 5)
+        predictor_stage, "default_predictor", lambda w, d, **kw: PlanePredictor([0, 0, 1], 5)
     )
     out, mesh = tmp_path / "cloud.ply", tmp_path / "cloud_mesh.ply"
     argv = ["-q", "reconstruct", "--mvsnet-scene", str(tmp_path / "scene"), str(out)]

@@ -15,6 +15,7 @@ from raymvs_cli.models.ray_field import RayField, sdf_zero_crossing
 from raymvs_cli.models.raymvsnet import RayMVSNet
 from raymvs_cli.mvs.sparse_rays import predict_full_image
 from raymvs_cli.synthetic.cameras import look_at as synth_look_at
+from raymvs_cli.train.surgery import load_with_new_parts
 
 
 def look_at(center, target):
@@ -113,7 +114,7 @@ def test_a_deeper_3d_unet_starts_as_the_weights_it_grows_from_and_learns():
     torch.manual_seed(0)
     base = RayMVSNet().eval()
     deep = RayMVSNet(ModelConfig(unet3d_levels=3))
-    deep.load_with_new_parts(base.state_dict(), ("unet3d.level3.",))
+    load_with_new_parts(deep, base.state_dict(), ("unet3d.level3.",))
     deep.eval()
     # 48x80 pixels: a 12x20 volume, 3x5 at the deepest level, so the new level halves odd sizes
     images, K, T, dmin, dmax = toy_batch(H=48, W=80)
@@ -123,7 +124,7 @@ def test_a_deeper_3d_unet_starts_as_the_weights_it_grows_from_and_learns():
     for k in ("coarse_depth", "depth", "confidence"):
         torch.testing.assert_close(b[k], a[k], rtol=0, atol=0)
     with pytest.raises(ValueError, match="does not fit"):  # only the named parts may be new
-        RayMVSNet(ModelConfig(unet3d_levels=3)).load_with_new_parts(base.state_dict(), ())
+        load_with_new_parts(RayMVSNet(ModelConfig(unet3d_levels=3)), base.state_dict(), ())
     # training moves the new level's zero scale first, then every weight of the level learns
     deep.train()
     opt = torch.optim.SGD(deep.unet3d.level3.parameters(), lr=0.1)

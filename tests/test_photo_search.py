@@ -1,4 +1,4 @@
-"""The photometric search along the ray and its gate (raymvs_cli/models/extensions/photo_search.py)."""
+"""The photometric search along the ray and its gate (models/extensions/photo_search.py)."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ from raymvs_cli.models.extensions.ray_ncc import grey_images
 from raymvs_cli.models.losses import raymvsnet_loss
 from raymvs_cli.models.raymvsnet import RayMVSNet
 from raymvs_cli.mvs.sparse_rays import predict_full_image
+from raymvs_cli.train.surgery import load_with_new_parts
 
 N, RADIUS = 17, 3
 
@@ -98,7 +99,7 @@ def test_the_gate_learns_and_weights_without_it_load_unchanged():
     torch.manual_seed(0)
     base = RayMVSNet(ModelConfig(use_ncc_feature=True)).eval()
     model = photo_model(photo_half_range=2.0).eval()
-    model.load_without_photo_gate(base.state_dict())
+    load_with_new_parts(model, base.state_dict(), ("photo_gate.",))
     images, K, T, dmin, dmax = toy_batch(B=2, H=32, W=48)
     rays = torch.randint(0, 32 * 48, (2, 200))
     with torch.no_grad():
@@ -106,7 +107,7 @@ def test_the_gate_learns_and_weights_without_it_load_unchanged():
         b = model(images, K, T, dmin, dmax, rays=rays)
     torch.testing.assert_close(b["depth_field"], a["depth"])  # the ray field is the same
     with pytest.raises(ValueError, match="does not fit"):
-        RayMVSNet(ModelConfig(photo_search=True)).load_without_photo_gate(base.state_dict())
+        load_with_new_parts(RayMVSNet(ModelConfig(photo_search=True)), base.state_dict(), ())
     # only the gate's parameters are trainable: the photo term reaches all of them
     for name, p in model.named_parameters():
         p.requires_grad_(name.startswith("photo_gate."))

@@ -8,7 +8,8 @@ from raymvs_cli.config import preset
 from raymvs_cli.io.mvsnet import read_pair
 from raymvs_cli.io.pfm import read_pfm
 from raymvs_cli.io.ply import read_ply
-from raymvs_cli.pipeline import load_prepared, reconstruct
+from raymvs_cli.io.workdir import load_prepared
+from raymvs_cli.pipeline import Inputs, RunOptions, reconstruct
 
 
 @pytest.fixture
@@ -21,14 +22,11 @@ def scene(tmp_path):
 def _run(scene, tmp_path, predictor, config=None, **kw):
     config = config or preset("default").with_overrides(num_src=3, max_size=48)
     return reconstruct(
-        None,
+        Inputs(mvsnet_scene=scene["root"]),
         tmp_path / "out.ply",
         tmp_path / "work",
         config,
-        mvsnet_scene=scene["root"],
-        predictor=predictor,
-        device="cpu",
-        **kw,
+        RunOptions(predictor=predictor, device="cpu", **kw),
     )
 
 

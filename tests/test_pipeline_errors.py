@@ -16,7 +16,7 @@ from _pipeline_helpers import (
     synthetic_photos,
 )
 
-from raymvs_cli import pipeline
+from raymvs_cli.mvs import predictor as predictor_stage
 from raymvs_cli.cli import main
 from raymvs_cli.config import DepthConfig, preset
 from raymvs_cli.io.images import write_image
@@ -57,7 +57,7 @@ class NoPredictor:
 @pytest.fixture
 def fake_weights(monkeypatch):
     loader = NoPredictor()
-    monkeypatch.setattr(pipeline, "default_predictor", loader)
+    monkeypatch.setattr(predictor_stage, "default_predictor", loader)
     return loader
 
 
@@ -157,7 +157,7 @@ def test_ctrl_c_leaves_a_resumable_work_dir(tmp_path, capsys, monkeypatch):
     args = ["reconstruct", str(tmp_path / "o.ply"), "--mvsnet-scene", str(tmp_path / "scene")]
     args += ["--num-src", "3"]
     interrupting = PlanePredictor([0, 0, 1], 5.0, interrupt_at=2)
-    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: interrupting)
+    monkeypatch.setattr(predictor_stage, "default_predictor", lambda w, d, **kw: interrupting)
     code, _, err = run_cli(args, capsys)
     # click turns KeyboardInterrupt into Abort: cli.main reports it with status 130
     assert code == 130 and ("interrupted" in err or "aborted" in err)
@@ -165,7 +165,7 @@ def test_ctrl_c_leaves_a_resumable_work_dir(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "o.ply").exists()
     assert not list(tmp_path.rglob(".*tmp-*"))
     resumed = PlanePredictor([0, 0, 1], 5.0)
-    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: resumed)
+    monkeypatch.setattr(predictor_stage, "default_predictor", lambda w, d, **kw: resumed)
     code, out, err = run_cli(args, capsys)
     assert code == 0, err
     assert len(resumed.calls) == 4  # view 0 was kept from the interrupted run
@@ -182,7 +182,7 @@ def test_photos_end_to_end_with_a_corrupt_image(tmp_path, capsys, monkeypatch):
     (images / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 truncated")
     out = tmp_path / "scan" / "cloud.ply"
     predictor = RoomPredictor(gt_views, tmp_path / "scan" / "cloud_work")
-    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: predictor)
+    monkeypatch.setattr(predictor_stage, "default_predictor", lambda w, d, **kw: predictor)
     argv = ["reconstruct", str(images), str(out), "--max-size", "160", "--num-src", "3"]
     code, out_text, err = run_cli(argv, capsys)
     assert code == 0, err
@@ -223,7 +223,7 @@ def test_photos_end_to_end_with_a_corrupt_image(tmp_path, capsys, monkeypatch):
     # --colmap-model: the distorted SfM model of that run, undistorted again in a new work dir
     out2 = tmp_path / "cm.ply"
     predictor2 = RoomPredictor(gt_views, tmp_path / "cm_work")
-    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: predictor2)
+    monkeypatch.setattr(predictor_stage, "default_predictor", lambda w, d, **kw: predictor2)
     argv = ["reconstruct", str(photos), str(out2), "--colmap-model", str(work / "sfm" / "sparse")]
     argv += ["--max-size", "160", "--num-src", "3"]
     code, out_text, err = run_cli(argv, capsys)
@@ -248,7 +248,7 @@ def test_depth_command_on_mvsnet_scene_with_rays(tmp_path, capsys, monkeypatch):
 
         return refined if "ncc" in kw else plane
 
-    monkeypatch.setattr(pipeline, "default_predictor", predictor)
+    monkeypatch.setattr(predictor_stage, "default_predictor", predictor)
     out = tmp_path / "d"
     argv = ["depth", str(tmp_path / "scene"), "--view", "00000001", "--out", str(out)]
     argv += ["--ray", "10,12", "--ray", "47,39"]
@@ -269,7 +269,7 @@ def test_depth_command_on_mvsnet_scene_with_rays(tmp_path, capsys, monkeypatch):
     ):
         assert expected in names
     # the depth settings are reconstruct's: one place makes them
-    assert options[-1] == pipeline.predictor_options(preset("default"))
+    assert options[-1] == predictor_stage.predictor_options(preset("default"))
     assert options[-1]["ncc"] == DepthConfig().ncc_options().to_dict()
     np.testing.assert_allclose(
         read_pfm(out / "00000001_network.pfm"), read_pfm(out / "00000001.pfm") * 1.01, rtol=1e-6
@@ -293,7 +293,7 @@ def test_set_overrides_a_setting_and_refiltering_reuses_depth(tmp_path, capsys, 
     out = tmp_path / "o.ply"
     args = ["reconstruct", str(out), "--mvsnet-scene", str(tmp_path / "scene"), "--num-src", "3"]
     first = PlanePredictor([0, 0, 1], 5.0)
-    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: first)
+    monkeypatch.setattr(predictor_stage, "default_predictor", lambda w, d, **kw: first)
     code, _, err = run_cli(args, capsys)
     assert code == 0, err
     assert len(first.calls) == 5
@@ -301,7 +301,7 @@ def test_set_overrides_a_setting_and_refiltering_reuses_depth(tmp_path, capsys, 
     assert summary["config"]["filter"]["min_consistent"] == 3
     # a new filter: the depth maps come from the cache, the cloud and summary are new
     again = PlanePredictor([0, 0, 1], 5.0)
-    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: again)
+    monkeypatch.setattr(predictor_stage, "default_predictor", lambda w, d, **kw: again)
     code, _, err = run_cli(
         args + ["--set", "min_consistent=1", "--set", "max_reproj_error=2"], capsys
     )

@@ -27,7 +27,7 @@ from raymvs_cli.core.errors import RaymvsError
 from raymvs_cli.core.signals import Interrupted, handle_stop_signals
 from raymvs_cli.io.pfm import read_pfm
 from raymvs_cli.io.ply import read_ply
-from raymvs_cli.pipeline import reconstruct
+from raymvs_cli.pipeline import Inputs, RunOptions, reconstruct
 
 TESTS = Path(__file__).resolve().parent
 CONFIG = preset("default").with_overrides(num_src=3, max_size=48)
@@ -82,15 +82,11 @@ def straight(shared):
 
 def _run(scene, tmp_path, name, executor, predictor=None, config=CONFIG, **kw):
     return reconstruct(
-        None,
+        Inputs(mvsnet_scene=scene["root"]),
         tmp_path / f"{name}.ply",
         tmp_path / f"{name}_work",
         config,
-        mvsnet_scene=scene["root"],
-        predictor=predictor,
-        device="cpu",
-        executor=executor,
-        **kw,
+        RunOptions(predictor=predictor, device="cpu", executor=executor, **kw),
     )
 
 
@@ -156,10 +152,10 @@ def test_the_local_executor_does_not_import_ray(scene, tmp_path):
         "from pathlib import Path\n"
         "from _pipeline_helpers import PlanePredictor\n"
         "from raymvs_cli.config import preset\n"
-        "from raymvs_cli.pipeline import reconstruct\n"
-        "s = reconstruct(None, Path(sys.argv[1]) / 'o.ply', Path(sys.argv[1]) / 'w',\n"
-        "    preset('default').with_overrides(num_src=3, max_size=48),\n"
-        "    mvsnet_scene=sys.argv[2], predictor=PlanePredictor([0, 0, 1], 5), device='cpu')\n"
+        "from raymvs_cli.pipeline import Inputs, RunOptions, reconstruct\n"
+        "s = reconstruct(Inputs(mvsnet_scene=Path(sys.argv[2])), Path(sys.argv[1]) / 'o.ply',\n"
+        "    Path(sys.argv[1]) / 'w', preset('default').with_overrides(num_src=3, max_size=48),\n"
+        "    RunOptions(predictor=PlanePredictor([0, 0, 1], 5), device='cpu'))\n"
         "assert s.points > 0\n"
         "print('ray' in sys.modules)\n"
     )

@@ -11,6 +11,7 @@ from raymvs_cli.models.config import ModelConfig
 from raymvs_cli.models.extensions.ray_ncc import grey_images, ray_ncc
 from raymvs_cli.models.losses import raymvsnet_loss
 from raymvs_cli.models.raymvsnet import RayMVSNet
+from raymvs_cli.train.surgery import load_grown, without_ncc_scales
 
 
 def test_ncc_peaks_at_the_true_depth_of_a_textured_plane():
@@ -63,7 +64,7 @@ def test_the_ncc_model_starts_as_the_model_it_grows_from_and_trains():
     torch.manual_seed(0)
     base = RayMVSNet().eval()
     grown = RayMVSNet(ModelConfig(use_ncc_feature=True)).eval()
-    grown.load_without_ncc(base.state_dict())
+    load_grown(grown, base.state_dict(), ncc_from=0)
     same_outputs_then_backward(base, grown)
     # the new input gets gradients (and so does everything else)
     w = grown.ray_field.ray_model.input_proj.weight
@@ -157,11 +158,11 @@ def test_more_ncc_scales_start_as_the_model_they_grow_from_and_train():
     base = RayMVSNet(ModelConfig(use_ncc_feature=True)).eval()
     grown = RayMVSNet(ModelConfig(use_ncc_feature=True, ncc_scales=(1, 4))).eval()
     assert grown.point_features == base.point_features + 1
-    grown.load_grown(base.state_dict(), ncc_from=1)
+    load_grown(grown, base.state_dict(), ncc_from=1)
     same_outputs_then_backward(base, grown)
     assert grown.ray_field.ray_model.input_proj.weight.grad[:, -1].abs().sum() > 0
     with pytest.raises(ValueError, match="NCC channels"):
-        base.load_grown(grown.state_dict(), ncc_from=2)
+        load_grown(base, grown.state_dict(), ncc_from=2)
 
 
 def test_dropping_an_ncc_scale_is_the_model_with_that_channel_zeroed():
@@ -176,19 +177,19 @@ def test_dropping_an_ncc_scale_is_the_model_with_that_channel_zeroed():
         zeroed.ray_field.ray_model.input_proj.weight[:, -1] = 0  # the last point feature
         H_c = model.config.lstm_hidden
         zeroed.ray_field.mlp_s[0].weight[:, H_c + model.point_features - 1] = 0
-    pruned = model.without_ncc_scales((4,))
+    pruned = without_ncc_scales(model, (4,))
     assert pruned.config.ncc_scales == (1,) and pruned.point_features == model.point_features - 1
     assert not pruned.training and model.config.ncc_scales == (1, 4)  # the original is untouched
     same_outputs_then_backward(zeroed, pruned)
     # the other scale's channel is kept, not zeroed: dropping it changes the depths
-    other = model.without_ncc_scales((1,))
+    other = without_ncc_scales(model, (1,))
     images, K, T, dmin, dmax = toy_batch(H=32, W=48)
     rays = torch.randint(0, 32 * 48, (1, 200), generator=torch.Generator().manual_seed(1))
     with torch.inference_mode():
         a = pruned.eval()(images, K, T, dmin, dmax, rays=rays)["depth"]
         b = other.eval()(images, K, T, dmin, dmax, rays=rays)["depth"]
     assert not torch.allclose(a, b, atol=1e-5)
-    none = model.without_ncc_scales((1, 4))
+    none = without_ncc_scales(model, (1, 4))
     assert not none.config.use_ncc_feature and none.point_features == model.point_features - 2
     with pytest.raises(ValueError, match="not among"):
-        model.without_ncc_scales((2,))
+        without_ncc_scales(model, (2,))

@@ -92,7 +92,7 @@ def test_bad_settings_are_one_line_errors(text, message):
 
 
 def test_predictor_options_carry_the_depth_spacing():
-    from raymvs_cli.pipeline import predictor_options
+    from raymvs_cli.mvs.predictor import predictor_options
 
     default = preset("default")
     assert predictor_options(default)["depth_spacing"] == "inverse"
@@ -101,7 +101,7 @@ def test_predictor_options_carry_the_depth_spacing():
 
 
 def test_predictor_options_carry_the_number_of_planes():
-    from raymvs_cli.pipeline import predictor_options
+    from raymvs_cli.mvs.predictor import predictor_options
 
     trained = preset("default").with_settings(["depth_planes=0"])
     assert "num_depth" not in predictor_options(trained)  # as the weights were trained
@@ -112,7 +112,7 @@ def test_predictor_options_carry_the_number_of_planes():
 
 
 def test_ncc_search_settings_reach_the_predictor():
-    from raymvs_cli.pipeline import predictor_options
+    from raymvs_cli.mvs.predictor import predictor_options
 
     ncc = predictor_options(preset("default"))["ncc"]
     assert ncc["range_px"] > 0 and ncc["min_range"] <= ncc["half_range"]
@@ -124,7 +124,7 @@ def test_ncc_search_settings_reach_the_predictor():
 
 
 def test_predictor_options_gate_and_stride_follow_the_preset():
-    from raymvs_cli.pipeline import predictor_options
+    from raymvs_cli.mvs.predictor import predictor_options
 
     default = predictor_options(preset("default"))
     assert default["ray_stride"] == 5

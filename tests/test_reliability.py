@@ -16,7 +16,7 @@ import pytest
 from _pipeline_helpers import PlanePredictor, plane_scene
 from test_pipeline_errors import run_cli
 
-from raymvs_cli import pipeline
+from raymvs_cli.mvs import predictor as predictor_stage
 from raymvs_cli.io.lock import LOCK_NAME, folder_lock
 from raymvs_cli.io.pfm import read_pfm
 
@@ -132,10 +132,9 @@ def reconstruct_cmd(out: Path) -> list[str]:
 
 def test_straight_and_killed_then_resumed_runs_give_the_same_bytes(tmp_path):
     """The shipped network on the bundled example: two straight runs and a run killed (SIGKILL)
-    after a few depth maps and resumed write byte-identical PLYs. Before session 14 the resumed
-    run differed (56,271 against 56,268 points at 160 px): the feature cache computed a
-    neighbour's features in a batch with whichever images were missing, and a batch of five
-    gives features ~5e-7 off those of a batch of one."""
+    after a few depth maps and resumed write byte-identical PLYs: the feature cache computes
+    every image's features alone (a batch of five gives features ~5e-7 off those of a batch of
+    one), so a resumed run sees the same features as a straight one."""
     env = {**os.environ, "OMP_NUM_THREADS": "2"}
     a, b, c = (tmp_path / n / "cloud.ply" for n in "abc")
     for out in (a, b):
@@ -165,7 +164,7 @@ def test_a_second_run_on_a_folder_in_use_refuses_with_one_line(tmp_path, capsys,
     scene = tmp_path / "scene"
     plane_scene(scene)
     monkeypatch.setattr(
-        pipeline, "default_predictor", lambda w, d, **kw: PlanePredictor([0, 0, 1], 5)
+        predictor_stage, "default_predictor", lambda w, d, **kw: PlanePredictor([0, 0, 1], 5)
     )
     work = tmp_path / "work"
     holder = subprocess.Popen(
@@ -207,7 +206,7 @@ def test_disk_full_is_one_line_keeps_finished_work_and_resumes(tmp_path, capsys,
     scene = tmp_path / "scene"
     plane_scene(scene)
     monkeypatch.setattr(
-        pipeline, "default_predictor", lambda w, d, **kw: PlanePredictor([0, 0, 1], 5)
+        predictor_stage, "default_predictor", lambda w, d, **kw: PlanePredictor([0, 0, 1], 5)
     )
     import raymvs_cli.io.pfm as pfm
     from raymvs_cli.io.atomic import atomic_write

@@ -7,8 +7,9 @@ import json
 import numpy as np
 import pytest
 
+from raymvs_cli.viz.camera import RenderCamera, auto_camera, look_at
 from raymvs_cli.viz.colormaps import colorize_depth, colorize_error, depth_error_map
-from raymvs_cli.viz.render import RenderCamera, auto_camera, look_at, render_points
+from raymvs_cli.viz.render import render_points
 
 W, H, F = 128, 96, 100.0
 K = np.array([[F, 0, (W - 1) / 2], [0, F, (H - 1) / 2], [0, 0, 1.0]])

@@ -9,7 +9,8 @@ import pytest
 from _pipeline_helpers import PlanePredictor, plane_scene
 from test_pipeline_errors import run_cli
 
-from raymvs_cli import pipeline, report
+from raymvs_cli import report
+from raymvs_cli.mvs import predictor as predictor_stage
 from raymvs_cli.io.scene import load_mvsnet_scene
 from raymvs_cli.report import make_report, sheet_layout
 
@@ -21,7 +22,7 @@ def run(tmp_path, capsys, monkeypatch):
     """A reconstruct run on a 5-view plane scene (48x40 photos), from the command line."""
     plane_scene(tmp_path / "scene")
     pred = PlanePredictor([0, 0, 1], 5.0)
-    monkeypatch.setattr(pipeline, "default_predictor", lambda w, d, **kw: pred)
+    monkeypatch.setattr(predictor_stage, "default_predictor", lambda w, d, **kw: pred)
     argv = ["reconstruct", "--mvsnet-scene", str(tmp_path / "scene"), str(tmp_path / "o.ply")]
     code, out, err = run_cli(argv + ["--num-src", "3"], capsys)
     assert code == 0, err

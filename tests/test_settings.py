@@ -101,12 +101,7 @@ def test_every_config_of_the_project_uses_it():
         ModelConfig().with_settings(["num_sample=8"])
 
 
-def test_old_weights_files_still_load():
-    # the shipped weights' config carries a retired option at its no-op value
-    assert ModelConfig.from_dict({"uncertainty_widening": 0.0}) == ModelConfig()
-    with pytest.raises(ValueError, match="uncertainty_widening was removed"):
-        ModelConfig.from_dict({"uncertainty_widening": 1.0})
-    # UNet3D's last convolution was called deconv0 (it is not a transposed convolution)
+def test_unet3d_loads_weights_that_name_its_last_convolution_deconv0():
     net = UNet3D(4, 2)
     old = {k.replace("out_conv.", "deconv0."): v for k, v in net.state_dict().items()}
     assert any(k.startswith("deconv0.") for k in old)

@@ -9,11 +9,22 @@ from _planes import look_at
 
 from raymvs_cli.config import SfMConfig
 from raymvs_cli.core.errors import RaymvsError
+from raymvs_cli.core.progress import no_progress
 from raymvs_cli.io.images import read_image, write_image
+from raymvs_cli.sfm import guided_matching, mapping, matching, undistort
 from raymvs_cli.sfm import run as sfm
+from raymvs_cli.sfm.native import ISOLATION_ENV
+from raymvs_cli.sfm.photos import auto_camera_mode, view_name
 
-CFG = SfMConfig(num_threads=1, guided_matching=True)  # every pair guided, as before issue 24
+CFG = SfMConfig(num_threads=1, guided_matching=True)  # every pair guided
 AUTO = SfMConfig(num_threads=1, guided_matching=None)
+
+
+@pytest.fixture
+def in_process(monkeypatch):
+    """SfM's native stages in this process, where a test's patches of pycolmap or of the stage
+    functions reach them (by default they run in a child process)."""
+    monkeypatch.setenv(ISOLATION_ENV, "0")
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +74,7 @@ def test_registers_all_and_matches_gt_centres(photos, sfm_run):
     assert done == {"pairing": "exhaustive", "guided": "all"}  # 8 photos: exhaustive
 
 
-def test_cached_sfm_is_reused(photos, sfm_run, monkeypatch):
+def test_cached_sfm_is_reused(photos, sfm_run, monkeypatch, in_process):
     images, _ = photos
     work, first = sfm_run
 
@@ -124,26 +135,26 @@ class MatchCalls(list):
 
 
 @pytest.fixture
-def match_calls(monkeypatch):
+def match_calls(monkeypatch, in_process):
     """Whether each matching pass ``run_sfm`` runs is guided (matching still runs): COLMAP's
-    passes record their ``guided`` flag, raymvs's guided re-matching records True; the pair
-    list of each pass that had one in ``calls.pairs`` (``(name1, name2)`` tuples)."""
+    passes (unguided) record False, raymvs's guided re-matching records True; the pair list of
+    each pass that had one in ``calls.pairs`` (``(name1, name2)`` tuples)."""
     calls = MatchCalls()
-    real, real_guided = sfm._match, sfm.rematch_guided
+    real, real_guided = matching.colmap_match, guided_matching.rematch_guided
 
-    def recording(database, mode, config, dev, guided, pairs_path):
-        calls.append(guided)
-        lines = None if pairs_path is None else pairs_path.read_text().splitlines()
+    def recording(database, mode, config, device="cpu", pairs_path=None):
+        calls.append(False)
+        lines = None if pairs_path is None else open(pairs_path).read().splitlines()
         calls.pairs.append(None if lines is None else [tuple(x.split()) for x in lines])
-        return real(database, mode, config, dev, guided, pairs_path)
+        return real(database, mode, config, device, pairs_path)
 
-    def recording_guided(database, pairs, config, progress=sfm.no_progress):
+    def recording_guided(database, pairs, config, progress=no_progress):
         calls.append(True)
         calls.pairs.append(None if pairs is None else list(pairs))
         return real_guided(database, pairs, config, progress)
 
-    monkeypatch.setattr(sfm, "_match", recording)
-    monkeypatch.setattr(sfm, "rematch_guided", recording_guided)
+    monkeypatch.setattr(matching, "colmap_match", recording)
+    monkeypatch.setattr(guided_matching, "rematch_guided", recording_guided)
     return calls
 
 
@@ -156,15 +167,15 @@ def test_unmatchable_images_are_an_error(tmp_path, match_calls):
         sfm.run_sfm(tmp_path / "img", tmp_path / "work", AUTO)
     # no model, and no verified pair that guided matching could start from: not tried
     assert calls == [False]
-    with pytest.raises(RaymvsError, match="SfM registered"):
-        sfm.run_sfm(tmp_path / "img", tmp_path / "w_all", AUTO.with_overrides(guided_scope="all"))
-    assert calls == [False, False, True]  # scope "all": every pair matched again, guided
 
 
-def test_guided_matching_retried_when_images_stay_unregistered(photos, tmp_path, match_calls):
-    """Auto mode: an image that cannot register makes SfM match again with guided matching,
-    only the pairs of its scope; a resumed run reuses those matches and does not retry."""
-    images, _ = photos
+def test_guided_matching_retried_when_images_stay_unregistered(
+    photos, tmp_path, match_calls, monkeypatch
+):
+    """Auto mode: an image the first model leaves out makes SfM match again with guided
+    matching, only the verified pairs of that image, and map again; a resumed run reuses those
+    matches and does not retry."""
+    images, gt_views = photos
     shutil.copytree(images, tmp_path / "images")
     h, w = read_image(next((tmp_path / "images").iterdir())).shape[:2]
     noise = np.random.default_rng(1).integers(0, 255, (h, w, 3), np.uint8)
@@ -175,38 +186,46 @@ def test_guided_matching_retried_when_images_stay_unregistered(photos, tmp_path,
     assert calls == [False] and result.unregistered == ["zz_noise.png"]
     done = json.loads((tmp_path / "work0" / "sfm" / "matches.done").read_text())
     assert done["guided"] == "unregistered" and done["guided_pairs"] == 0
-    # every verified pair "weak": the guided pass re-matches exactly the verified pairs
+    # a first model without one of the photos (as if it had failed to register): its verified
+    # pairs are matched again, guided, and the second model (all photos) is kept
     calls.clear()
-    weak = AUTO.with_overrides(guided_weak_inliers=10**9)
-    result = sfm.run_sfm(tmp_path / "images", tmp_path / "work", weak)
-    assert calls == [False, True]
-    assert result.unregistered == ["zz_noise.png"] and len(result.views) == 8
-    verified = sfm.guided_pairs(tmp_path / "work0" / "sfm" / "database.db", set(), 0)
-    assert len(verified) >= 7 and not any("zz_noise" in a + b for a, b in verified)
-    assert sorted(calls.pairs[1]) == verified
+    names = [f"{v.name}.png" for v in gt_views]
+    left_out = names[3]
+    real_map, maps = mapping.map_images, []
+
+    def first_map_leaves_one_out(*args, **kwargs):
+        registered = real_map(*args, **kwargs)
+        maps.append(kwargs["out_dir"])
+        return [n for n in registered if n != left_out] if len(maps) == 1 else registered
+
+    monkeypatch.setattr(mapping, "map_images", first_map_leaves_one_out)
+    result = sfm.run_sfm(images, tmp_path / "work", AUTO)
+    assert calls == [False, True] and len(maps) == 2
+    assert result.unregistered == [] and len(result.views) == 8
+    database = tmp_path / "work" / "sfm" / "database.db"
+    expected = guided_matching.guided_pairs(database, set(names) - {left_out})
+    assert expected and all(left_out in pair for pair in expected)
+    assert sorted(calls.pairs[1]) == expected
     done = json.loads((tmp_path / "work" / "sfm" / "matches.done").read_text())
     assert done == {
         "pairing": "exhaustive",
         "guided": "unregistered",
-        "guided_pairs": len(verified),
+        "guided_pairs": len(expected),
     }
+    assert not (tmp_path / "work" / "sfm" / "mapped").exists()  # the first model: discarded
     (tmp_path / "work" / "sfm" / "sfm.json").unlink()  # interrupted after matching
-    again = sfm.run_sfm(tmp_path / "images", tmp_path / "work", weak)
-    assert calls == [False, True] and len(again.views) == 8
+    again = sfm.run_sfm(images, tmp_path / "work", AUTO)
+    assert calls == [False, True] and len(again.views) == 8 and len(maps) == 3
+    monkeypatch.setattr(mapping, "map_images", real_map)
     # all photos registering: auto matches once, unguided; explicit settings match once
     calls.clear()
     sfm.run_sfm(images, tmp_path / "w_auto", AUTO)
     assert calls == [False]
-    # (raymvs's guided matching follows COLMAP's unguided pass; COLMAP's guides its own)
-    for flag, matcher, expected in (
-        (True, "raymvs", [False, True]),
-        (True, "colmap", [True]),
-        (False, "raymvs", [False]),
-    ):
+    # (raymvs's guided matching follows COLMAP's unguided pass)
+    for flag, expected_calls in ((True, [False, True]), (False, [False])):
         calls.clear()
-        config = CFG.with_overrides(guided_matching=flag, guided_matcher=matcher)
-        sfm.run_sfm(tmp_path / "images", tmp_path / f"w{flag}{matcher}", config)
-        assert calls == expected
+        sfm.run_sfm(images, tmp_path / f"w{flag}", CFG.with_overrides(guided_matching=flag))
+        assert calls == expected_calls
 
 
 def _inlier_sets(database) -> dict:
@@ -222,21 +241,32 @@ def _inlier_sets(database) -> dict:
         db.close()
 
 
+def _colmap_guided_exhaustive(database, config) -> None:
+    """COLMAP's own guided matching of every pair (the reference raymvs's is checked against)."""
+    options = pycolmap.FeatureMatchingOptions()
+    options.num_threads = 1
+    options.guided_matching = True
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = config.seed
+    pycolmap.match_exhaustive(
+        str(database), matching_options=options, verification_options=verification
+    )
+
+
 def test_raymvs_guided_matching_finds_colmaps_guided_matches(photos, tmp_path):
-    """The same photos matched twice: COLMAP unguided then :func:`sfm.rematch_guided`, and
+    """The same photos matched twice: COLMAP unguided then :func:`rematch_guided`, and
     COLMAP's own guided matching. The matches agree (the same rules; rounding aside), and
     guidance adds matches to the unguided ones."""
     images, _ = photos
     names = sorted(p.name for p in images.iterdir())
     config = CFG.with_overrides(camera_mode="single")
-    dev = sfm._device("cpu")
     ours, colmap = tmp_path / "ours.db", tmp_path / "colmap.db"
-    sfm._extract(ours, images, names, config, dev)
+    matching.extract_features(ours, images, names, config, "cpu")
     shutil.copy(ours, colmap)
-    sfm._match(ours, "exhaustive", config, dev, False, None)
+    matching.colmap_match(ours, "exhaustive", config, "cpu")
     unguided = _inlier_sets(ours)
-    assert sfm.rematch_guided(ours, None, config) == len(unguided) >= 7
-    sfm._match(colmap, "exhaustive", config, dev, True, None)
+    assert guided_matching.rematch_guided(ours, None, config) == len(unguided) >= 7
+    _colmap_guided_exhaustive(colmap, config)
     guided, reference = _inlier_sets(ours), _inlier_sets(colmap)
     assert sum(map(len, guided.values())) > 1.05 * sum(map(len, unguided.values()))
     common = set(guided) & set(reference)
@@ -246,8 +276,8 @@ def test_raymvs_guided_matching_finds_colmaps_guided_matches(photos, tmp_path):
         assert len(guided[pair]) <= 1.05 * len(reference[pair]) + 5, pair
     # only the named pairs when given: one pair matched again, the others untouched
     shutil.copy(colmap, ours)
-    pair = sfm.guided_pairs(ours, set(), 0)[0]
-    assert sfm.rematch_guided(ours, [pair], config) == 1
+    pair = guided_matching.guided_pairs(ours, set())[0]
+    assert guided_matching.rematch_guided(ours, [pair], config) == 1
 
 
 def test_guided_pairs_are_the_verified_pairs_of_unregistered_images(photos, sfm_run):
@@ -255,13 +285,12 @@ def test_guided_pairs_are_the_verified_pairs_of_unregistered_images(photos, sfm_
     work, _ = sfm_run
     database = work / "sfm" / "database.db"
     names = [f"{v.name}.png" for v in gt_views]
-    every = sfm.guided_pairs(database, set(), 0)  # nothing registered: every verified pair
+    every = guided_matching.guided_pairs(database, set())  # nothing registered: every pair
     assert len(every) >= len(names) - 1
     left_out = names[3]
-    pairs = sfm.guided_pairs(database, set(names) - {left_out}, 0)
+    pairs = guided_matching.guided_pairs(database, set(names) - {left_out})
     assert pairs and pairs == [p for p in every if left_out in p]
-    assert sfm.guided_pairs(database, set(names), 0) == []  # all registered: none
-    assert sfm.guided_pairs(database, set(names), 10**9) == every  # all weak
+    assert guided_matching.guided_pairs(database, set(names)) == []  # all registered: none
 
 
 def test_collect_images(tmp_path):
@@ -288,16 +317,16 @@ def test_collect_images(tmp_path):
 
 
 def test_view_name_and_camera_mode(tmp_path):
-    assert sfm.view_name("sub/dir/img_01.JPG") == "sub__dir__img_01"
-    assert sfm.view_name("a.b.png") == "a.b"
+    assert view_name("sub/dir/img_01.JPG") == "sub__dir__img_01"
+    assert view_name("a.b.png") == "a.b"
     small, big = np.zeros((8, 8, 3), np.uint8), np.zeros((16, 8, 3), np.uint8)
     write_image(tmp_path / "x" / "1.png", small)
     write_image(tmp_path / "x" / "2.png", small)
-    assert sfm.auto_camera_mode(tmp_path, ["x/1.png", "x/2.png"]) == "single"
+    assert auto_camera_mode(tmp_path, ["x/1.png", "x/2.png"]) == "single"
     write_image(tmp_path / "y" / "3.png", big)
-    assert sfm.auto_camera_mode(tmp_path, ["x/1.png", "x/2.png", "y/3.png"]) == "per_folder"
+    assert auto_camera_mode(tmp_path, ["x/1.png", "x/2.png", "y/3.png"]) == "per_folder"
     write_image(tmp_path / "x" / "4.png", big)
-    assert sfm.auto_camera_mode(tmp_path, ["x/1.png", "x/4.png", "y/3.png"]) == "per_image"
+    assert auto_camera_mode(tmp_path, ["x/1.png", "x/4.png", "y/3.png"]) == "per_image"
 
 
 @pytest.mark.slow
@@ -336,7 +365,7 @@ def test_corrupt_cache_marker_reruns(photos, sfm_run, tmp_path):
     assert "registered" in (tmp_path / "sfm" / "sfm.json").read_text()
 
 
-def test_other_sfm_options_rerun_sfm(photos, sfm_run, tmp_path, monkeypatch):
+def test_other_sfm_options_rerun_sfm(photos, sfm_run, tmp_path, monkeypatch, in_process):
     images, _ = photos
     work, _ = sfm_run
     shutil.copytree(work / "sfm", tmp_path / "sfm")
@@ -386,7 +415,9 @@ def test_seeded_sfm_is_reproducible_with_threads(photos, sfm_run, tmp_path):
     np.testing.assert_array_equal(a.points.xyz, b.points.xyz)
 
 
-def test_sequential_matching_beyond_exhaustive_max_images(photos, tmp_path, monkeypatch):
+def test_sequential_matching_beyond_exhaustive_max_images(
+    photos, tmp_path, monkeypatch, in_process
+):
     images, gt_views = photos
 
     def boom(*args, **kwargs):
@@ -438,7 +469,7 @@ def test_masks_keep_features_out_and_are_undistorted_like_the_photos(photos, tmp
         work / "sfm" / "sparse", result.model_dir, images, patterns, work / "input_masks"
     )
     assert sorted(out) == [v.name for v in result.views]
-    reference = sfm._undistort(work / "sfm" / "sparse", tmp_path / "pattern", tmp_path / "ref")
+    reference = undistort.undistort(work / "sfm" / "sparse", tmp_path / "pattern", tmp_path / "ref")
     assert reference.is_dir()
     for v in result.views:
         mask = read_mask(out[v.name])
@@ -511,9 +542,9 @@ def _sharpness(image: np.ndarray) -> float:
 @pytest.mark.parametrize("k1", [1e-4, -1e-4, 0.05])
 def test_negligible_distortion_keeps_size_and_principal_point(photos, sfm_run, tmp_path, k1):
     """COLMAP's undistorter crops to the valid region and centres the principal point: for a
-    negligible distortion an odd crop shifts it by half a pixel and blurs every photo (session
-    23). Such cameras keep their size and principal point, and the photos their sharpness; a
-    real distortion keeps COLMAP's crop."""
+    negligible distortion an odd crop shifts it by half a pixel and blurs every photo. Such
+    cameras keep their size and principal point, and the photos their sharpness; a real
+    distortion keeps COLMAP's crop."""
     images, _ = photos
     work, _ = sfm_run
     rec = pycolmap.Reconstruction(str(work / "sfm" / "sparse"))
@@ -525,9 +556,9 @@ def test_negligible_distortion_keeps_size_and_principal_point(photos, sfm_run, t
     model.mkdir()
     rec.write(str(model))
     cam = next(iter(rec.cameras.values()))
-    negligible = sfm.max_distortion_px(cam) <= sfm.NEGLIGIBLE_DISTORTION_PX
+    negligible = undistort.max_distortion_px(cam) <= undistort.NEGLIGIBLE_DISTORTION_PX
     assert negligible == (abs(k1) < 1e-3)
-    out = sfm._undistort(model, images, tmp_path / "dense")
+    out = undistort.undistort(model, images, tmp_path / "dense")
     undistorted = next(iter(pycolmap.Reconstruction(str(out)).cameras.values()))
     same = (undistorted.width, undistorted.height) == (cam.width, cam.height)
     assert same == negligible
@@ -549,28 +580,28 @@ def test_max_distortion_px_against_a_direct_solution():
     r_u = r_d
     for _ in range(100):  # fixed point of r_u = r_d / (1 + k r_u^2)
         r_u = r_d / (1 + k * r_u**2)
-    assert sfm.max_distortion_px(cam) == pytest.approx((r_d - r_u) * f, rel=1e-3)
+    assert undistort.max_distortion_px(cam) == pytest.approx((r_d - r_u) * f, rel=1e-3)
     none = pycolmap.Camera(model="SIMPLE_RADIAL", width=W, height=H, params=[f, W / 2, H / 2, 0.0])
-    assert sfm.max_distortion_px(none) == pytest.approx(0.0, abs=1e-6)
+    assert undistort.max_distortion_px(none) == pytest.approx(0.0, abs=1e-6)
 
 
 def test_mapping_options_follow_the_config():
     """The SfM settings reach COLMAP's mapper: the bundle adjustments' growth ratio, the seed's
     single thread, and the principal point's refinement (off unless asked: COLMAP's default)."""
-    default = sfm.mapping_options(SfMConfig(seed=0))
+    default = mapping.mapping_options(SfMConfig(seed=0))
     assert not default.ba_refine_principal_point
     assert default.num_threads == 1 and default.random_seed == 0
     assert default.ba_global_frames_ratio == pytest.approx(SfMConfig().global_ba_growth)
-    options = sfm.mapping_options(
+    options = mapping.mapping_options(
         SfMConfig(seed=3, refine_principal_point="mapping", global_ba_growth=1.2)
     )
     assert options.ba_refine_principal_point and options.random_seed == 3
     assert options.ba_global_points_ratio == pytest.approx(1.2)
     # "final": the mapper keeps the centre, one bundle adjustment after it moves it
-    assert not sfm.mapping_options(
+    assert not mapping.mapping_options(
         SfMConfig(refine_principal_point="final")
     ).ba_refine_principal_point
-    final = sfm.final_adjustment_options(SfMConfig(seed=0))
+    final = mapping.final_adjustment_options(SfMConfig(seed=0))
     assert final.refine_principal_point and final.refine_focal_length and final.refine_extra_params
     assert final.ceres.solver_options.num_threads == 1
     with pytest.raises(ValueError, match="refine_principal_point must be one of off, final"):

@@ -10,6 +10,7 @@ from _pipeline_helpers import synthetic_photos, umeyama
 from raymvs_cli.config import SfMConfig
 from raymvs_cli.sfm import retrieval
 from raymvs_cli.sfm import run as sfm
+from raymvs_cli.sfm.matching import pairing
 
 
 def test_tfidf_hand_computed():
@@ -96,20 +97,16 @@ def test_retrieval_picks_the_true_neighbours_of_a_ring():
 def test_pairing_resolution():
     names = [f"{i:03d}.jpg" for i in range(40)]
     auto = SfMConfig(retrieval_min_images=31)
-    assert sfm._pairing(auto, names[:30]) == "exhaustive"
-    assert sfm._pairing(auto, names[:31]) == "retrieval"
-    assert sfm._pairing(SfMConfig(), names) == "exhaustive"  # the default: retrieval from 60
-    assert sfm._pairing(auto.with_overrides(exhaustive_max_images=0), names) == "sequential"
-    assert sfm._pairing(auto.with_overrides(pairing="exhaustive"), names) == "exhaustive"
-    assert sfm._pairing(auto.with_overrides(pairing="retrieval"), names[:5]) == "retrieval"
+    assert pairing(auto, names[:30]) == "exhaustive"
+    assert pairing(auto, names[:31]) == "retrieval"
+    assert pairing(SfMConfig(), names) == "exhaustive"  # the default: retrieval from 60
+    assert pairing(auto.with_overrides(exhaustive_max_images=0), names) == "sequential"
+    assert pairing(auto.with_overrides(pairing="exhaustive"), names) == "exhaustive"
+    assert pairing(auto.with_overrides(pairing="retrieval"), names[:5]) == "retrieval"
     # COLMAP's pair list splits at spaces: such names fall back to unordered matching
-    assert sfm._pairing(auto, names[:39] + ["my photo.jpg"]) == "exhaustive"
+    assert pairing(auto, names[:39] + ["my photo.jpg"]) == "exhaustive"
     with pytest.raises(ValueError, match="pairing must be one of"):
         SfMConfig(pairing="vocab")
-    with pytest.raises(ValueError, match="guided_scope must be one of"):
-        SfMConfig(guided_scope="some")
-    with pytest.raises(ValueError, match="guided_matcher must be one of"):
-        SfMConfig(guided_matcher="faiss")
     with pytest.raises(ValueError, match="global_ba_growth must be > 1"):
         SfMConfig(global_ba_growth=1.0)
 

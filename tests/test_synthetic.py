@@ -18,18 +18,17 @@ except Exception as exc:  # noqa: BLE001 - ImportError / OSError of its shared l
 pytestmark = pytest.mark.skipif(_O3D is not None, reason=f"open3d unavailable: {_O3D}")
 
 from raymvs_cli.synthetic import textures  # noqa: E402
-from raymvs_cli.synthetic.generate import (
+from raymvs_cli.synthetic.dataset import generate_dataset, scene_seed, write_scene  # noqa: E402
+from raymvs_cli.synthetic.generate import (  # noqa: E402
     SynthConfig,
-    generate_dataset,
     generate_scene,
     project,
-    scene_seed,
     unproject,
     view_pairs,
-    write_scene,
 )
-from raymvs_cli.synthetic.render import Renderer, Sensor  # noqa: E402
+from raymvs_cli.synthetic.render import Renderer  # noqa: E402
 from raymvs_cli.synthetic.scene import Material, Mesh, World, random_world  # noqa: E402
+from raymvs_cli.synthetic.sensor import Sensor  # noqa: E402
 
 SMALL = SynthConfig(views=4, width=160, height=128, supersample=1, gt_points=True)
 

@@ -13,19 +13,41 @@ from click.testing import CliRunner
 from raymvs_cli.commands._config import threads_option
 from raymvs_cli.core.threads import colmap_threads, requested_threads
 
-PROBE = "import os, sys; {first}import raymvs_cli; print(os.environ.get('GOMP_SPINCOUNT'))"
+PROBE = (
+    "import os, sys; {first}import raymvs_cli; {prepare}print(os.environ.get('GOMP_SPINCOUNT'))"
+)
+PREPARE = "from raymvs_cli.core.runtime import prepare_process; prepare_process(); "
 
 
-def _spin(env_set: dict[str, str], torch_first: bool = False) -> str:
+def _spin(env_set: dict[str, str], torch_first: bool = False, prepare: bool = True) -> str:
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
     env.update(env_set)
-    code = PROBE.format(first="import torch; " if torch_first else "")
+    code = PROBE.format(
+        first="import torch; " if torch_first else "", prepare=PREPARE if prepare else ""
+    )
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     return out.stdout.strip()
 
 
-def test_importing_raymvs_shortens_the_idle_spin_unless_the_user_chose():
+def test_importing_raymvs_changes_nothing_in_the_process():
+    assert _spin({}, prepare=False) == "None"
+
+
+def test_the_cli_prepares_the_process_before_torch_loads():
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    code = (
+        "import os, sys\n"
+        "from raymvs_cli.cli import main\n"
+        "try:\n    main(['--version'])\nexcept SystemExit:\n    pass\n"
+        "print(os.environ.get('GOMP_SPINCOUNT'), 'torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-2:] == ["1000", "False"]
+
+
+def test_prepare_process_shortens_the_idle_spin_unless_the_user_chose():
     assert _spin({}) == "1000"
     assert _spin({"GOMP_SPINCOUNT": "50"}) == "50"  # the user's choice wins
     assert _spin({"OMP_WAIT_POLICY": "ACTIVE"}) == "None"  # a chosen policy is left alone

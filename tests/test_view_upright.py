@@ -21,7 +21,7 @@ from test_pipeline_errors import run_cli
 
 from raymvs_cli.io.images import read_image
 from raymvs_cli.io.ply import write_ply
-from raymvs_cli.viz.render import auto_camera, look_at
+from raymvs_cli.viz.camera import auto_camera, look_at
 
 W, H = 200, 150
 Z_UP = np.array([0.0, 0.0, 1.0])

@@ -19,25 +19,22 @@ import torch
 
 from raymvs_cli.models.cost_volume import hypothesis_interval
 from raymvs_cli.mvs.inference import predict_depth
-from raymvs_cli.synthetic.generate import SynthConfig, generate_scene, seen_scene_seeds
+from raymvs_cli.synthetic.dataset import seen_scene_seeds
+from raymvs_cli.synthetic.generate import SynthConfig, generate_scene
 from raymvs_cli.weights import load_weights
 
 SEED = 106
 FLOORS = {
     # (map, share within this many coarse intervals): the shipped weights' share minus ~3 points
-    ("depth", 0.1): 0.09,  # measured 0.120 when the weights shipped (session 24)
+    ("depth", 0.1): 0.09,  # the shipped weights: 0.120
     ("depth", 1.0): 0.60,  # 0.637
     ("depth_field", 1.0): 0.60,  # 0.634; the coarse depth 0.592
 }
-"""Floors of the network-only depths' shares (keys absent from the output are skipped). The
-shipped weights' coarse stage has 96 planes (campaign stage 5): its interval is half that of
-session 16's 48-plane weights (8.6 against 17.4 mm here), so these shares are not comparable with
-theirs (0.131 / 0.461 / 0.578; in millimetres the new weights are finer: within 1 mm final 0.190
-against 0.118, coarse 0.145 against 0.053)."""
+"""Floors of the network-only depths' shares (keys absent from the output are skipped), in
+intervals of the shipped weights' 96 coarse planes (8.6 mm here)."""
 PRECISE_GAIN = 1.15
 """The final depth's share within 0.1 interval must be this many times the coarse depth's
-(measured 1.20x when the weights shipped: 0.120 against 0.100; session 16's weights 1.8x over
-a coarse stage half as fine)."""
+(the shipped weights: 1.20x, 0.120 against 0.100)."""
 FIELD_GAIN = 0.02
 """The ray field's share within 1 interval must exceed the coarse depth's by this much."""
 

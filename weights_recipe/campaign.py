@@ -8,8 +8,8 @@ trains from the recipe's weights (``RECIPE_EXPORT``) or an earlier stage's ``bes
 ``WORK/STAGE/``. A stage
 resumes from its ``last.pt``: stop it at any time (Ctrl-C, SIGTERM, or ``--max-minutes``) and run
 the same command again. ``--max-minutes`` ends a sitting cleanly (checkpoint written) so that a
-stage can span sessions; the CPU time of every sitting is added up in ``WORK/STAGE/timings.json``.
-The checkpoint and log to keep between sessions are copied to ``weights_recipe/campaign/``.
+stage can be stopped and resumed; the CPU time of every run is added up in ``WORK/STAGE/timings.json``.
+The checkpoint and log to keep between runs are copied to ``weights_recipe/campaign/``.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from raymvs_cli.train import TrainConfig, Trainer, build_datasets  # noqa: E402
 
 log = logging.getLogger("campaign")
 RECIPE_EXPORT = HERE / "campaign" / "recipe_export.pt"
-"""The recipe's weights (``recipe.py``, phases 1-2; shipped until session 16), where stage 1
+"""The recipe's weights (``recipe.py``, phases 1-2), where stage 1
 starts: kept here so that the campaign does not depend on what ships now."""
 
 

@@ -8,7 +8,7 @@ The weights file holds the checkpoint's inference weights (the EMA average) and 
 the metadata of ``--meta-from`` (the recipe's export: its data seeds let the benchmarks check
 that their scenes are held out) with the campaign's added: the stages, the checkpoint's step,
 its validation history and the stage's configuration. ``--drop-ncc-scales`` leaves out NCC
-point-feature channels that training left unused (``RayMVSNet.without_ncc_scales``: the network
+point-feature channels that training left unused (``train.surgery.without_ncc_scales``: the network
 with those channels' weights at zero, without their cost).
 """
 
@@ -25,6 +25,7 @@ sys.path.insert(0, str(HERE.parent))
 
 from raymvs_cli.models.config import ModelConfig  # noqa: E402
 from raymvs_cli.models.raymvsnet import RayMVSNet  # noqa: E402
+from raymvs_cli.train.surgery import without_ncc_scales  # noqa: E402
 from raymvs_cli.weights import export_weights, read_weights_file  # noqa: E402
 
 
@@ -40,7 +41,7 @@ def main() -> None:
     model = RayMVSNet(ModelConfig.from_dict(ck["model_config"]))
     model.load_state_dict(ck["model"], strict=True)
     if args.drop_ncc_scales:
-        model = model.without_ncc_scales(tuple(args.drop_ncc_scales))
+        model = without_ncc_scales(model, tuple(args.drop_ncc_scales))
     meta = dict(read_weights_file(args.meta_from)["meta"])
     meta["campaign"] = {
         "stages": args.stages,

@@ -43,7 +43,8 @@ log = logging.getLogger("recipe")
 
 
 def render(root: Path, n: int, views: int, seed: int, width: int, height: int, **kw) -> None:
-    from raymvs_cli.synthetic.generate import SynthConfig, generate_dataset
+    from raymvs_cli.synthetic.dataset import generate_dataset
+    from raymvs_cli.synthetic.generate import SynthConfig
 
     cfg = SynthConfig(views=views, width=width, height=height, **kw)
     t = time.time()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shlex
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -56,8 +58,8 @@ def config_options(command):
         "settings",
         multiple=True,
         metavar="KEY=VALUE",
-        help="Override one setting of the preset (repeatable), e.g. --set max_reproj_error=2: "
-        "any field of raymvs_cli/config.py (filter and fusion changes reuse the cached depth "
+        help="Override one setting of the preset (repeatable), e.g. --set max_reproj_error=2; "
+        "`raymvs settings` lists them all (filter and fusion changes reuse the cached depth "
         "maps).",
     )(command)
     command = click.option(
@@ -71,12 +73,13 @@ def config_options(command):
     command = click.option(
         "--num-src",
         type=click.IntRange(1),
-        help="Source views per depth map (default from the preset: 4).",
+        help="Source views per depth map (default: the preset's; 4 in default, 3 in fast).",
     )(command)
     return click.option(
         "--max-size",
         type=click.IntRange(16),
-        help="Long side of the network input images (default from the preset: 1600).",
+        help="Long side of the network input images (default: the preset's; 1600 in default, 800 "
+        "in fast).",
     )(command)
 
 
@@ -92,3 +95,8 @@ def build_config(
         return config.with_settings(settings)
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--set") from None
+
+
+def command_line() -> str:
+    """The command line of this process as a shell would take it (for the run's log)."""
+    return shlex.join(["raymvs", *sys.argv[1:]])

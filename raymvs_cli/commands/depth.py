@@ -2,7 +2,7 @@
 
 SOURCE is a photo folder (SfM runs, or is reused, in a work folder), a ``raymvs reconstruct``
 work folder, or an MVSNet scene. The depth settings are reconstruct's (the same preset and
-``--set`` overrides, through ``pipeline.predictor_options``), so the depth map is the one
+``--set`` overrides, through ``mvs.predictor.predictor_options``), so the depth map is the one
 reconstruct computes. Writes depth, coarse depth and confidence (PFM + PNG), with the NCC
 refinement (on by default) also the depth it started from (``NAME_network.pfm``/``.png``; the
 ray field's with the default ``ncc_from=field``), and,
@@ -18,10 +18,9 @@ from pathlib import Path
 import click
 import numpy as np
 
-from ..core.console import console
+from ..core.console import RichProgress, console
 from ..core.errors import RaymvsError
 from ._config import build_config, config_options, network_options
-from ._progress import RichProgress
 
 
 def _parse_rays(ctx, param, values: tuple[str, ...]) -> list[tuple[float, float]]:
@@ -182,20 +181,16 @@ def command(
     The depth is computed exactly as reconstruct computes it with the same preset and --set
     overrides; ray plots show the nearest pixel on which the ray stage ran.
     """
+    from ..cameras import prepare_views
+    from ..inputs import check_writable, input_masks
     from ..io.lock import folder_lock
     from ..io.masks import read_mask, resize_mask
     from ..io.pfm import read_pfm
+    from ..io.workdir import load_prepared
     from ..mvs.depth import depth_view, infer_view, mask_maps, write_maps
-    from ..pipeline import (
-        check_writable,
-        default_predictor,
-        input_masks,
-        load_prepared,
-        predictor_options,
-        prepare_views,
-        resolve_device,
-    )
-    from ..sfm.run import photo_sizes
+    from ..mvs.predictor import default_predictor, predictor_options, resolve_device
+    from ..pipeline import stage_configs
+    from ..sfm import photo_sizes
 
     if not source.exists():
         raise RaymvsError(f"{source}: not found")
@@ -218,6 +213,7 @@ def command(
     config = build_config(
         preset_name, settings, max_size=max_size, num_src=num_src, ncc_refine=ncc_refine
     )
+    config = stage_configs(config, video=False)
     max_size, num_src = config.depth.max_size, config.view_selection.num_src
     predictor = default_predictor(weights, dev, **predictor_options(config))
 

@@ -164,19 +164,33 @@ def _write_error_cloud(path: Path, dist, max_err: float) -> None:
     )
 
 
-def _align(pred: np.ndarray, align_cams: tuple[str, str] | None) -> tuple[np.ndarray, dict]:
+def _align(
+    pred: np.ndarray,
+    align_cams: tuple[str, str] | None,
+    gt: np.ndarray,
+    icp: bool,
+    bbox: np.ndarray | None = None,
+    spacing: float | None = None,
+) -> tuple[np.ndarray, dict]:
+    """``pred`` in GT coordinates: the camera centres' similarity, refined by ICP against
+    ``gt`` unless ``icp`` is off (``--no-icp``); the JSON's ``alignment`` entry."""
     if not align_cams:
         return pred, {}
     from ..evaluation.align import align_cams as align
     from ..evaluation.align import apply_similarity
+    from ..evaluation.icp import align_to_gt, describe_correction
 
-    T, info = align(*align_cams)
+    T_cams, info = align(*align_cams)
     console.print(
         f"aligned with {int(info['n_cams'])} cameras: scale {info['scale']:.6g}, "
         f"centre residual rms {info['rms']:.4g}, max {info['max']:.4g}",
         highlight=False,
     )
-    return apply_similarity(pred, T), {"alignment": {"gt_from_est": T.tolist(), **info}}
+    with console.status("refining the alignment by ICP against the GT cloud"):
+        T, icp_info = align_to_gt(pred, T_cams, gt, icp=icp, bbox=bbox, spacing=spacing)
+    console.print(describe_correction(icp_info), highlight=False)
+    alignment = {"gt_from_est": T, "gt_from_est_cameras": T_cams, **info, "icp": icp_info}
+    return apply_similarity(pred, T), {"alignment": alignment}
 
 
 _JSON_HELP = "Also write the numbers as JSON to FILE ('-' = stdout)."
@@ -187,7 +201,13 @@ _ERROR_CLOUD_HELP = (
 )
 _ALIGN_HELP = (
     "Align the prediction to GT first: similarity from the camera centres of EST_DIR to GT_DIR "
-    "(MVSNet cams folders, matched by file name)."
+    "(MVSNet cams folders, matched by file name), refined by scaled ICP of the prediction "
+    "against the GT cloud (see --no-icp)."
+)
+_ICP_HELP = (
+    "With --align-cams: refine the camera centres' similarity by scaled ICP against the GT "
+    "cloud (default), or keep it as it is (--no-icp). The correction is printed and written to "
+    "the JSON ('alignment' -> 'icp')."
 )
 
 
@@ -266,6 +286,7 @@ def dtu_command(
     help="Minimum spacing of the prediction [default: 0.5 x the GT spacing; 0 = off].",
 )
 @click.option("--align-cams", nargs=2, metavar="EST_DIR GT_DIR", help=_ALIGN_HELP)
+@click.option("--icp/--no-icp", default=True, help=_ICP_HELP)
 @click.option("--json", "json_out", metavar="FILE", help=_JSON_HELP)
 @click.option(
     "--error-cloud", type=click.Path(dir_okay=False, path_type=Path), help=_ERROR_CLOUD_HELP
@@ -278,6 +299,7 @@ def cloud_command(
     max_dist: float | None,
     downsample: float | None,
     align_cams: tuple[str, str] | None,
+    icp: bool,
     json_out: str | None,
     error_cloud: Path | None,
 ) -> None:
@@ -297,14 +319,14 @@ def cloud_command(
 
     pred = _read_points(pred_ply)
     gt = _read_points(gt_points)
-    pred, extra = _align(pred, align_cams)
     spacing = None
-    if thresholds is None or max_dist is None or downsample is None:
+    if thresholds is None or max_dist is None or downsample is None or (align_cams and icp):
         try:
             spacing = median_spacing(gt)
         except ValueError as exc:
             raise RaymvsError(f"{gt_points}: cannot derive default thresholds ({exc})") from None
         console.print(f"GT median point spacing s = {spacing:.4g}", highlight=False)
+    pred, extra = _align(pred, align_cams, gt, icp, bbox, spacing)
     if thresholds is None:
         thresholds = [float(f"{spacing * r:.3g}") for r in RELATIVE_THRESHOLDS]
     if max_dist is None:
@@ -349,6 +371,7 @@ def cloud_command(
 )
 @click.option("--voxel", type=float, help="Thinning voxel size for both clouds [default: tau].")
 @click.option("--align-cams", nargs=2, metavar="EST_DIR GT_DIR", help=_ALIGN_HELP)
+@click.option("--icp/--no-icp", default=True, help=_ICP_HELP)
 @click.option("--json", "json_out", metavar="FILE", help=_JSON_HELP)
 @click.option(
     "--error-cloud", type=click.Path(dir_okay=False, path_type=Path), help=_ERROR_CLOUD_HELP
@@ -360,14 +383,16 @@ def tanks_command(
     crop: Path | None,
     voxel: float | None,
     align_cams: tuple[str, str] | None,
+    icp: bool,
     json_out: str | None,
     error_cloud: Path | None,
 ) -> None:
     """Tanks-and-Temples style precision / recall / F-score at TAU inside a crop volume.
 
     NOT the official benchmark numbers: those need the official alignment / trajectory files
-    ({scene}_trans.txt, *_COLMAP_SfM.log) and ICP refinement, which this command does not do.
-    Give it clouds already in the GT frame (or use --align-cams).
+    ({scene}_trans.txt, *_COLMAP_SfM.log), which this command does not read. Give it clouds
+    already in the GT frame, or use --align-cams (camera centres, then ICP refinement against
+    the GT points near the crop, as the official protocol refines its alignment).
     """
     from ..evaluation.tanks import evaluate_tanks, read_crop
 
@@ -375,8 +400,14 @@ def tanks_command(
         raise click.BadParameter("--tau must be positive")
     pred = _read_points(pred_ply)
     gt = _read_points(gt_points)
-    pred, extra = _align(pred, align_cams)
     volume = read_crop(crop) if crop is not None else None
+    box = None  # ICP crop: the crop's box, or the box of the GT points inside a polygon crop
+    if volume is not None:
+        box = volume.bbox
+        if box is None:
+            inside = gt[volume.contains(gt)]
+            box = np.stack([inside.min(0), inside.max(0)]) if len(inside) else None
+    pred, extra = _align(pred, align_cams, gt, icp, box)
     with console.status(f"evaluating {pred_ply.name}"):
         result, dist = evaluate_tanks(
             pred, gt, tau=tau, crop=volume, voxel=voxel, return_distances=True

@@ -14,9 +14,7 @@ import click
 
 from ..core.console import console
 from ..core.errors import RaymvsError
-
-CAMERAS_COMMENT = "raymvs cameras: "
-"""Header comment of a mesh naming the cameras folder of its cloud (relative to the mesh)."""
+from ..io.workdir import CAMERAS_COMMENT, camera_axes
 
 
 def _relative_to(path: Path, folder: Path) -> str:
@@ -33,7 +31,7 @@ def check_mesh_output(out: Path, cloud: Path) -> None:
         raise RaymvsError(f"{out}: MESH must be a .ply file")
     if out.exists() and cloud.exists() and os.path.samefile(out, cloud):
         raise RaymvsError(f"{out}: MESH is the input cloud; choose another file name")
-    from ..pipeline import check_writable
+    from ..inputs import check_writable
 
     check_writable(out, "mesh")
 
@@ -82,9 +80,9 @@ def make_mesh(
 ) -> None:
     """The work of ``raymvs mesh`` (also ``raymvs reconstruct --mesh``): CLOUD.ply -> MESH.ply,
     with a progress line and a one-line summary."""
+    from ..core.console import RichProgress
     from ..io.ply import read_ply, write_mesh_ply
     from ..mvs.mesh import MIN_POINTS, estimate_normals, poisson_mesh
-    from ._progress import RichProgress
 
     if not cloud.exists():
         raise RaymvsError(f"{cloud}: point cloud not found")
@@ -109,9 +107,7 @@ def make_mesh(
         cams = default_work
     centres = None
     if normals is None and cams is not None:
-        from .view import _camera_axes
-
-        centres = _camera_axes(cams)[0]
+        centres = camera_axes(cams)[0]
     with RichProgress() as progress:
         try:
             if normals is None:

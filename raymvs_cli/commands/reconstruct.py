@@ -11,10 +11,9 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from ..core.console import console
+from ..core.console import RichProgress, out
 from ..core.errors import RaymvsError
-from ._config import build_config, config_options, network_options
-from ._progress import RichProgress
+from ._config import build_config, command_line, config_options, network_options
 
 
 def default_work_dir(out_ply: Path) -> Path:
@@ -120,7 +119,7 @@ def command(
     Every run writes a contact sheet, WORK/report.png. With --executor ray the depth maps and
     the filtering run as one task per photo on a Ray cluster.
     """
-    from ..pipeline import reconstruct
+    from ..pipeline import Inputs, RunOptions, reconstruct
 
     if mvsnet_scene is not None and colmap_model is not None:
         raise click.UsageError("use either --mvsnet-scene or --colmap-model, not both")
@@ -150,25 +149,26 @@ def command(
         check_mesh_output(mesh_out, out_ply)  # before any work
     work_dir = work if work is not None else default_work_dir(out_ply)
 
+    inputs = Inputs(
+        images=images,
+        colmap_model=colmap_model,
+        mvsnet_scene=mvsnet_scene,
+        masks=masks_dir,
+        fps=2.0 if fps is None else fps,
+        max_frames=200 if max_frames is None else max_frames,
+    )
     with RichProgress() as progress:
-        summary = reconstruct(
-            images,
-            out_ply,
-            work_dir,
-            config,
+        options = RunOptions(
             weights=weights,
             device=device,
-            colmap_model=colmap_model,
-            mvsnet_scene=mvsnet_scene,
             overwrite=overwrite,
-            progress=progress,
-            masks_dir=masks_dir,
-            fps=2.0 if fps is None else fps,
-            max_frames=200 if max_frames is None else max_frames,
             executor=executor,
             ray_address=ray_address,
             cpus_per_task=cpus_per_task,
+            progress=progress,
+            identity={"command": command_line()},
         )
+        summary = reconstruct(inputs, out_ply, work_dir, config, options)
 
     table = Table(title="raymvs reconstruct", show_header=False)
     table.add_column("item", style="bold")
@@ -200,7 +200,9 @@ def command(
     table.add_row("work folder", summary.work_dir)
     if summary.report is not None:
         table.add_row("report", summary.report)
-    console.print(table)
+    if summary.identity.get("log"):
+        table.add_row("log", summary.identity["log"])
+    out.print(table)
     if mesh_out is not None:
         from .mesh import make_mesh
 

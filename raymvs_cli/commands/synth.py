@@ -7,8 +7,7 @@ from pathlib import Path
 
 import click
 
-from ..core.console import console
-from ._progress import RichProgress
+from ..core.console import RichProgress, console
 
 
 def _parse_size(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, int]:
@@ -106,7 +105,8 @@ def command(
     per-view lighting, GT depth maps, cameras, pair.txt and a GT point cloud. Scenes already
     complete in OUT are skipped (rerun to resume) unless --overwrite.
     """
-    from ..synthetic.generate import SynthConfig, generate_dataset
+    from ..synthetic.dataset import generate_dataset
+    from ..synthetic.generate import SynthConfig
 
     width, height = size
     cfg = SynthConfig(

@@ -246,7 +246,8 @@ def _checkpoint_model_config(path: Path):
 
 
 def _generate(root: Path, n: int, seed: int) -> None:
-    from ..synthetic.generate import SynthConfig, generate_dataset
+    from ..synthetic.dataset import generate_dataset
+    from ..synthetic.generate import SynthConfig
 
     with make_progress() as progress:
         task = progress.add_task("render scenes", total=n)

@@ -3,7 +3,6 @@ window. A PLY whose header declares faces (``raymvs mesh`` output) is drawn as a
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -12,6 +11,7 @@ import numpy as np
 
 from ..core.console import console, status
 from ..core.errors import RaymvsError
+from ..io.workdir import camera_axes
 
 
 def _parse_rgb(ctx, param, value: str) -> tuple[int, int, int]:
@@ -30,45 +30,15 @@ def _parse_rgb(ctx, param, value: str) -> tuple[int, int, int]:
 def _cameras(folder: Path) -> tuple[np.ndarray, np.ndarray]:
     """(M, 3) centres and (M, 3) world 'up' (-y) axes of the cameras in ``folder``: MVSNet cams
     (``*_cam.txt``) or a ``raymvs reconstruct`` work folder (``views.json``)."""
-    centres, ups, _ = _camera_axes(folder)
+    centres, ups, _ = camera_axes(folder)
     return centres, ups
-
-
-def _camera_axes(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`_cameras` plus the (M, 3) viewing directions (camera +z axes in the world)."""
-    from ..io.mvsnet import read_cam
-
-    if (folder / "views.json").is_file():
-        try:
-            views = json.loads((folder / "views.json").read_text())["views"]
-            matrices = [np.asarray(v["cam_from_world"], dtype=np.float64) for v in views]
-        except (ValueError, KeyError, TypeError) as exc:
-            raise RaymvsError(f"{folder / 'views.json'}: unreadable ({exc})") from None
-    else:
-        files = sorted(folder.glob("*_cam.txt"))
-        if not files:
-            raise RaymvsError(
-                f"{folder}: no MVSNet camera files (*_cam.txt) and no views.json of a work folder"
-            )
-        matrices = [read_cam(path).cam_from_world for path in files]
-    if not matrices:
-        raise RaymvsError(f"{folder}: no cameras")
-    centres, ups, forwards = [], [], []
-    for T in matrices:
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise RaymvsError(f"{folder}: a camera matrix is not a finite 4x4 matrix")
-        R, t = T[:3, :3], T[:3, 3]  # cam_from_world: rows of R are the camera axes in the world
-        centres.append(-R.T @ t)
-        ups.append(-R[1])  # image y points down: -y is the photo's up
-        forwards.append(R[2])
-    return np.array(centres), np.array(ups), np.array(forwards)
 
 
 def _mesh_cameras(ply: Path) -> Path | None:
     """The cameras folder a ``raymvs mesh`` output names in its header (None if it names none,
     or that folder is gone)."""
     from ..io.ply import read_ply_comments
-    from .mesh import CAMERAS_COMMENT
+    from ..io.workdir import CAMERAS_COMMENT
 
     for text in read_ply_comments(ply):
         if text.startswith(CAMERAS_COMMENT):
@@ -167,7 +137,8 @@ def command(
     A PLY with faces (from `raymvs mesh`) is drawn as a shaded surface with its vertex colours.
     """
     from ..io.ply import read_ply_mesh
-    from ..viz.render import auto_camera, render_mesh, render_points
+    from ..viz.camera import auto_camera
+    from ..viz.render import render_mesh, render_points
 
     cloud = read_ply_mesh(ply)
     if len(cloud["xyz"]) == 0:
@@ -190,7 +161,7 @@ def command(
     if cams is None and is_mesh:
         cams = _mesh_cameras(ply)
     if cams is not None:
-        centres, ups, forwards = _camera_axes(cams)
+        centres, ups, forwards = camera_axes(cams)
     camera = auto_camera(
         cloud["xyz"],
         width,

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
+from types import TracebackType
 from typing import TypeVar
 
 from rich.console import Console
@@ -17,12 +18,16 @@ from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
     Progress,
+    TaskID,
     TextColumn,
     TimeElapsedColumn,
     TimeRemainingColumn,
 )
 
 console = Console(stderr=True)
+"""Progress, log lines and errors: stderr."""
+out = Console()
+"""Results a command prints (its summary table): stdout."""
 T = TypeVar("T")
 _quiet = False
 
@@ -33,6 +38,7 @@ def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
     _quiet = quiet
     level = logging.WARNING if quiet else (logging.DEBUG if verbose else logging.INFO)
     handler = RichHandler(console=console, show_path=False, show_time=False, markup=False)
+    handler.setLevel(level)  # a run's log file may take DEBUG records from raymvs_cli loggers
     logging.basicConfig(level=level, handlers=[handler], format="%(message)s", force=True)
 
 
@@ -69,3 +75,28 @@ def status(message: str) -> Iterator[None]:
         return
     with console.status(message):
         yield
+
+
+class RichProgress:
+    """Context manager: one progress bar per task label (spinner-like while total is None)."""
+
+    def __init__(self) -> None:
+        self._progress = make_progress()
+        self._tasks: dict[str, TaskID] = {}
+
+    def __enter__(self) -> RichProgress:
+        self._progress.__enter__()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self._progress.__exit__(exc_type, exc, tb)
+
+    def __call__(self, task: str, done: int, total: int | None) -> None:
+        if task not in self._tasks:
+            self._tasks[task] = self._progress.add_task(task, total=total)
+        self._progress.update(self._tasks[task], completed=done, total=total)

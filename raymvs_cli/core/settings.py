@@ -13,7 +13,11 @@ commands turn into one-line usage errors. Nothing here is ever ``eval``-ed.
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import functools
+import inspect
+import textwrap
 import typing
 from collections.abc import Iterable
 from typing import Any
@@ -150,3 +154,35 @@ def _allows_tuple(hint: Any) -> bool:
     if typing.get_origin(hint) is tuple or hint is tuple:
         return True
     return any(_allows_tuple(a) for a in typing.get_args(hint) if a is not type(None))
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """``{field name: its docstring}`` of a dataclass whose fields are documented the way
+    raymvs documents them: a string literal right after each field (read from the source, as
+    Python keeps no such docstrings at run time). Fields without one map to ""."""
+    docs = {f.name: "" for f in dataclasses.fields(cls)}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError, SyntaxError):  # no source (a frozen app): no docstrings
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for node, after in zip(body, body[1:] + [None], strict=True):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)
+            ):
+                docs[node.target.id] = inspect.cleandoc(after.value.value)
+    return docs
+
+
+def type_text(annotation: Any) -> str:
+    """A field's type as users read it: ``int``, ``float | None``, ``tuple[int, ...]``."""
+    text = annotation if isinstance(annotation, str) else getattr(annotation, "__name__", "")
+    return str(text or annotation).replace("typing.", "")

@@ -6,14 +6,12 @@ Two settings decide how raymvs shares a machine with other work:
    lets a thread that finished its share of a parallel region spin for a while (300,000 turns
    by default) before it sleeps. Alone on the machine that saves a wake-up; beside another
    CPU-bound process it burns the core the other process (or the pool's own late thread) needs,
-   and every one of the depth stage's tens of thousands of small parallel regions waits for a
-   descheduled thread. Measured here (640x512, default preset, 2 threads, beside a second torch
-   program): 58x the time alone with the default spin, 2.0x with no spin at all
-   (``OMP_WAIT_POLICY=PASSIVE``, which costs ~10 % alone: every region starts with a
-   wake-up), 2.1x with a short spin of ``GOMP_SPINCOUNT=1000`` turns, which cost ~3 % alone (2.86
-   against 2.78 s; benchmarks/RESULTS.md, session 15). The runtime reads the setting once, when
-   it loads with torch, so :func:`short_spin` runs when ``raymvs_cli`` is imported - before
-   torch - unless the user chose a policy or a spin count (theirs win) or torch was loaded first.
+   and every one of the depth stage's many small parallel regions waits for a descheduled
+   thread. A short spin (``GOMP_SPINCOUNT=1000`` turns) keeps nearly all of the speed alone and
+   avoids the stall beside other work (figures: benchmarks/RESULTS.md, the entry "depth-stage
+   speed, steady under load, the GPU path"). The runtime reads the setting once, when it loads
+   with torch, so :func:`short_spin` runs before torch (``core.runtime.prepare_process``),
+   unless the user chose a policy or a spin count (theirs win) or torch was loaded first.
 2. The thread count: torch's default (the usable cores), ``OMP_NUM_THREADS`` when the user sets
    it, or ``--threads N`` (:func:`use_threads`), for torch, OpenCV and COLMAP alike.
 """

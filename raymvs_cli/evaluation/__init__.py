@@ -5,6 +5,7 @@
 - :mod:`.tanks`: precision / recall / F-score at tau in a crop volume (not the official numbers).
 - :mod:`.align`: Umeyama similarity from estimated to GT camera centres.
 - :mod:`.depth_eval`: depth maps of a folder against a scene's GT depth, accuracy curves.
+- :mod:`.metrics`: depth-map accuracy shares and their tables.
 """
 
 from .align import align_cams, apply_similarity, umeyama

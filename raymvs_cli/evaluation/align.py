@@ -4,6 +4,12 @@ SfM reconstructs up to an unknown similarity; to score its fused cloud against G
 coordinates, estimate ``x_gt = s R x_est + t`` from corresponding camera centres (Umeyama,
 "Least-squares estimation of transformation parameters between two point patterns", PAMI 1991)
 and apply it to the cloud.
+
+The centres fix the frame only as well as SfM placed them: an error every camera shares (a
+principal point held at the image centre tilts them all alike) rotates the whole cloud, which
+the centres do not see. :func:`raymvs_cli.evaluation.icp.align_to_gt` refines this similarity
+by scaled ICP of the cloud against the GT cloud; ``raymvs evaluate cloud --align-cams`` and
+``benchmarks/bench_quality.py`` do so by default.
 """
 
 from __future__ import annotations

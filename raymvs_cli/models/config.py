@@ -3,15 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 from ..core.settings import Settings
 
 RAY_MODELS = ("lstm", "transformer", "avgpool", "maxpool")
 DEPTH_SPACINGS = ("depth", "inverse")
-RETIRED_OPTIONS = {"uncertainty_widening": 0.0}
-"""Options that older weights files still carry, each with the value that made it a no-op: a
-saved config holding that value loads (the key is dropped), any other value is an error."""
 
 
 @dataclass(frozen=True)
@@ -111,12 +107,3 @@ class ModelConfig(Settings):
     def ncc_channels(self) -> int:
         """Point-feature channels of the NCC feature (0 without it)."""
         return len(self.ncc_scales) if self.use_ncc_feature else 0
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """A saved config; retired options at their no-op value are dropped."""
-        data = dict(data)
-        for key, inert in RETIRED_OPTIONS.items():
-            if key in data and data.pop(key) != inert:
-                raise ValueError(f"model option {key} was removed (only {inert} is supported)")
-        return super().from_dict(data)

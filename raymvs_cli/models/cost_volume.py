@@ -22,6 +22,35 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..core.geometry import homography_warp
+from .extensions.deep_level import DeepLevel, conv3d_bn_relu
+
+QUARTER = 4
+"""The coarse stage works at 1/4 of the image resolution."""
+
+
+def quarter_intrinsics(K: torch.Tensor) -> torch.Tensor:
+    """K (..., 3, 3) of the full image -> K of the 1/4 feature map (pixel i <-> full pixel 4i)."""
+    S = torch.diag(K.new_tensor([1.0 / QUARTER, 1.0 / QUARTER, 1.0]))
+    return S @ K
+
+
+def sample_map(maps: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Bilinear lookup of 1/4-res maps (B, C, h, w) at full-res pixels uv (B, R, 2) -> (B, C, R).
+
+    Border padding: full-res pixels beyond the last coarse centre take the edge value.
+    """
+    B, C, h, w = maps.shape
+    x = uv[..., 0] / QUARTER
+    y = uv[..., 1] / QUARTER
+    grid = torch.stack([2 * x / max(w - 1, 1) - 1, 2 * y / max(h - 1, 1) - 1], -1)
+    out = F.grid_sample(
+        maps,
+        grid.unsqueeze(1).to(maps.dtype),
+        mode="bilinear",
+        padding_mode="border",
+        align_corners=True,
+    )
+    return out.squeeze(2)
 
 
 def depth_hypotheses(
@@ -61,8 +90,9 @@ def hypothesis_interval(
 
 PLANES_PER_CHUNK = 4
 """Depth planes of a 160x128 volume computed at a time on the CPU (scaled by the volume's size):
-the warps of all sources of 4 planes (21 MB with 4 sources of 16 channels) were the fastest
-(session 25: 0.40 s for 96 planes against 0.60 s at 16)."""
+the warps of all sources of 4 planes (21 MB with 4 sources of 16 channels) stay in the CPU's
+cache, which is faster than larger chunks (benchmarks/RESULTS.md, the entry "a cheaper cost
+volume and folded batch norms")."""
 
 
 class CostVolume(nn.Module):
@@ -126,36 +156,6 @@ class CostVolume(nn.Module):
         out.div_(count).addcmul_(mean, mean, value=-1.0).clamp_(min=0.0)
 
 
-def conv3d_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv3d(cin, cout, 3, stride=stride, padding=1, bias=False),
-        nn.BatchNorm3d(cout),
-        nn.ReLU(inplace=True),
-    )
-
-
-class DeepLevel(nn.Module):
-    """One more U-Net level below the deepest one: down (strided), one convolution, and back up
-    to the level's size, added to it as a residual, x + up(conv(down(x))). The residual's last
-    batch norm starts at zero scale, so that a network grown by this level computes exactly
-    what it computed before (weights trained without it carry over) and learns from there.
-    Any size: odd sizes halve up and are cropped back."""
-
-    def __init__(self, channels: int):
-        super().__init__()
-        c = channels
-        self.down = conv3d_bn_relu(c, 2 * c, stride=2)
-        self.conv = conv3d_bn_relu(2 * c, 2 * c)
-        self.up = nn.ConvTranspose3d(2 * c, c, 3, stride=2, padding=1, output_padding=1, bias=False)
-        self.up_bn = nn.BatchNorm3d(c)
-        nn.init.zeros_(self.up_bn.weight)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        D, h, w = x.shape[-3:]
-        y = self.up(self.conv(self.down(x)))[..., :D, :h, :w]
-        return self.up_bn(y)
-
-
 def deconv3d_bn_relu(cin: int, cout: int) -> nn.Sequential:
     return nn.Sequential(
         nn.ConvTranspose3d(cin, cout, 3, stride=2, padding=1, output_padding=1, bias=False),
@@ -175,7 +175,8 @@ class UNet3D(nn.Module):
     """
 
     RENAMED = {"deconv0.": "out_conv."}
-    """Parameter names of older weights files -> today's (loaded transparently)."""
+    """Other names of these parameters that weights files may carry (weights_recipe/campaign's
+starting weights do) -> the names here; loaded transparently."""
 
     def __init__(self, in_channels: int = 16, channels: int = 8, levels: int = 2):
         super().__init__()

@@ -34,46 +34,61 @@ import torch.nn.functional as F
 from ..core.geometry import fetch_point_features, pixel_grid
 from .config import DEPTH_SPACINGS, ModelConfig
 from .cost_volume import (
+    QUARTER,
     CostVolume,
     UNet3D,
     depth_hypotheses,
     depth_to_index,
     hypothesis_interval,
+    quarter_intrinsics,
     regress_depth,
+    sample_map,
 )
 from .epipolar_transformer import EpipolarTransformer, view_summary
-from .extensions.photo_search import PhotoGate, mask_flat, ncc_profile_rays, profile_summary
-from .extensions.ray_ncc import at_scale, grey_images, pooled_grey, ray_ncc
+from .extensions.photo_search import PhotoGate, blend_photo, photo_summary
+from .extensions.ray_ncc import grey_images, ncc_point_features, pooled_grey
 from .feature_unet import FeatureUNet
 from .ray_field import RayField, normalized_positions, sdf_zero_crossing
 
 PAD_MULTIPLE = 16
-QUARTER = 4
 
 
-def quarter_intrinsics(K: torch.Tensor) -> torch.Tensor:
-    """K (..., 3, 3) of the full image -> K of the 1/4 feature map (pixel i <-> full pixel 4i)."""
-    S = torch.diag(K.new_tensor([1.0 / QUARTER, 1.0 / QUARTER, 1.0]))
-    return S @ K
+@dataclasses.dataclass(frozen=True)
+class RayViews:
+    """What the ray stage reads of the V views (reference first) of B batches.
 
-
-def sample_map(maps: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """Bilinear lookup of 1/4-res maps (B, C, h, w) at full-res pixels uv (B, R, 2) -> (B, C, R).
-
-    Border padding: full-res pixels beyond the last coarse centre take the edge value.
+    Attributes:
+        full: (B, V, C, H, W) full-resolution features F^I.
+        K, cam_from_world: (B, V, 3, 3) in pixels of the images, (B, V, 4, 4).
+        depth_min, depth_max: (B,) the reference's depth range.
+        grey: (B, V, 1, H, W) grey images ("grey" of :meth:`RayMVSNet.extract_features`),
+            needed with ``use_ncc_feature`` and ``photo_search``.
+        grey_pooled: the coarser grey images of ``ncc_scales`` by scale (the "grey/s" of
+            ``extract_features``); a scale not given is pooled by the ray stage.
     """
-    B, C, h, w = maps.shape
-    x = uv[..., 0] / QUARTER
-    y = uv[..., 1] / QUARTER
-    grid = torch.stack([2 * x / max(w - 1, 1) - 1, 2 * y / max(h - 1, 1) - 1], -1)
-    out = F.grid_sample(
-        maps,
-        grid.unsqueeze(1).to(maps.dtype),
-        mode="bilinear",
-        padding_mode="border",
-        align_corners=True,
-    )
-    return out.squeeze(2)
+
+    full: torch.Tensor
+    K: torch.Tensor
+    cam_from_world: torch.Tensor
+    depth_min: torch.Tensor
+    depth_max: torch.Tensor
+    grey: torch.Tensor | None = None
+    grey_pooled: dict[int, torch.Tensor] | None = None
+
+    @classmethod
+    def of_features(
+        cls,
+        feats: dict[str, torch.Tensor],
+        K: torch.Tensor,
+        cam_from_world: torch.Tensor,
+        depth_min: torch.Tensor,
+        depth_max: torch.Tensor,
+    ) -> RayViews:
+        """The views of :meth:`RayMVSNet.extract_features`' output ``feats`` and cameras."""
+        grey_pooled = {int(k[5:]): v for k, v in feats.items() if k.startswith("grey/")}
+        return cls(
+            feats["full"], K, cam_from_world, depth_min, depth_max, feats.get("grey"), grey_pooled
+        )
 
 
 class RayMVSNet(nn.Module):
@@ -110,84 +125,6 @@ class RayMVSNet(nn.Module):
         )
         self.photo_gate = PhotoGate(cfg.lstm_hidden, cfg.mlp_hidden) if cfg.photo_search else None
 
-    def load_without_ncc(self, state: dict[str, torch.Tensor]) -> None:
-        """Load the weights of a model without ``use_ncc_feature`` into this one (which has
-        it): see :meth:`load_grown`."""
-        if not self.config.use_ncc_feature:
-            raise ValueError("load_without_ncc: this model has no NCC feature")
-        self.load_grown(state, ncc_from=0)
-
-    def load_grown(
-        self, state: dict[str, torch.Tensor], new: tuple[str, ...] = (), ncc_from: int = 0
-    ) -> None:
-        """Load the weights of a smaller model into this one, so that this model then computes
-        exactly what the other did and training starts from there: the parameters named in
-        ``new`` keep their initial values (:meth:`load_with_new_parts`), and where ``state``
-        had ``ncc_from`` NCC channels and this model has more (``ModelConfig.ncc_scales``), the
-        layers reading point features get zero columns for the new ones."""
-        m = self.config.ncc_channels - ncc_from
-        if m < 0:
-            raise ValueError(
-                f"load_grown: the weights have {ncc_from} NCC channels, this model fewer"
-            )
-        grown = dict(state)
-        own = self.state_dict()
-        for key, value in state.items():
-            target = own.get(key)
-            if target is None or target.shape == value.shape:
-                continue
-            if value.dim() != 2 or target.shape != (value.shape[0], value.shape[1] + m):
-                raise ValueError(f"load_grown: {key} {tuple(value.shape)} does not fit")
-            # the NCC channels are the last point features; MLP_s reads [c_K, F_k, x_k]
-            at = value.shape[1] - 1 if key == "ray_field.mlp_s.0.weight" else value.shape[1]
-            zero = value.new_zeros(value.shape[0], m)
-            grown[key] = torch.cat([value[:, :at], zero, value[:, at:]], 1)
-        self.load_with_new_parts(grown, new)
-
-    def without_ncc_scales(self, scales: tuple[int, ...]) -> RayMVSNet:
-        """A copy of this model without the NCC point-feature channels of ``scales`` (the
-        inverse of :meth:`load_grown`): the layers that read point features lose those
-        channels' input columns, so the copy computes what this model computes with those
-        channels' weights set to zero. For a channel training left unused (weights near zero)
-        the same depths, without its cost."""
-        cfg = self.config
-        drop = [i for i, s in enumerate(cfg.ncc_scales) if s in scales]
-        if not cfg.use_ncc_feature or len(drop) != len(set(scales)):
-            raise ValueError(f"without_ncc_scales: {scales} not among {cfg.ncc_scales}")
-        kept = tuple(s for s in cfg.ncc_scales if s not in scales)
-        config = dataclasses.replace(cfg, ncc_scales=kept or (1,), use_ncc_feature=bool(kept))
-        pruned = RayMVSNet(config)
-        own = pruned.state_dict()
-        first = self.point_features - cfg.ncc_channels  # the NCC channels are the last ones
-        state = {}
-        for key, value in self.state_dict().items():
-            if own[key].shape != value.shape:  # reads point features: [F_p] or [c_K, F_p, x_k]
-                at = first + (cfg.lstm_hidden if key == "ray_field.mlp_s.0.weight" else 0)
-                cols = [c for c in range(value.shape[1]) if c - at not in drop]
-                value = value[:, cols]
-            state[key] = value.clone()
-        pruned.load_state_dict(state)
-        return pruned.train(self.training)
-
-    def load_without_photo_gate(self, state: dict[str, torch.Tensor]) -> None:
-        """Load the weights of a model without ``photo_search`` into this one (which has it):
-        everything but the new gate, which keeps its initial weights."""
-        self.load_with_new_parts(state, ("photo_gate.",))
-
-    def load_with_new_parts(self, state: dict[str, torch.Tensor], new: tuple[str, ...]) -> None:
-        """Load the weights of a smaller model into this one: every tensor of ``state`` must
-        fit, and the parameters this model has beyond them (names starting with one of ``new``,
-        e.g. the gate or the 3D U-Net's deeper level) keep their initial values."""
-        try:
-            missing, unexpected = self.load_state_dict(state, strict=False)
-        except RuntimeError as exc:  # a tensor of another shape
-            raise ValueError(
-                f"load_with_new_parts: {str(exc).splitlines()[-1].strip()} (does not fit)"
-            ) from None
-        bad = unexpected or [k for k in missing if not k.startswith(new)]
-        if bad:
-            raise ValueError(f"load_with_new_parts: {bad[0]} does not fit")
-
     @staticmethod
     def _geometry(x: torch.Tensor):
         """Context for geometric computations (plane-sweep warps and variance, ray points and
@@ -211,11 +148,6 @@ class RayMVSNet(nn.Module):
             if scale > 1:  # pooled once here, not for every chunk of rays
                 feats[f"grey/{scale}"] = pooled_grey(feats["grey"], scale)
         return feats
-
-    @staticmethod
-    def pooled_greys(feats: dict[str, torch.Tensor]) -> dict[int, torch.Tensor]:
-        """The "grey/s" images of :meth:`extract_features`' output, by scale s."""
-        return {int(k[5:]): v for k, v in feats.items() if k.startswith("grey/")}
 
     def spacing(self, depth_spacing: str | None = None) -> str:
         """The depth planes' spacing: ``depth_spacing`` ("depth" or "inverse", an inference-time
@@ -269,18 +201,12 @@ class RayMVSNet(nn.Module):
 
     def ray_stage(
         self,
-        full: torch.Tensor,
-        K: torch.Tensor,
-        cam_from_world: torch.Tensor,
+        views: RayViews,
         coarse: dict[str, torch.Tensor],
-        depth_min: torch.Tensor,
-        depth_max: torch.Tensor,
         uv: torch.Tensor,
         coarse_noise: float = 0.0,
         center: torch.Tensor | None = None,
         depth_spacing: str | None = None,
-        grey: torch.Tensor | None = None,
-        grey_pooled: dict[int, torch.Tensor] | None = None,
         photo: dict[str, torch.Tensor] | None = None,
         keep_ray_feature: bool = False,
         use_photo: bool = True,
@@ -288,23 +214,17 @@ class RayMVSNet(nn.Module):
         """Ray-based 1D implicit field for the reference rays through pixels ``uv``.
 
         Args:
-            full: (B, V, C, H, W) full-resolution features F^I.
-            K, cam_from_world: (B, V, 3, 3), (B, V, 4, 4).
+            views: the views' features and cameras (:class:`RayViews`).
             coarse: output of :meth:`coarse_stage`.
-            depth_min, depth_max: (B,).
             uv: (B, R, 2) reference pixel coordinates of the rays.
             coarse_noise: std of Gaussian noise added to the coarse depth, in coarse intervals.
             center: optional (B, R) sampling centres replacing the coarse depth where finite
                 (training curriculum: centres near the GT depth, so the ray stage learns while
                 the coarse stage is still poor).
             depth_spacing: the spacing ``coarse`` was computed with (see :meth:`spacing`).
-            grey: (B, V, 1, H, W) grey images ("grey" of :meth:`extract_features`), needed with
-                ``use_ncc_feature`` and ``photo_search``.
-            grey_pooled: the coarser grey images of ``ncc_scales`` by scale (see
-                :meth:`pooled_greys`); a scale not given is pooled here.
             photo: with ``photo_search``, optionally the search's summary of these rays
-                (:func:`~raymvs_cli.models.extensions.photo_search.profile_summary` of the dense profile,
-                as inference computes it for all pixels at once); None: computed here.
+                (``extensions.photo_search.profile_summary`` of the dense profile, as inference
+                computes it for all pixels at once); None: computed here.
             keep_ray_feature: also return "ray_feature", c_K (B, R, C), for inference that
                 fills in pixels between rays (models/sparse_rays.py).
             use_photo: False: stop at the ray field (step 5), as weights without the photo
@@ -316,6 +236,8 @@ class RayMVSNet(nn.Module):
         own depth), "depth_photo", "photo_score" and "photo_gate".
         """
         cfg = self.config
+        full, K, cam_from_world = views.full, views.K, views.cam_from_world
+        depth_min, depth_max, grey = views.depth_min, views.depth_max, views.grey
         B, V, C, H, W = full.shape
         R = uv.shape[1]
         Ks = cfg.num_samples
@@ -369,11 +291,9 @@ class RayMVSNet(nn.Module):
             if grey is None:
                 raise ValueError("use_ncc_feature: ray_stage needs the grey images")
             with self._geometry(full):
-                for scale in cfg.ncc_scales:
-                    pooled = (grey_pooled or {}).get(scale)
-                    g_s, K_s, uv_s = at_scale(grey, K, uv, scale, pooled)
-                    ncc = ray_ncc(g_s, K_s, cam_from_world, uv_s, depths, cfg.ncc_radius)
-                    parts.append(ncc.reshape(1, -1))  # (1, N), points ordered (B, K, R)
+                parts += ncc_point_features(
+                    cfg, grey, views.grey_pooled, K, cam_from_world, uv, depths
+                )
         point_feat = torch.cat([p.to(parts[0].dtype) for p in parts], 0)  # (F, N)
         point_feat = point_feat.unflatten(1, (B, Ks, R)).transpose(1, 2).reshape(-1, Ks, B * R)
 
@@ -407,84 +327,13 @@ class RayMVSNet(nn.Module):
                 if grey is None:
                     raise ValueError("photo_search: ray_stage needs the grey images")
                 with self._geometry(full):
-                    photo = self.photo_summary(
-                        grey, K, cam_from_world, coarse, depth_min, depth_max, uv, spacing
+                    photo = photo_summary(
+                        cfg, grey, K, cam_from_world, coarse, depth_min, depth_max, uv, spacing
                     )
-            self._blend_photo(out, field["ray_feature"], photo, d_coarse, interval)
+            blend_photo(self.photo_gate, cfg, out, field["ray_feature"], photo, d_coarse, interval)
         if keep_ray_feature:
             out["ray_feature"] = field["ray_feature"].reshape(-1, B, R).permute(1, 2, 0)
         return out
-
-    def photo_summary(
-        self,
-        grey: torch.Tensor,
-        K: torch.Tensor,
-        cam_from_world: torch.Tensor,
-        coarse: dict[str, torch.Tensor],
-        depth_min: torch.Tensor,
-        depth_max: torch.Tensor,
-        uv: torch.Tensor,
-        depth_spacing: str | None = None,
-    ) -> dict[str, torch.Tensor]:
-        """The NCC search's summary (models/photo_search.py, steps 1-2) for the rays through
-        ``uv`` (B, R, 2): its windows follow the upsampled coarse depth map."""
-        cfg = self.config
-        scores, std_r = ncc_profile_rays(
-            grey,
-            K,
-            cam_from_world,
-            uv,
-            self.photo_windows(coarse, depth_min, depth_max, depth_spacing),
-            cfg.photo_samples,
-            cfg.photo_radius,
-            cfg.photo_top,
-            cfg.photo_min_std,
-        )
-        return profile_summary(mask_flat(scores, std_r, cfg.photo_min_std), std_r)
-
-    def photo_windows(
-        self,
-        coarse: dict[str, torch.Tensor],
-        depth_min: torch.Tensor,
-        depth_max: torch.Tensor,
-        depth_spacing: str | None = None,
-    ):
-        """The search's windows: a function of pixels (B, N, 2) -> their centre depth, the
-        upsampled coarse depth, and the span of the search there, ``photo_half_range`` coarse
-        intervals, each (B, N)."""
-        D = coarse["hypotheses"].shape[1]
-        spacing = self.spacing(depth_spacing)
-        depth_map = coarse["depth"].detach().float().unsqueeze(1)
-        half = self.config.photo_half_range
-
-        def window_depth(pix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            d = sample_map(depth_map, pix)[:, 0]
-            return d, half * hypothesis_interval(d, depth_min, depth_max, D, spacing)
-
-        return window_depth
-
-    def _blend_photo(
-        self,
-        out: dict[str, torch.Tensor],
-        ray_feature: torch.Tensor,
-        photo: dict[str, torch.Tensor],
-        d_coarse: torch.Tensor,
-        interval: torch.Tensor,
-    ) -> None:
-        """Step 6: depth = d_field + g (d_photo - d_field), g from :class:`PhotoGate`."""
-        B, R = d_coarse.shape
-        span = self.config.photo_half_range * interval
-        d_field = out["depth"]
-        d_photo = d_coarse + photo["t"].to(d_coarse.dtype) * span
-        gap = ((d_photo - d_field) / span.clamp(min=1e-12)).clamp(-2, 2)
-        summary = torch.cat([photo["features"].float(), gap.unsqueeze(1).float()], 1)
-        g = self.photo_gate(ray_feature, summary.permute(1, 0, 2).reshape(summary.shape[1], -1))
-        g = g.reshape(B, R) * (photo["score"] > -1).to(g.dtype)  # nothing seen: the field
-        out["depth_field"] = d_field
-        out["depth_photo"] = d_photo
-        out["photo_score"] = photo["score"]
-        out["photo_gate"] = g
-        out["depth"] = d_field + g * (d_photo - d_field)
 
     def _fetch_ray_features(
         self,
@@ -581,19 +430,8 @@ class RayMVSNet(nn.Module):
             uv = pixel_grid(H, W, images.device, K.dtype).reshape(1, H * W, 2).expand(B, -1, -1)
         else:
             uv = torch.stack([rays % W, torch.div(rays, W, rounding_mode="floor")], -1).to(K.dtype)
-        ray_out = self.ray_stage(
-            feats["full"],
-            K,
-            cam_from_world,
-            coarse,
-            depth_min,
-            depth_max,
-            uv,
-            coarse_noise,
-            depth_spacing=spacing,
-            grey=feats.get("grey"),
-            grey_pooled=self.pooled_greys(feats),
-        )
+        views = RayViews.of_features(feats, K, cam_from_world, depth_min, depth_max)
+        ray_out = self.ray_stage(views, coarse, uv, coarse_noise, depth_spacing=spacing)
         ray_out["coarse_depth_full"] = ray_out.pop("coarse_depth")
         ray_out["coarse_confidence_full"] = ray_out.pop("coarse_confidence")
         if rays is None:

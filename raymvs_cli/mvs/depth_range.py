@@ -12,18 +12,14 @@ Rule (scale-free: only ratios and percentiles of the view's own depths are used)
    Background points (sky, far walls) that survive the percentiles cannot stretch the range
    beyond the bulk of the scene; the floor ``r`` keeps a tight cluster of points on one
    surface from cutting the rest of the scene off.
-4. Optional minimum width (``min_ratio``, default off): a range narrower than
-   ``depth_max / depth_min = min_ratio`` is widened to it, geometrically about its centre.
-5. Padding: the far end moves out by ``max(padding (hi - lo), 0.02 m)``, the near end by
+4. Padding: the far end moves out by ``max(padding (hi - lo), 0.02 m)``, the near end by
    ``max(near_padding (hi - lo), 0.02 m)`` (0.1 both by default); ``lo`` never drops below
    ``lo / 2`` (depths stay positive). With fewer sparse points (e.g. SfM without guided
-   matching, ``guided_matching=none``) both percentiles move inwards: ``padding=0.3,
-   near_padding=0.4`` then keeps the views' geometry inside (benchmarks/RESULTS.md, session 17).
+   matching, ``guided_matching=false``) both percentiles move inwards: ``padding=0.3,
+   near_padding=0.4`` then keeps the views' geometry inside.
 
-Measured on held-out 49-view synthetic scenes from SfM (benchmarks/RESULTS.md, session 4): the
-previous rule (no near end from projected points, no floor) left 26.5 % of the GT geometry in
-the evaluation box outside the views' ranges on seed 102 (32 of 49 views lost > 5 %) and 3.3 %
-on seed 103 (10 views); this rule leaves 0.2 % and 0.4 % (one view loses 5.3 %).
+Steps 2 and 3 keep the GT geometry of held-out 49-view synthetic scenes inside the views' ranges
+(0.2-0.4 % of it outside; benchmarks/RESULTS.md has the measurement).
 
 Fallback when a view observes fewer than ``min_points`` points: the same rule on all sparse
 points that project into the image in front of the camera, then on all points in front of the
@@ -75,9 +71,6 @@ def robust_depth_range(
     w = max(config.clamp_mads * s, np.log(config.min_clamp_ratio))
     lo = max(lo, m * np.exp(-w))
     hi = min(hi, m * np.exp(w))
-    if hi < config.min_ratio * lo:
-        grow = np.sqrt(config.min_ratio * lo / hi)
-        lo, hi = lo / grow, hi * grow
     floor = config.min_relative_padding * m
     near = max(config.near_padding * (hi - lo), floor)
     far = max(config.padding * (hi - lo), floor)

@@ -18,7 +18,7 @@ import torch.nn as nn
 
 from ..models.cost_volume import CostVolume, hypothesis_interval
 from ..models.raymvsnet import RayMVSNet
-from ..native import kernels as native
+from . import native_cost_volume as native
 from .feature_cache import FeatureCache
 from .ncc_refine import INTERVAL_PLANES, NCC_FROM, NccOptions, ncc_refine
 from .sparse_rays import predict_full_image

@@ -27,74 +27,15 @@ holds: a function of (images, cameras, depth), like the depth stage itself.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import torch
 
+from ..config import INTERVAL_PLANES, NCC_FROM, NccOptions  # noqa: F401 (the search's parameters)
 from ..models.extensions.photo_search import (
     ncc_profile_dense,
     parabola_peak,
     source_rays,
 )
 from ..models.extensions.ray_ncc import grey_images
-
-NCC_FROM = ("network", "field")
-"""Where the depth stage's NCC refinement starts (``raymvs_cli.mvs.inference.predict_depth``'s
-``ncc_from``): the network's final depth, or its ray field's depth (before the photo gate)."""
-
-INTERVAL_PLANES = 48
-"""The depth stage's refinement measures its ranges (``NccOptions.half_range``, ``min_range``) in
-intervals of this many planes over the view's depth range, spaced as the network's coarse planes:
-the planes of the weights its defaults were tuned with. With weights or settings of more planes
-the search then reaches as far in depth as before."""
-
-
-@dataclass(frozen=True)
-class NccOptions:
-    """Parameters of :func:`ncc_refine` (see the module docstring)."""
-
-    half_range: float = 6.0
-    """Search depth d +- half_range coarse intervals (with ``range_px``: at most so many)."""
-    samples: int = 33
-    """Depths tried per pixel (odd: the network's depth is one of them); 33 over +-32 px is a
-    step of 2 px in the most sensitive source."""
-    radius: int = 3
-    """NCC window radius in pixels (7x7 at 3)."""
-    top: int = 2
-    """Mean of this many best-scoring sources per depth (occlusions lose the others)."""
-    min_score: float = 0.1
-    """A peak scoring lower keeps the network's depth."""
-    min_std: float = 0.01
-    """Reference windows flatter than this (grey levels in [0, 1]) keep the network's depth."""
-    range_px: float = 32.0
-    """When > 0, each pixel searches +- this many pixels of epipolar shift in its most sensitive
-    source: its half-range, in coarse intervals, is ``range_px`` over the pixels one interval
-    moves the projection there, clamped to [``min_range``, ``half_range``]; 0: a fixed
-    +- ``half_range`` intervals everywhere."""
-    min_range: float = 2.0
-    """Smallest half-range (coarse intervals) with ``range_px``: the network's own error is in
-    intervals, so at high resolution (many pixels per interval) the search still covers it."""
-
-    def __post_init__(self) -> None:
-        if self.samples < 3 or self.samples % 2 == 0:
-            raise ValueError(f"NccOptions.samples must be odd and >= 3, got {self.samples}")
-        if not self.half_range > 0:
-            raise ValueError(f"NccOptions.half_range must be positive, got {self.half_range}")
-        if self.radius < 1:
-            raise ValueError(f"NccOptions.radius must be >= 1, got {self.radius}")
-        if self.top < 1:
-            raise ValueError(f"NccOptions.top must be >= 1, got {self.top}")
-        if self.range_px < 0:
-            raise ValueError(f"NccOptions.range_px must be >= 0, got {self.range_px}")
-        if self.range_px > 0 and not 0 < self.min_range <= self.half_range:
-            raise ValueError(
-                f"NccOptions.min_range must be in (0, half_range], got {self.min_range}"
-            )
-        if not -1.0 <= self.min_score < 1.0:
-            raise ValueError(f"NccOptions.min_score must be in [-1, 1), got {self.min_score}")
-
-    def to_dict(self) -> dict[str, float | int]:
-        return asdict(self)
 
 
 def ncc_refine(

@@ -26,9 +26,15 @@ import torch
 import torch.nn.functional as F
 
 from ..core.geometry import pixel_grid
-from ..models.cost_volume import hypothesis_interval
-from ..models.extensions.photo_search import mask_flat, ncc_profile_dense, profile_summary
-from ..models.raymvsnet import RayMVSNet, ray_maps, sample_map
+from ..models.cost_volume import hypothesis_interval, sample_map
+from ..models.extensions.photo_search import (
+    blend_photo,
+    mask_flat,
+    ncc_profile_dense,
+    photo_windows,
+    profile_summary,
+)
+from ..models.raymvsnet import RayMVSNet, RayViews, ray_maps
 from .feature_cache import FeatureCache, extract_per_view
 
 
@@ -106,6 +112,7 @@ def predict_full_image(
             None if todo is None else gate,
         )  # fmt: skip
     fill_gate = use_photo and ray_stride > 1
+    views = RayViews.of_features(feats, K, cam_from_world, depth_min, depth_max)
     chunks: dict[str, list[torch.Tensor]] = {}
     for s in range(0, uv_all.shape[1], ray_chunk):
         part_photo = None
@@ -114,16 +121,10 @@ def predict_full_image(
             rows = todo[at] if todo is not None else torch.arange(H * W)[at]
             part_photo = {k: v[..., rows.to(v.device)] for k, v in photo.items()}
         part = model.ray_stage(
-            feats["full"],
-            K,
-            cam_from_world,
+            views,
             coarse,
-            depth_min,
-            depth_max,
             uv_all[:, s : s + ray_chunk],
             depth_spacing=spacing,
-            grey=feats.get("grey"),
-            grey_pooled=RayMVSNet.pooled_greys(feats),
             photo=part_photo,
             keep_ray_feature=fill_gate,
             use_photo=use_photo,
@@ -161,15 +162,15 @@ def pixel_photo_summary(
     W: int,
     wanted: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """``model.photo_summary`` of every pixel of the H x W image, from whole-image warps of the
-    padded images grey (B, V, 1, Hp, Wp) (:func:`ncc_profile_dense`): "t", "score" (B, H*W),
+    """``photo_search.photo_summary`` of every pixel of the H x W image, from whole-image warps
+    of the padded images grey (B, V, 1, Hp, Wp) (:func:`ncc_profile_dense`): "t", "score" (B, H*W),
     "features" (B, F, H*W) in row-major order; ``wanted`` (H*W,) bool: only these pixels are
     searched (the others score -1)."""
     cfg = model.config
     B, _, _, Hp, Wp = grey.shape
     dev = grey.device
     uv = pixel_grid(Hp, Wp, dev, torch.float32).reshape(1, Hp * Wp, 2).expand(B, -1, -1)
-    d, span = model.photo_windows(coarse, depth_min, depth_max, spacing)(uv)  # (B, Hp*Wp)
+    d, span = photo_windows(model.config, coarse, depth_min, depth_max, spacing)(uv)  # (B, Hp*Wp)
     pixels = torch.arange(H * W, device=dev)
     at = (pixels // W) * Wp + pixels % W  # the padded image's flat index of each pixel
     valid = torch.ones(Hp * Wp, dtype=torch.bool, device=dev)
@@ -228,7 +229,9 @@ def gate_filled_pixels(
     c_k = up[:, 1:, fill] / up[:, :1, fill]  # (B, C, M)
     d_field = res["depth_field"][:, fill].float()
     part = {"depth": d_field}
-    model._blend_photo(
+    blend_photo(
+        model.photo_gate,
+        model.config,
         part,
         c_k.permute(1, 0, 2).reshape(C, -1),
         {k: v[..., fill] for k, v in photo.items()},

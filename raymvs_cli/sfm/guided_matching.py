@@ -26,13 +26,34 @@ candidates (73 ms on one thread), with the same acceptance rules. Steps of
    nearest candidate's (no second candidate: accepted); the same from image 2's side; with
    ``cross_check``, only the pairs that are each other's choice.
 
-Pure numpy: keypoints, descriptors and a geometry in, index pairs out (``sfm.py`` reads and
-writes COLMAP's database).
+Steps 1-3 are pure numpy: keypoints, descriptors and a geometry in, index pairs out. On COLMAP's
+database (a native stage: :mod:`raymvs_cli.sfm.native` runs it in a child process):
+
+- :func:`rematch_guided`: the verified pairs (all, or the named ones) matched again under their
+  verified geometry; COLMAP's default matching and verification tolerances;
+- :func:`guided_pairs`: the pairs worth it after a first model left images out (verified pairs
+  that involve such an image: guidance starts from a verified geometry, so other pairs would
+  come out as they are), re-matched by :func:`rematch_unregistered`.
 """
 
 from __future__ import annotations
 
+import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
+from typing import TYPE_CHECKING
+
 import numpy as np
+import pycolmap
+
+from ..core.progress import ProgressFn, no_progress
+from ..core.threads import colmap_threads
+from .colmap import open_database
+
+if TYPE_CHECKING:
+    from ..config import SfMConfig
+
+log = logging.getLogger(__name__)
 
 _EPIPOLE_AT_INFINITY = 1e-12  # |w| / |(x, y)| of the epipole below this: parallel epipolar lines
 _BAND_MARGIN = 1.0  # px added to band searches: F is rank 2 only to rounding
@@ -248,3 +269,117 @@ def guided_matches(
         mutual = ok21[cols] & (best21[cols] == rows)
         rows, cols = rows[mutual], cols[mutual]
     return np.stack([rows, cols], axis=1).astype(np.int64)
+
+
+# ---- on COLMAP's database ------------------------------------------------------------------
+_F_CONFIGS = ("CALIBRATED", "UNCALIBRATED")  # geometries guided by F; by H:
+_H_CONFIGS = ("PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC")
+
+
+def rematch_guided(
+    database: str | os.PathLike,
+    pairs: list[tuple[str, str]] | None,
+    config: SfMConfig,
+    progress: ProgressFn = no_progress,
+) -> int:
+    """Guided matching (:func:`guided_matches`) of the verified pairs in ``database``
+    (``pairs``: only these ``(name1, name2)``; None: all): each pair's inlier matches are
+    replaced by the guided matches under its verified F (or H), with COLMAP's default matching
+    and verification tolerances. A pair whose guided matches are fewer than verification's
+    minimum keeps its matches. Pairs run on ``config.num_threads`` threads.
+
+    Returns:
+        the number of pairs matched again.
+    """
+    tolerances = pycolmap.TwoViewGeometryOptions()
+    sift = pycolmap.SiftMatchingOptions()
+    kinds = {int(getattr(pycolmap.TwoViewGeometryConfiguration, n)): "F" for n in _F_CONFIGS}
+    kinds |= {int(getattr(pycolmap.TwoViewGeometryConfiguration, n)): "H" for n in _H_CONFIGS}
+    with open_database(database) as db:
+        name_of = {int(img.image_id): img.name for img in db.read_all_images()}
+        wanted = None if pairs is None else {tuple(sorted(p)) for p in pairs}
+        jobs = []
+        for pair_id, geometry in zip(*db.read_two_view_geometries(), strict=True):
+            ids = tuple(int(i) for i in pycolmap.pair_id_to_image_pair(pair_id))
+            kind = kinds.get(int(geometry.config))
+            if kind is None or len(geometry.inlier_matches) == 0:
+                continue  # unverified or degenerate: nothing to guide by
+            if wanted is not None and tuple(sorted(name_of[i] for i in ids)) not in wanted:
+                continue
+            jobs.append((ids, geometry, kind))
+        used = sorted({i for ids, _, _ in jobs for i in ids})
+        xy = {i: np.ascontiguousarray(db.read_keypoints(i)[:, :2], dtype=np.float64) for i in used}
+        desc = {i: db.read_descriptors(i).data for i in used}
+
+        def match(job) -> np.ndarray:
+            (a, b), geometry, kind = job
+            matrix = geometry.F if kind == "F" else geometry.H
+            return guided_matches(
+                xy[a],
+                xy[b],
+                desc[a],
+                desc[b],
+                kind,
+                matrix,
+                max_error=tolerances.ransac.max_error,
+                max_ratio=sift.max_ratio,
+                max_distance=sift.max_distance,
+                cross_check=sift.cross_check,
+            )
+
+        task = f"SfM: matching (guided, {len(jobs)} pairs)"
+        progress(task, 0, len(jobs))
+        threads = colmap_threads(config.num_threads)
+        with ThreadPoolExecutor(threads if threads > 0 else os.cpu_count() or 1) as pool:
+            for k, (job, found) in enumerate(zip(jobs, pool.map(match, jobs), strict=True)):
+                (a, b), geometry, _ = job
+                if len(found) >= tolerances.min_num_inliers:
+                    geometry.inlier_matches = found.astype(np.uint32)
+                    db.update_two_view_geometry(a, b, geometry)
+                progress(task, k + 1, len(jobs))
+    return len(jobs)
+
+
+def guided_pairs(database: str | os.PathLike, registered: set[str]) -> list[tuple[str, str]]:
+    """The pairs re-matched after a first model: verified pairs (at least one inlier) that
+    involve an image not in ``registered``.
+
+    Returns:
+        ``(name1, name2)`` sorted, in the database's order within a pair.
+    """
+    with open_database(database) as db:
+        name_of = {int(img.image_id): img.name for img in db.read_all_images()}
+        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+    out = []
+    for pair_id, count in zip(pair_ids, inliers, strict=True):
+        if count <= 0:
+            continue
+        a, b = (name_of[int(i)] for i in pycolmap.pair_id_to_image_pair(pair_id))
+        if a not in registered or b not in registered:
+            out.append((a, b))
+    return sorted(out)
+
+
+def rematch_unregistered(
+    database: str | os.PathLike,
+    registered: list[str],
+    num_images: int,
+    config: SfMConfig,
+    progress: ProgressFn = no_progress,
+) -> dict:
+    """Guided matching of the :func:`guided_pairs` of a first model that registered
+    ``registered`` of ``num_images`` images.
+
+    Returns:
+        ``{"pairs": pairs selected, "matched": pairs matched again}`` (no pairs: nothing
+        guidance could change, the database untouched).
+    """
+    pairs = guided_pairs(database, set(registered))
+    log.info(
+        "SfM registered %d of %d images; matching again with guided matching (%d pairs)",
+        len(registered),
+        num_images,
+        len(pairs),
+    )
+    matched = rematch_guided(database, pairs, config, progress) if pairs else 0
+    return {"pairs": len(pairs), "matched": matched}

@@ -17,7 +17,8 @@ most similar others instead of all of them. Steps of :func:`retrieval_pairs`:
    next photos in name order (robust where retrieval is weak: a capture is usually taken in
    order), symmetric, each pair once as ``(i, j)`` with ``i < j``.
 
-Pure numpy: descriptors in, index pairs out (``sfm.py`` reads the database and feeds COLMAP).
+Pure numpy: descriptors in, index pairs out (:mod:`raymvs_cli.sfm.matching` reads the database
+and feeds COLMAP).
 Deterministic for a seed.
 """
 

@@ -6,6 +6,7 @@ shading, sensor model), ``generate`` (:class:`SynthConfig`, :func:`generate_scen
 :func:`write_scene`, :func:`generate_dataset`).
 """
 
-from .generate import SynthConfig, SynthScene, generate_dataset, generate_scene, write_scene
+from .dataset import generate_dataset, write_scene
+from .generate import SynthConfig, SynthScene, generate_scene
 
 __all__ = ["SynthConfig", "SynthScene", "generate_dataset", "generate_scene", "write_scene"]

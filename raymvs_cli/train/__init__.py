@@ -1,10 +1,12 @@
 """Training RayMVSNet.
 
-- config.py: ``TrainConfig`` (a :class:`~raymvs_cli.core.settings.Settings` dataclass), ``FREEZABLE``.
+- config.py: ``TrainConfig`` (a ``core.settings.Settings`` dataclass), ``FREEZABLE``.
 - dataset.py: ``MVSDataset`` (DTU / MVSNet layouts) and ``build_datasets`` (train / val split).
 - rays.py: which rays the ray stage is trained and validated on.
 - trainer.py: ``Trainer`` (steps, validation, checkpoints, resume) and the ``learning_rate``
   schedule; runlog.py and plots.py: the run folder's logs and ``loss_curve.png``.
+- surgery.py: growing a model from a smaller one's weights, and pruning unused channels.
+- pseudo_labels.py: a reconstruction's filtered depth maps as training labels (self-training).
 """
 
 from .config import FREEZABLE, TrainConfig

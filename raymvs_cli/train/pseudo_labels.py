@@ -33,7 +33,7 @@ from ..io.images import read_image
 from ..io.masks import file_digest
 from ..io.pfm import read_pfm
 from ..io.scene import write_mvsnet_scene
-from ..pipeline import load_prepared
+from ..io.workdir import load_prepared
 
 
 def _labels(work_dir: Path, name: str) -> tuple[Path, Path] | None:

@@ -34,14 +34,16 @@ from ..core.errors import RaymvsError
 from ..evaluation.metrics import depth_metrics, merge_depth_metrics
 from ..io.atomic import atomic_save_torch, atomic_write_text
 from ..models.config import ModelConfig
+from ..models.cost_volume import sample_map
 from ..models.losses import raymvsnet_loss
-from ..models.raymvsnet import RayMVSNet, sample_map
+from ..models.raymvsnet import RayMVSNet, RayViews
 from ..weights import read_weights_file, resolve_device
 from .config import FREEZABLE, TrainConfig
 from .dataset import MVSDataset
 from .plots import plot_loss_curve
 from .rays import pixel_rays, ray_pixels, select_rays, teacher_centers, validation_rays
 from .runlog import append_csv, append_jsonl, truncate_logs
+from .surgery import load_grown
 
 logger = logging.getLogger(__name__)
 
@@ -89,7 +91,7 @@ class Trainer:
                     new.append("unet3d.level3.")  # a deeper 3D U-Net level, zero at first
                 # NCC channels beyond the initial weights' are new inputs, weighted zero at first
                 ncc_from = len(was.get("ncc_scales", (1,))) if was.get("use_ncc_feature") else 0
-                self.model.load_grown(init["model"], tuple(new), ncc_from)
+                load_grown(self.model, init["model"], tuple(new), ncc_from)
             except (RuntimeError, ValueError) as exc:
                 first = str(exc).splitlines()[0]
                 raise RaymvsError(
@@ -194,19 +196,8 @@ class Trainer:
                 gt_rays, dmin, dmax, self.model_cfg, cfg.teacher_fraction, self.generator
             )
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=use_bf16):
-            out = m.ray_stage(
-                feats["full"],
-                K,
-                T,
-                coarse,
-                dmin,
-                dmax,
-                uv,
-                cfg.coarse_noise if train else 0.0,
-                center,
-                grey=feats.get("grey"),
-                grey_pooled=RayMVSNet.pooled_greys(feats),
-            )
+            views = RayViews.of_features(feats, K, T, dmin, dmax)
+            out = m.ray_stage(views, coarse, uv, cfg.coarse_noise if train else 0.0, center)
         out = {k: v.float() for k, v in out.items()}
         out["coarse_depth_map"] = coarse["depth"].float()
         gt_coarse = gt[:, ::4, ::4]

@@ -37,6 +37,7 @@ import torch.nn.functional as F
 
 from ...core.geometry import pixel_grid, relative_projection
 from ...native import kernels as native
+from ..cost_volume import hypothesis_interval, sample_map
 from ..ray_field import mlp
 
 BAND_ROWS = 64
@@ -392,3 +393,80 @@ class PhotoGate(nn.Module):
     def forward(self, ray_feature: torch.Tensor, summary: torch.Tensor) -> torch.Tensor:
         x = torch.cat([ray_feature.float(), summary.float()], 0).transpose(0, 1)  # (M, F)
         return torch.sigmoid(self.mlp(x)[:, 0])
+
+
+# ---- the search and the gate inside RayMVSNet's ray stage (step 6 of models/raymvsnet.py) ----
+def photo_windows(
+    config,
+    coarse: dict[str, torch.Tensor],
+    depth_min: torch.Tensor,
+    depth_max: torch.Tensor,
+    spacing: str,
+):
+    """The search's windows: a function of pixels (B, N, 2) -> their centre depth, the
+    upsampled coarse depth, and the span of the search there, ``photo_half_range`` coarse
+    intervals, each (B, N). ``config``: the model's ``ModelConfig``; ``coarse``: the coarse
+    stage's output; ``spacing``: its planes' spacing."""
+    D = coarse["hypotheses"].shape[1]
+    depth_map = coarse["depth"].detach().float().unsqueeze(1)
+    half = config.photo_half_range
+
+    def window_depth(pix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        d = sample_map(depth_map, pix)[:, 0]
+        return d, half * hypothesis_interval(d, depth_min, depth_max, D, spacing)
+
+    return window_depth
+
+
+def photo_summary(
+    config,
+    grey: torch.Tensor,
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    coarse: dict[str, torch.Tensor],
+    depth_min: torch.Tensor,
+    depth_max: torch.Tensor,
+    uv: torch.Tensor,
+    spacing: str,
+) -> dict[str, torch.Tensor]:
+    """The NCC search's summary (steps 1-2) for the rays through ``uv`` (B, R, 2): its windows
+    follow the upsampled coarse depth map (:func:`photo_windows`)."""
+    scores, std_r = ncc_profile_rays(
+        grey,
+        K,
+        cam_from_world,
+        uv,
+        photo_windows(config, coarse, depth_min, depth_max, spacing),
+        config.photo_samples,
+        config.photo_radius,
+        config.photo_top,
+        config.photo_min_std,
+    )
+    return profile_summary(mask_flat(scores, std_r, config.photo_min_std), std_r)
+
+
+def blend_photo(
+    gate: PhotoGate,
+    config,
+    out: dict[str, torch.Tensor],
+    ray_feature: torch.Tensor,
+    photo: dict[str, torch.Tensor],
+    d_coarse: torch.Tensor,
+    interval: torch.Tensor,
+) -> None:
+    """Step 3: depth = d_field + g (d_photo - d_field), g from ``gate``; ``out`` (the ray
+    stage's outputs, "depth" the ray field's) gains "depth_field", "depth_photo",
+    "photo_score", "photo_gate" and the blended "depth"."""
+    B, R = d_coarse.shape
+    span = config.photo_half_range * interval
+    d_field = out["depth"]
+    d_photo = d_coarse + photo["t"].to(d_coarse.dtype) * span
+    gap = ((d_photo - d_field) / span.clamp(min=1e-12)).clamp(-2, 2)
+    summary = torch.cat([photo["features"].float(), gap.unsqueeze(1).float()], 1)
+    g = gate(ray_feature, summary.permute(1, 0, 2).reshape(summary.shape[1], -1))
+    g = g.reshape(B, R) * (photo["score"] > -1).to(g.dtype)  # nothing seen: the field
+    out["depth_field"] = d_field
+    out["depth_photo"] = d_photo
+    out["photo_score"] = photo["score"]
+    out["photo_gate"] = g
+    out["depth"] = d_field + g * (d_photo - d_field)

@@ -154,3 +154,25 @@ def ray_ncc(
     stacked = torch.stack(scores, 0)  # (S, B, K, R)
     k = min(top, S)
     return (stacked.topk(k, 0).values.mean(0) if k < S else stacked.mean(0)).float()
+
+
+def ncc_point_features(
+    config,
+    grey: torch.Tensor,
+    grey_pooled: dict[int, torch.Tensor] | None,
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    uv: torch.Tensor,
+    depths: torch.Tensor,
+) -> list[torch.Tensor]:
+    """The NCC point-feature channels of the ray stage's samples, one per scale of
+    ``config.ncc_scales``: each (1, N), points ordered (B, K, R) as ``depths`` (B, K, R) on the
+    rays through ``uv`` (B, R, 2). ``grey_pooled``: the coarser grey images by scale (a scale
+    not given is pooled here)."""
+    channels = []
+    for scale in config.ncc_scales:
+        pooled = (grey_pooled or {}).get(scale)
+        g_s, K_s, uv_s = at_scale(grey, K, uv, scale, pooled)
+        ncc = ray_ncc(g_s, K_s, cam_from_world, uv_s, depths, config.ncc_radius)
+        channels.append(ncc.reshape(1, -1))
+    return channels
