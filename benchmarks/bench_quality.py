@@ -6,7 +6,7 @@ Usage::
                                        [--depth-views 5] [--max-size N] [--preset default]
                                        [--threads 2] [--weights PATH] [--cameras both|gt]
                                        [--ray-stride N] [--conf-thresholds T ...]
-                                       [--no-icp] [--out JSON] [--quick]
+                                       [--no-icp] [--reuse] [--out JSON] [--quick]
 
 Scenes: ``generate_scene(seed, SynthConfig(views, 640, 512, texture_split="test",
 scale_range=(1, 1)))`` - seeds the weights never saw (checked against the weights' recipe
@@ -240,6 +240,7 @@ def evaluate_clouds(
     modes: tuple[str, ...] = MODES,
     conf_thresholds: tuple[float, ...] = (),
     icp: bool = True,
+    reuse: bool = False,
 ) -> dict[str, Any]:
     """The reconstructions of one scene (``modes``: GT cameras and / or SfM) and their cloud
     scores (see the module docstring). With ``conf_thresholds``, the same depth maps are
@@ -247,7 +248,8 @@ def evaluate_clouds(
     from the work folder): ``entry["by_conf_threshold"]``. With ``icp`` the SfM cloud's
     alignment is refined by ICP (``entry["alignment"]["icp"]``) and the centres' similarity
     alone is scored too (``entry["centres_only"]``); the GT-cameras cloud gets the same ICP as
-    a check, not applied (``entry["icp_check"]``)."""
+    a check, not applied (``entry["icp_check"]``). With ``reuse`` the work folders of an
+    earlier run keep their cameras and depth maps (filter and fusion run again)."""
     from raymvs_cli.core.errors import RaymvsError
     from raymvs_cli.evaluation.align import apply_similarity
     from raymvs_cli.evaluation.cloud import evaluate_cloud, summarize_distances
@@ -290,7 +292,7 @@ def evaluate_clouds(
         work = DATA_DIR / "runs" / "bench_quality" / f"{scene_dir.name}_{mode}"
         try:
             summary, wall, ply = run_reconstruct(
-                scene_dir, work, config, predictor, gt_cameras, progress=lambda *a: None
+                scene_dir, work, config, predictor, gt_cameras, lambda *a: None, reuse
             )
         except RaymvsError as exc:
             out[mode] = {"error": str(exc)}
@@ -379,6 +381,13 @@ def parse_args() -> argparse.Namespace:
         default=[],
         metavar="T",
         help="(b) also filter and fuse the same depth maps at these confidence thresholds",
+    )
+    ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="(b) keep the cameras and depth maps of the work folders of an earlier run "
+        "(benchmarks/_data/runs/bench_quality; filter and fusion run again): another alignment "
+        "or scoring of the same reconstructions costs minutes, not the reconstructions",
     )
     ap.add_argument(
         "--no-icp",
@@ -580,7 +589,13 @@ def main() -> None:
                 {
                     "seed": seed,
                     **evaluate_clouds(
-                        model, scene_dir, config, modes, tuple(args.conf_thresholds), args.icp
+                        model,
+                        scene_dir,
+                        config,
+                        modes,
+                        tuple(args.conf_thresholds),
+                        args.icp,
+                        args.reuse,
                     ),
                 }
             )
@@ -632,6 +647,7 @@ def main() -> None:
             "cameras": args.cameras,
             "conf_thresholds": args.conf_thresholds,
             "icp": args.icp,
+            "reuse": args.reuse,
             "ray_stride": config.depth.ray_stride,
             "threads": args.threads,
             "cloud_eval": CLOUD,

@@ -337,7 +337,9 @@ def sfm_settings(args: argparse.Namespace) -> list[str]:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seed", type=int, default=102)
-    p.add_argument("--views", type=int, nargs="+", default=[25, 49])
+    p.add_argument(
+        "--views", type=int, nargs="*", default=[25, 49], help="rendered scenes (none: no value)"
+    )
     p.add_argument("--size", default="640x512")
     p.add_argument("--layout", default="dtu", choices=("dtu", "orbit", "forward"))
     p.add_argument("--supersample", type=int, default=2, help="anti-aliasing of the render")

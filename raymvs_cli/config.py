@@ -287,8 +287,8 @@ class DepthConfig(Settings):
     stage's samples around it, finer; the coarse stage's time grows with them."""
     ncc_refine: bool = True
     """Refine the network's depth by a normalised cross-correlation search along each ray
-    (:mod:`raymvs_cli.mvs.ncc_refine`): where the photos show texture and agree, the depth moves to the
-    best-matching offset; elsewhere it stays the network's."""
+    (:mod:`raymvs_cli.mvs.ncc_refine`): where the photos show texture and agree, the depth moves
+    to the best-matching offset; elsewhere it stays the network's."""
     ncc_from: str = "field"
     """NCC refinement: where it searches. "network": around the network's final depth;
     "field": around the ray field's own depth, and with weights that have the photo search the

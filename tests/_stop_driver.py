@@ -21,8 +21,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _pipeline_helpers import PlanePredictor  # noqa: E402
 
-from raymvs_cli.mvs import predictor as predictor_stage  # noqa: E402
 from raymvs_cli.cli import main  # noqa: E402
+from raymvs_cli.mvs import predictor as predictor_stage  # noqa: E402
 
 
 def blocking_predictor(marker: Path, mode: str):

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from _pipeline_helpers import PlanePredictor, plane_scene
 
-from raymvs_cli.mvs import predictor as predictor_stage
 from raymvs_cli.io.ply import read_ply
+from raymvs_cli.mvs import predictor as predictor_stage
 
 
 @pytest.fixture

@@ -10,7 +10,6 @@ import pytest
 from _pipeline_helpers import PlanePredictor, plane_scene
 from test_pipeline_errors import assert_one_line_error, run_cli
 
-from raymvs_cli.mvs import predictor as predictor_stage
 from raymvs_cli.core.errors import RaymvsError
 from raymvs_cli.io.images import apply_exif_orientation, inverse_orientation, write_image
 from raymvs_cli.io.masks import (
@@ -23,7 +22,8 @@ from raymvs_cli.io.masks import (
 )
 from raymvs_cli.io.pfm import read_pfm
 from raymvs_cli.io.ply import read_ply
-from raymvs_cli.sfm.run import warp_mask
+from raymvs_cli.mvs import predictor as predictor_stage
+from raymvs_cli.sfm import warp_mask
 
 W, H = 48, 40  # plane_scene's photos
 

@@ -321,7 +321,7 @@ def test_a_library_that_does_not_load_is_rebuilt_once_then_the_pytorch_code_runs
     assert native.library() is not None  # rebuilt once, then loaded
     assert len(fresh_cache.builds) == 1 and len(fresh_cache.opened) == 2
     # a compiler whose output never loads: rebuilt once, then one warning
-    monkeypatch.setenv("CC", str(fake_compiler(fresh_cache.folder, 'echo junk > "$out"')))
+    monkeypatch.setenv("CC", str(fake_compiler(fresh_cache.tmp, 'echo junk > "$out"')))
     fresh_cache.builds.clear()
     for _ in range(2):  # the first process builds it, the next finds it cached
         monkeypatch.setattr(build, "_state", {})

@@ -1,4 +1,4 @@
-"""NCC refinement of the depth (raymvs_cli/mvs/ncc_refine.py) on exactly rendered textured planes."""
+"""NCC refinement of the depth (mvs/ncc_refine.py) on exactly rendered textured planes."""
 
 from __future__ import annotations
 
@@ -110,7 +110,7 @@ def test_bands_and_masks_do_not_change_the_result(monkeypatch):
 
 
 def test_mean_of_best_is_topk():
-    from raymvs_cli.mvs.ncc_refine import _mean_of_best
+    from raymvs_cli.models.extensions.photo_search import _mean_of_best
 
     x = torch.randn(5, 7, 9)
     x[2, 0, 0] = x[4, 0, 0]  # ties
@@ -204,7 +204,7 @@ def test_predict_depth_refines_and_keeps_the_network_depth():
 
 @pytest.mark.parametrize("radius, size", [(1, (5, 7)), (3, (20, 31)), (3, (4, 4)), (5, (9, 30))])
 def test_box_mean_matches_brute_force_at_borders(radius, size):
-    from raymvs_cli.mvs.ncc_refine import _box, _window_count
+    from raymvs_cli.models.extensions.photo_search import _box, _window_count
 
     H, W = size
     x = torch.rand(2, 3, H, W, generator=torch.Generator().manual_seed(radius))

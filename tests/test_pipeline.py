@@ -5,6 +5,7 @@ import pytest
 from _pipeline_helpers import PlanePredictor, plane_scene
 
 from raymvs_cli.config import preset
+from raymvs_cli.core.errors import RaymvsError
 from raymvs_cli.io.mvsnet import read_pair
 from raymvs_cli.io.pfm import read_pfm
 from raymvs_cli.io.ply import read_ply
@@ -98,6 +99,33 @@ def test_mvsnet_scene_end_to_end(scene, tmp_path):
     prepared = load_prepared(work)
     assert [v.name for v in prepared.views] == [f"{i:08d}" for i in range(5)]
     assert prepared.gt_depth_paths[0].name == "00000000.pfm"
+
+
+def test_every_run_writes_its_log_and_identity(scene, tmp_path):
+    from raymvs_cli import __version__
+
+    summary = _run(scene, tmp_path, PlanePredictor(scene["normal"], scene["offset"]))
+    work = tmp_path / "work"
+    text = (work / "raymvs.log").read_text()
+    assert f"raymvs: {__version__}" in text and "versions:" in text and "pycolmap" in text
+    assert "DEBUG" in text and "device: cpu" in text  # the file has DEBUG lines too
+    data = json.loads((work / "summary.json").read_text())
+    identity = data["identity"]
+    assert identity["raymvs"] == __version__ and identity["device"] == "cpu"
+    assert {"torch", "pycolmap", "open3d", "numpy"} <= set(identity["versions"])
+    assert identity["log"] == str(work / "raymvs.log") == summary.identity["log"]
+    assert identity["predictor"] == "supplied by the caller"
+
+
+def test_a_failed_run_leaves_its_error_in_the_log(scene, tmp_path):
+    class Broken(PlanePredictor):
+        def __call__(self, *args, **kw):
+            raise RaymvsError("the predictor broke")
+
+    with pytest.raises(RaymvsError, match="the predictor broke"):
+        _run(scene, tmp_path, Broken(scene["normal"], scene["offset"]))
+    text = (tmp_path / "work" / "raymvs.log").read_text()
+    assert "run stopped: RaymvsError: the predictor broke" in text.splitlines()[-1]
 
 
 def test_rerun_reuses_depth_maps(scene, tmp_path):

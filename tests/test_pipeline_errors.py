@@ -16,12 +16,12 @@ from _pipeline_helpers import (
     synthetic_photos,
 )
 
-from raymvs_cli.mvs import predictor as predictor_stage
 from raymvs_cli.cli import main
 from raymvs_cli.config import DepthConfig, preset
 from raymvs_cli.io.images import write_image
 from raymvs_cli.io.pfm import read_pfm
 from raymvs_cli.io.ply import read_ply
+from raymvs_cli.mvs import predictor as predictor_stage
 
 
 def run_cli(argv, capsys):
@@ -187,8 +187,10 @@ def test_photos_end_to_end_with_a_corrupt_image(tmp_path, capsys, monkeypatch):
     code, out_text, err = run_cli(argv, capsys)
     assert code == 0, err
     assert "broken.jpg" in err  # warned about
-    text = out_text + err
-    assert "registered images" in text and "views fused" in text and "time: depth" in text
+    # the summary table is the command's result: stdout; progress and log lines: stderr
+    assert "registered images" in out_text and "views fused" in out_text
+    assert "time: depth" in out_text and "│ log" in out_text
+    assert "views fused" not in err
     work = tmp_path / "scan" / "cloud_work"
     summary = json.loads((work / "summary.json").read_text())
     assert summary["skipped_images"] == ["broken.jpg"]

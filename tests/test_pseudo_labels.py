@@ -9,8 +9,8 @@ from raymvs_cli.core.types import View
 from raymvs_cli.io.images import write_image
 from raymvs_cli.io.pfm import read_pfm, write_pfm
 from raymvs_cli.io.scene import load_mvsnet_scene
-from raymvs_cli.mvs.filtering import mask_to_rgb
 from raymvs_cli.io.workdir import PreparedViews, views_to_json
+from raymvs_cli.mvs.filtering import mask_to_rgb
 from raymvs_cli.train import MVSDataset
 from raymvs_cli.train.pseudo_labels import export_pseudo_labels
 

@@ -16,9 +16,9 @@ import pytest
 from _pipeline_helpers import PlanePredictor, plane_scene
 from test_pipeline_errors import run_cli
 
-from raymvs_cli.mvs import predictor as predictor_stage
 from raymvs_cli.io.lock import LOCK_NAME, folder_lock
 from raymvs_cli.io.pfm import read_pfm
+from raymvs_cli.mvs import predictor as predictor_stage
 
 TESTS = Path(__file__).resolve().parent
 REPO = TESTS.parent

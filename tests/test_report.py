@@ -10,8 +10,8 @@ from _pipeline_helpers import PlanePredictor, plane_scene
 from test_pipeline_errors import run_cli
 
 from raymvs_cli import report
-from raymvs_cli.mvs import predictor as predictor_stage
 from raymvs_cli.io.scene import load_mvsnet_scene
+from raymvs_cli.mvs import predictor as predictor_stage
 from raymvs_cli.report import make_report, sheet_layout
 
 RED = np.array(report.RED)

@@ -7,12 +7,12 @@ import pytest
 from _pipeline_helpers import render_textured_scene, synthetic_photos, umeyama
 from _planes import look_at
 
+from raymvs_cli import sfm
 from raymvs_cli.config import SfMConfig
 from raymvs_cli.core.errors import RaymvsError
 from raymvs_cli.core.progress import no_progress
 from raymvs_cli.io.images import read_image, write_image
 from raymvs_cli.sfm import guided_matching, mapping, matching, undistort
-from raymvs_cli.sfm import run as sfm
 from raymvs_cli.sfm.native import ISOLATION_ENV
 from raymvs_cli.sfm.photos import auto_camera_mode, view_name
 

@@ -7,9 +7,9 @@ import pycolmap
 import pytest
 from _pipeline_helpers import synthetic_photos, umeyama
 
+from raymvs_cli import sfm
 from raymvs_cli.config import SfMConfig
 from raymvs_cli.sfm import retrieval
-from raymvs_cli.sfm import run as sfm
 from raymvs_cli.sfm.matching import pairing
 
 

@@ -13,9 +13,7 @@ from click.testing import CliRunner
 from raymvs_cli.commands._config import threads_option
 from raymvs_cli.core.threads import colmap_threads, requested_threads
 
-PROBE = (
-    "import os, sys; {first}import raymvs_cli; {prepare}print(os.environ.get('GOMP_SPINCOUNT'))"
-)
+PROBE = "import os, sys; {first}import raymvs_cli; {prepare}print(os.environ.get('GOMP_SPINCOUNT'))"
 PREPARE = "from raymvs_cli.core.runtime import prepare_process; prepare_process(); "
 
 

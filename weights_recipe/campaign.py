@@ -2,14 +2,14 @@
 
     .venv/bin/python weights_recipe/campaign.py STAGE [--work DIR] [--max-minutes M]
 
-Each stage (``campaign.toml``) renders the recipe's training and validation scenes if they are
-not on disk yet (``recipe.toml`` [data], the same seeds: the benchmark scenes stay unseen), then
-trains from the recipe's weights (``RECIPE_EXPORT``) or an earlier stage's ``best.pt`` in
-``WORK/STAGE/``. A stage
-resumes from its ``last.pt``: stop it at any time (Ctrl-C, SIGTERM, or ``--max-minutes``) and run
-the same command again. ``--max-minutes`` ends a sitting cleanly (checkpoint written) so that a
-stage can be stopped and resumed; the CPU time of every run is added up in ``WORK/STAGE/timings.json``.
-The checkpoint and log to keep between runs are copied to ``weights_recipe/campaign/``.
+Each stage (``campaign.toml``) renders the recipe's training and validation scenes if they are not
+on disk yet (``recipe.toml`` [data], the same seeds: the benchmark scenes stay unseen), then trains
+from the recipe's weights (``RECIPE_EXPORT``) or an earlier stage's ``best.pt`` in ``WORK/STAGE/``.
+A stage resumes from its ``last.pt``: stop it at any time (Ctrl-C, SIGTERM, or ``--max-minutes``)
+and run the same command again. ``--max-minutes`` ends a sitting cleanly (checkpoint written) so
+that a stage can be stopped and resumed; the CPU time of every run is added up in
+``WORK/STAGE/timings.json``. The checkpoint and log to keep between runs are copied to
+``weights_recipe/campaign/``.
 """
 
 from __future__ import annotations

@@ -6,15 +6,17 @@ volume's slices). glibc serves blocks above a threshold with a fresh ``mmap`` an
 at ``free``, and it trims the top of its heap whenever 128 KB or more lie free there, so each new
 tensor's pages are faulted in from the kernel again: ~150,000 page faults per 640x512 view
 (benchmarks/RESULTS.md, the entry "page faults, an allocation-free NCC search"), each a trip
-through the kernel, slower still in a virtual machine. With a high ``mmap`` threshold and trim threshold the freed blocks stay in the heap and
-the next tensor of that size reuses pages that are already mapped (~10,000 faults per view).
+through the kernel, slower still in a virtual machine. With a high ``mmap`` threshold and trim
+threshold the freed blocks stay in the heap and the next tensor of that size reuses pages that
+are already mapped (~10,000 faults per view).
 
 The cost: the process keeps up to its peak use mapped until it exits (the peak itself does not
 change), which a reconstruction reaches at every view anyway.
 
-:func:`keep_freed_memory` runs before torch loads (``core.runtime.prepare_process``). It leaves the allocator alone when
-the user tuned it (``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_``, ``MALLOC_TOP_PAD_`` or
-``GLIBC_TUNABLES``), and where the C library is not glibc (macOS, musl, Windows).
+:func:`keep_freed_memory` runs before torch loads (``core.runtime.prepare_process``). It leaves the
+allocator alone when the user tuned it (``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_``,
+``MALLOC_TOP_PAD_`` or ``GLIBC_TUNABLES``), and where the C library is not glibc (macOS, musl,
+Windows).
 """
 
 from __future__ import annotations

@@ -4,9 +4,9 @@ For every view of the scene (MVSNet layout) with GT depth ``depths/{id:08d}.pfm`
 prediction ``pred_dir/{name}.pfm`` (``name`` = image stem, e.g. ``00000012``):
 
 - the prediction is resized to the GT size with nearest-neighbour sampling if needed;
-- :func:`raymvs_cli.evaluation.metrics.depth_metrics` over the valid GT pixels (``gt > 0``), with the
-  *coarse interval* ``(depth_max - depth_min) / 47`` of the view's cam-file depth range, i.e.
-  the spacing of RayMVSNet's 48 coarse depth planes, for ``pct_lt_1int`` / ``pct_lt_2int``;
+- :func:`~raymvs_cli.evaluation.metrics.depth_metrics` over the valid GT pixels (``gt > 0``),
+  with the *coarse interval* ``(depth_max - depth_min) / 47`` of the view's cam-file depth range,
+  i.e. the spacing of RayMVSNet's 48 coarse depth planes, for ``pct_lt_1int`` / ``pct_lt_2int``;
 - the errors of all views are pooled for the overall numbers (exact pooled median) and for the
   accuracy curve of the paper's Figure 8: the percentage of pixels with error below each
   threshold, for thresholds on a log grid (default from 0.05 to 10 coarse intervals).

@@ -69,6 +69,10 @@ thresholds are 1-4 mm)."""
 
 NORMAL_NEIGHBOURS = 12  # GT points per normal estimate of a point-to-plane level
 
+MAX_POINTS = 100_000
+"""Most prediction points per level (a seeded random subset of the voxel-downsampled cloud):
+ICP's cost is a nearest-neighbour query per point and iteration, and a few hundred thousand
+points over an object fix a similarity far better than the evaluation can tell."""
 MAX_ROTATION_DEG = 5.0
 MAX_SCALE_CHANGE = 0.05
 MIN_POINTS = 100
@@ -109,6 +113,8 @@ def refine_alignment(
     with_scale: bool = True,
     max_rotation_deg: float = MAX_ROTATION_DEG,
     max_scale_change: float = MAX_SCALE_CHANGE,
+    max_points: int = MAX_POINTS,
+    seed: int = 0,
 ) -> tuple[np.ndarray, dict]:
     """Refine the similarity ``init`` (GT from estimate) by scaled ICP of the prediction on GT.
 
@@ -123,14 +129,15 @@ def refine_alignment(
         margin: growth of the crop box (default: the first level's correspondence distance).
         with_scale: estimate a scale change too (otherwise a rigid correction).
         max_rotation_deg, max_scale_change: largest correction accepted.
+        max_points, seed: most prediction points per level (a random subset, seeded).
     Returns:
         (4x4 refined ``gt_from_est`` - ``init`` itself when the refinement is not accepted,
         info: ``accepted`` (and ``reason`` when not), ``rotation_deg``, ``translation`` (how far
         the correction moves the cropped prediction's centroid, GT units), ``scale_change``
         (relative), ``correction`` (4x4, GT frame), ``mean_dist_before`` / ``mean_dist_after``
         (mean distance to GT cut at ``cut``), ``spacing``, ``n_pred`` / ``n_gt`` (points in the
-        crops), ``levels`` (per level: voxel, max_dist, points, fitness, inlier_rmse), and
-        ``seconds``).
+        crops), ``levels`` (per level: voxel, max_dist, method, points, fitness, inlier_rmse,
+        seconds), and ``seconds``).
     """
     import open3d as o3d
 
@@ -169,9 +176,13 @@ def refine_alignment(
     D = np.eye(4)
     per_level = []
     src_pts = pred
+    rng = np.random.default_rng(seed)
     for level in levels:
+        t_level = time.perf_counter()
         voxel = level.voxel * spacing
         src = src_full.voxel_down_sample(voxel)
+        if len(src.points) > max_points:
+            src = src.select_by_index(np.sort(rng.choice(len(src.points), max_points, False)))
         tgt = tgt_full.voxel_down_sample(voxel)
         estimation = point_to_point
         if level.plane:
@@ -197,6 +208,7 @@ def refine_alignment(
                 "points": len(src_pts),
                 "fitness": float(result.fitness),
                 "inlier_rmse": float(result.inlier_rmse),
+                "seconds": time.perf_counter() - t_level,
             }
         )
     cut = levels[-1].max_dist * spacing

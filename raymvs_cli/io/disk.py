@@ -68,3 +68,25 @@ def check_free_space(path: str | os.PathLike, needed_bytes: float, what: str) ->
         f"{_mib(free)} free); finished work is kept: free some space and rerun the command to "
         "resume"
     )
+
+
+def depth_maps_bytes(views, depth_dir: str | os.PathLike, max_size: int, png: bool) -> float:
+    """About how many bytes the depth stage writes for ``views`` (anything with ``name``,
+    ``width``, ``height``): per view without a depth map in ``depth_dir`` yet, its maps at the
+    network size (the long side at most ``max_size``) x 3 PFMs of 4 bytes a pixel (depth,
+    confidence, coarse depth), plus ~3 bytes a pixel of PNGs with ``png``."""
+    depth_dir = Path(depth_dir)
+    per_pixel = 12 + (3 if png else 0)
+    total = 0.0
+    for view in views:
+        if (depth_dir / f"{view.name}.pfm").is_file():
+            continue  # done (a resumed run), or replaced file by file
+        scale = min(1.0, max_size / max(view.width, view.height))
+        total += round(view.width * scale) * round(view.height * scale) * per_pixel
+    return total
+
+
+def ply_bytes(points: int, normals: bool = True, colours: bool = True) -> float:
+    """Bytes of a binary PLY of ``points`` points: 12 of position, 12 of normal, 3 of colour
+    each, and its header."""
+    return points * (12 + (12 if normals else 0) + (3 if colours else 0)) + 1024.0

@@ -10,11 +10,11 @@
     Depths_raw/scan{N}/depth_map_{v:04d}.pfm               optional 1600x1200 GT depth
     Depths_raw/scan{N}/depth_visual_{v:04d}.png            and its mask
 
-Cameras: the files' intrinsics are for 160x128. Like MVSNet, we simply multiply fx, fy, cx, cy
-(and the skew) by 4 to get K for the 640x512 images. Under the integer-pixel-centre convention of
-:mod:`raymvs_cli.core.types` the exact rescale would be ``cx' = 4 cx + 1.5``; the 1.5 px offset is part
-of the dataset's convention (its low-resolution depth maps were produced with it) and is kept, so
-that K, images and depths stay consistent with what MVSNet-family networks were trained on. With
+Cameras: the files' intrinsics are for 160x128. Like MVSNet, we simply multiply fx, fy, cx, cy (and
+the skew) by 4 to get K for the 640x512 images. Under the integer-pixel-centre convention of
+:mod:`raymvs_cli.core.types` the exact rescale would be ``cx' = 4 cx + 1.5``; the 1.5 px offset is
+part of the dataset's convention (its low-resolution depth maps were produced with it) and is kept,
+so that K, images and depths stay consistent with what MVSNet-family networks were trained on. With
 this convention low-resolution pixel ``i`` corresponds to full-resolution pixel ``4 i``, which is
 why the writer downsamples depths with ``[::4, ::4]`` and the reader upsamples by repetition.
 

@@ -255,6 +255,7 @@ class RayExecutor:
         timer: Timer = no_timer,
     ) -> PerViewResult:
         """Depth, filtering and lifting of every view of ``work`` on the cluster."""
+        work.check_free_space()
         with timer("ray start"):
             started = self._connect()
         try:

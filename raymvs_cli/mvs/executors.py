@@ -38,6 +38,7 @@ import numpy as np
 from ..config import ReconstructConfig
 from ..core.progress import ProgressFn, no_progress
 from ..core.types import View
+from ..io.disk import check_free_space, depth_maps_bytes
 from ..io.images import read_image, write_image
 from .depth import DepthStats, Predictor, load_depth, network_size, run_depth
 from .filtering import filter_view, mask_to_rgb
@@ -99,6 +100,13 @@ class ViewWork:
     fingerprint: dict[str, Any] = field(default_factory=dict)
     masks: dict[str, Path] | None = None
     overwrite: bool = False
+
+    def check_free_space(self) -> None:
+        """Stop now, with one line, if the depth maps still to write would not fit on their
+        disk (before any is computed, rather than half-way)."""
+        depth = self.config.depth
+        needed = depth_maps_bytes(self.views, self.depth_dir, depth.max_size, depth.save_png)
+        check_free_space(self.depth_dir, needed, "the depth maps")
 
     def filter_inputs(self, i: int, with_depth: set[str]) -> tuple[list[int], int]:
         """(checking views of view ``i`` that have a depth map, agreeing views a pixel needs:
@@ -188,8 +196,9 @@ class LocalExecutor:
     ) -> PerViewResult:
         """Depth, filtering and lifting of every view of ``work`` (``device``: where the
         predictor runs, already resolved)."""
-        predictor = make_predictor(device)
         views = work.views
+        work.check_free_space()
+        predictor = make_predictor(device)
         with timer("depth"):
             stats = run_depth(
                 views,

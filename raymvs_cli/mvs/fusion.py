@@ -20,6 +20,7 @@ import logging
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -254,10 +255,13 @@ def fuse_views(
     Returns:
         the number of points written.
     """
+    from ..io.disk import check_free_space, ply_bytes
     from ..io.ply import write_ply_chunks
 
     clouds = list(clouds)
     if config.voxel_size > 0 or config.outlier_neighbors > 0:
         clouds = [postprocess(PointCloud.concatenate(clouds), config)]
     chunks = [(c.xyz, c.rgb, c.normals if config.normals else None) for c in clouds]
+    needed = ply_bytes(sum(len(c) for c in clouds), config.normals)
+    check_free_space(Path(out_ply).parent, needed, "the point cloud")
     return write_ply_chunks(out_ply, chunks)

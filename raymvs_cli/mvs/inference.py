@@ -52,7 +52,7 @@ def inference_layout(model: RayMVSNet, device: torch.device) -> None:
     """Memory layout and kernels of the model for inference on ``device`` (not another
     function): on the CPU the 3D U-Net's convolutions run about 2x faster on channels-last
     (NDHWC) weights, which make them take and give channels-last volumes, and the cost volume
-    is computed by the native kernel where one is at hand (:mod:`.models.native`; it gives its
+    is computed by the native kernel where one is at hand (:mod:`raymvs_cli.native`; it gives its
     volume channels-last). Idempotent."""
     if device.type == "cpu":
         model.unet3d.to(memory_format=torch.channels_last_3d)

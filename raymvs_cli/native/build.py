@@ -8,32 +8,33 @@ through ``ctypes``. Without a compiler, or if compiling or loading fails, the Py
 
 Why at run time, and not at install time (a setuptools extension) or with
 ``torch.utils.cpp_extension``. Measured on the 2-core AMD EPYC VM (AVX2), gcc 12.2, torch 2.13
-CPU, 3 alternated rounds each:
+CPU, rounds alternated between the candidates:
 
-- First-run cost. ``cc -O3 -march=native`` of the three sources: 1.7 / 2.2 / 2.0 s, paid once
-  per machine and CPU. The same sources with a CPython module's entry point (what a
-  setuptools extension compiles): 2.9 / 2.8 / 2.1 s, paid at install time instead.
-  ``torch.utils.cpp_extension`` (a pybind11 binding that includes ``torch/extension.h``, plus
-  the C objects): 44 / 51 / 27 s, and it needs a C++ compiler, ``ninja`` and Python's headers
-  where this needs only ``cc``.
-- Every later process: finding the cached library and loading it (compiler version, CPU flags,
-  source hash, ``dlopen``) takes ~5 ms; ``cpp_extension.load`` of an already built extension
-  takes ~0.3-0.4 s (it runs ``ninja`` to check the build, then imports).
-- The boundary, per call of ``raymvs_ray_ncc`` on an empty problem (what is left is the crossing
-  itself; median of 5 rounds of 20,000 calls): ctypes 2.9 us with the tensors' ``data_ptr()``
-  taken per call (2.2 us with the pointers precomputed), a CPython extension (METH_FASTCALL)
-  1.0 us, pybind11 with tensor arguments 0.7 us. The checked wrappers of :mod:`.kernels` cost
-  ~15-25 us a call. A 640x512 view makes a few hundred calls (most are ``ray_ncc``, one per
-  1024-ray chunk and scale) in ~2 s of depth work: the ~2 us a call that a compiled binding
-  would save is under 0.1 % of it.
+- First-run cost. ``cc -O3 -march=native`` of the three sources: 1.7 / 2.2 / 2.0 s, once per
+  machine and CPU (:func:`library` in an empty cache, beside other jobs: 2.6-3.3 s). The same
+  sources with a CPython module's entry point (what a setuptools extension compiles): 2.9 / 2.8
+  / 2.1 s, at install time instead. ``torch.utils.cpp_extension`` (a pybind11 binding that
+  includes ``torch/extension.h``, plus the C objects): 44 / 51 / 27 s, and it needs a C++
+  compiler, ``ninja`` and Python's headers where this needs ``cc`` alone.
+- Every later process: :func:`library` with the library cached, 13-30 ms (5 rounds beside
+  other jobs; ``cc --version`` ~6 ms of it, hashing the sources ~3-6 ms);
+  ``cpp_extension.load`` of an extension already built, 0.29-0.38 s (it runs ``ninja`` to
+  check the build, then imports it).
+- The boundary, per call of ``raymvs_ray_ncc`` on an empty problem (the crossing alone; median
+  of 5 rounds of 20,000 calls): ctypes 2.9 us with each tensor's ``data_ptr()`` taken per call
+  (2.2 us with the pointers at hand), a CPython extension (METH_FASTCALL) 1.0 us, pybind11
+  with tensor arguments 0.7 us. The checked wrappers of :mod:`.kernels` cost 58-78 us a call on
+  tiny inputs beside other jobs, the same as wrappers without the checks (57-77 us, alternated).
+  The 12-view tabletop example at 320 px makes 5 calls a view (a cost volume, an NCC search,
+  three ray NCCs): a compiled binding would save ~10 us a view, out of more than a second.
 
-So the compiled boundary saves nothing that shows, ``cpp_extension`` costs ~30-50 s on a first
-run and more tools, and an install-time build has two faults: ``-march=native`` at install time
-builds for the machine that installs (a shared environment, or a wheel built on one CPU and run
-on another, would then execute instructions the CPU lacks, where this cache is keyed on the CPU
-that runs), and ``pip install .`` must still work without a compiler, so the run-time fallback
-is needed anyway, and a second build path beside it. Run-time compilation keeps one build path,
-builds exactly for the CPU that runs (the flags below, the arithmetic unchanged) and costs ~2 s
+So a compiled boundary saves nothing that shows, ``cpp_extension`` costs 30-50 s on a first run
+and needs more tools, and an install-time build has two faults: ``-march=native`` at install
+time builds for the machine that installs (a shared environment, or a wheel built on one CPU
+and run on another, would then execute instructions the CPU may lack, where this cache is keyed
+on the CPU that runs), and ``pip install .`` must still work without a compiler, so the
+run-time fallback stays, with a second build path beside it. The run-time build keeps one build
+path, builds for the CPU that runs (the flags below, the arithmetic unchanged) and costs ~2 s
 once per machine.
 
 A cached library is loaded only if its folder and the file are owned by this user and writable

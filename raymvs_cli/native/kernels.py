@@ -10,8 +10,8 @@ each is a chain of whole-tensor operations, one pass over memory per operation. 
 the same arithmetic (no fused multiply-adds; sums added in the same order) a few rows, planes or
 rays at a time, in the CPU's cache, on threads of their own that do not spin: at 640x512 the
 cost volume ~5x faster, the NCC search ~3x, the ray samples' NCC ~4x, a whole view ~1.5x
-(benchmarks/RESULTS.md, "Session 28 (2026-12-23): native C kernels for the cost volume and the
-two NCC searches (issue 22)"). The numbers are the PyTorch code's to float rounding.
+(benchmarks/RESULTS.md, 2026-12-23 (fa5ef3a)). The numbers are the PyTorch code's to float
+rounding.
 
 How the library is built and loaded, and ``RAYMVS_COMPILE``: :mod:`.build`.
 """

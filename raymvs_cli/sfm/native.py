@@ -3,10 +3,11 @@
 COLMAP's native code can end the process it runs in: an exception thrown on one of its worker
 threads (SQLite's "database or disk is full" while the extractor writes the database) calls
 ``std::terminate``, and glog's failure handler prints a native stack trace before the abort
-(exit status 134). So each native stage of :data:`~raymvs_cli.sfm.child.STAGES` (feature
-extraction, matching, guided matching, mapping, undistortion) runs in a child process
-(:mod:`raymvs_cli.sfm.child`, started with ``sys.executable``), and :func:`run_stage` turns how it
-ended into the stage's value or one line:
+(exit status 134). So the native stages of :data:`~raymvs_cli.sfm.child.STAGES` (feature
+extraction, matching, guided matching, mapping, undistortion) run in a child process
+(:mod:`raymvs_cli.sfm.child`, started with ``sys.executable``; one per SfM run,
+:class:`NativeStages`), and :meth:`NativeStages.run` turns how a stage ended into its value or
+one line:
 
 - success: the stage's value; its progress events and log records reach ``progress`` and this
   process's loggers as they come;
@@ -20,15 +21,18 @@ ended into the stage's value or one line:
   group): :class:`~raymvs_cli.core.signals.Interrupted`, as if this process had got it.
 
 A stop signal to this process raises there (:mod:`raymvs_cli.core.signals`) while it waits for
-the child, which is then stopped (SIGTERM, SIGKILL after 5 s) before the exception goes on: the
-command ends with its usual line and status. The stages write their markers in the parent only
-after a stage succeeded (``features.done``, ``matches.done``), so a rerun resumes. The child's
-stderr is logged at debug level when a stage fails.
+the child, which is then stopped (SIGTERM, SIGKILL after ``STOP_GRACE_S``) before the exception
+goes on: the command ends with its usual line and status. A child whose parent is gone (even
+killed) ends too: its stdin closes. The stages' markers are written in the parent once a stage
+succeeded (``features.done``, ``matches.done``), so a rerun resumes. The child's stderr is
+logged at debug level when a stage fails.
 
-Isolation costs one interpreter start per stage (numpy and pycolmap imported, no torch); each
-stage logs at debug level its time and the part of it spent in the stage itself. The
-environment variable ``RAYMVS_SFM_ISOLATION=0`` runs the stages in this process instead (the
-same functions, arguments and log files: for measuring what isolation costs).
+What isolation costs: one interpreter start per SfM run (numpy and pycolmap imported, no torch;
+it overlaps the parent's reading of the photos), and a few milliseconds per stage for the
+requests and events. Each stage logs at debug level its time and the part of it spent in the
+stage itself. The environment variable ``RAYMVS_SFM_ISOLATION=0`` runs the stages in this
+process instead (the same functions, arguments and log file: for measuring what isolation
+costs, or for tests that patch the stages).
 """
 
 from __future__ import annotations

@@ -24,11 +24,11 @@ Steps of :func:`run_sfm`, each cached in ``work/sfm``:
 6. ``sfm.json``, and the conversion, once, to views and sparse points
    (:mod:`~raymvs_cli.sfm.views`).
 
-Steps 2-5 are native stages: each runs in a child process (:mod:`~raymvs_cli.sfm.native`), so a
-native abort (a full disk while COLMAP writes its database) ends the run with one line, and a
-stage's marker is written only once the stage succeeded (a rerun resumes from there).
+Steps 2-5 are native stages: they run in a child process (:mod:`~raymvs_cli.sfm.native`, one per
+run), so a native abort (a full disk while COLMAP writes its database) ends the run with one
+line, and a stage's marker is written only once the stage succeeded (a rerun resumes there).
 ``RAYMVS_SFM_ISOLATION=0`` runs them in this process. COLMAP's own log goes to
-``work/sfm/colmap.log.<time>.<pid>``, one file per stage, not to the terminal.
+``work/sfm/colmap.log.<time>.<pid>``, not to the terminal.
 """
 
 from __future__ import annotations
@@ -48,38 +48,14 @@ from ..io.masks import file_digest, photo_mask, write_mask
 from .mapping import no_model_error
 from .matching import GUIDED_RECORDS
 from .native import NativeStages
-from .photos import (
-    auto_camera_mode,
-    collect_images,
-    list_photos,
-    photo_names,
-    rotated_photos,
-    upright_photos,
-)
-from .undistort import check_undistort_space, undistort_masks, warp_mask
-from .views import (
-    SfMResult,
-    load_colmap_model,
-    load_sfm_result,
-    photo_sizes,
-    registered_image_names,
-)
+from .photos import auto_camera_mode, collect_images, photo_names, rotated_photos, upright_photos
+from .undistort import check_undistort_space
+from .views import SfMResult, load_sfm_result
 
 if TYPE_CHECKING:
     from ..config import SfMConfig
 
-__all__ = [  # run_sfm, and the names other modules read from this one
-    "SfMResult",
-    "collect_images",
-    "list_photos",
-    "load_colmap_model",
-    "photo_sizes",
-    "registered_image_names",
-    "run_sfm",
-    "sfm_options_record",
-    "undistort_masks",
-    "warp_mask",
-]
+__all__ = ["run_sfm", "sfm_options_record"]
 
 log = logging.getLogger(__name__)
 
@@ -219,8 +195,16 @@ def _forget_other_features(sfm_dir: Path, names: list[str]) -> None:
     features_done = sfm_dir / "features.done"
     previous = features_done.read_text().splitlines() if features_done.is_file() else None
     if previous != names:  # new run, or the folder changed: features must be redone
-        for name in ("database.db", "features.done", "matches.done"):
+        _remove_database(sfm_dir / "database.db")
+        for name in ("features.done", "matches.done"):
             (sfm_dir / name).unlink(missing_ok=True)
+
+
+def _remove_database(database: Path) -> None:
+    """Delete a database with SQLite's files beside it (a write-ahead log left by an
+    interrupted writer would otherwise be replayed into the next database of that name)."""
+    for suffix in ("", "-wal", "-shm", "-journal"):
+        database.with_name(database.name + suffix).unlink(missing_ok=True)
 
 
 def _extract(
@@ -237,7 +221,7 @@ def _extract(
     features_done, database = sfm_dir / "features.done", sfm_dir / "database.db"
     if features_done.is_file():
         return
-    database.unlink(missing_ok=True)  # a half-written database from an interruption
+    _remove_database(database)  # a half-written database from an interruption
     task = f"SfM: extracting features ({len(names)} images)"
     progress(task, 0, None)
     mask_dir = None

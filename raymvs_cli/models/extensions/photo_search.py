@@ -26,7 +26,8 @@ Two implementations of step 1 compute the same numbers: :func:`ncc_profile_rays`
 rays (training, any batch), and :func:`ncc_profile_dense` for every pixel of an image, which
 warps whole source images per t and sums windows with separable box filters, in bands of rows
 that stay in the CPU cache (inference; also the NCC refinement of raymvs_cli/mvs/ncc_refine.py);
-on the CPU that loop runs in C where it can be compiled (:mod:`.native`), in PyTorch otherwise.
+on the CPU that loop runs in C where it can be compiled (:mod:`raymvs_cli.native`), in PyTorch
+otherwise.
 """
 
 from __future__ import annotations

@@ -132,7 +132,15 @@ def ray_ncc(
         return torch.stack(
             [
                 native.ray_ncc(
-                    lib, g[i, 1:, 0], A[i], b[i], pix[i], depths[i], ref[i], ref_std[i], *args
+                    lib,
+                    g[i, 1:, 0],
+                    A[i],
+                    b[i],
+                    pix[i],
+                    depths[i].float().contiguous(),
+                    ref[i],
+                    ref_std[i],
+                    *args,
                 )
                 for i in range(B)
             ]
