@@ -515,9 +515,14 @@ def threshold_table(scenes: list[dict], threshold: float):
 
 
 def mean_clouds(scenes: list[dict], modes: tuple[str, ...] = MODES) -> dict[str, Any]:
-    """Mean accuracy / completeness / overall / F@2 per mode over the scored scenes."""
+    """Mean accuracy / completeness / overall / F@2 per mode over the scored scenes (those
+    where every mode has a finite overall score: a failed SfM leaves no points in the box)."""
     keys = ("accuracy", "completeness", "overall", "fscore_2")
-    ok = [s for s in scenes if all(s[m].get("cloud") for m in modes)]
+    ok = [
+        s
+        for s in scenes
+        if all(np.isfinite(s[m].get("cloud", {}).get("overall", np.nan)) for m in modes)
+    ]
 
     def mean_of(entries: list[dict]) -> dict[str, Any]:
         return {

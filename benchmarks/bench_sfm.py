@@ -4,7 +4,7 @@ Usage::
 
     python benchmarks/bench_sfm.py [--seed 102] [--views 25 50 100] [--size 640x512]
                                    [--layout dtu] [--supersample 2] [--threads 2]
-                                   [--pairing auto] [--guided auto] [--guided-scope unregistered]
+                                   [--pairing auto] [--guided auto]
                                    [--max-image-size N] [--max-features N]
                                    [--retrieval-neighbors N] [--retrieval-sequential N]
                                    [--retrieval-words N] [--set KEY=VALUE ...]
@@ -312,6 +312,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "config": config.to_dict(),
         "accuracy": camera_errors(sfm_dir / "sparse", scene_dir),
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        # COLMAP's native stages run in a child process (raymvs_cli.sfm.native)
+        "peak_rss_children_mib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
     }
 
 
@@ -323,7 +325,6 @@ def sfm_settings(args: argparse.Namespace) -> list[str]:
     named = {
         "pairing": args.pairing,
         "guided_matching": None if args.guided is None else guided[args.guided],
-        "guided_scope": args.guided_scope,
         "max_image_size": args.max_image_size,
         "max_num_features": args.max_features,
         "retrieval_neighbors": args.retrieval_neighbors,
@@ -346,7 +347,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--pairing", choices=("auto", "exhaustive", "retrieval", "sequential"))
     p.add_argument("--guided", choices=("auto", "on", "off"), help="guided_matching")
-    p.add_argument("--guided-scope", choices=("unregistered", "all"))
     p.add_argument("--max-image-size", type=int)
     p.add_argument("--max-features", type=int, help="max_num_features")
     p.add_argument("--retrieval-neighbors", type=int)
