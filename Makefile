@@ -18,7 +18,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.raymvs-installed
 
 # libusb-1.0, which open3d's wheels load: open3d 0.20's Linux wheel needs libusb-1.0.so.0 from
-# the system (0.18 and 0.19 link it in), its macOS arm64 wheel Homebrew's
+# the system (the 0.18 and 0.19 wheels need none), its macOS arm64 wheel Homebrew's
 # /opt/homebrew/opt/libusb/lib/libusb-1.0.0.dylib. LIBUSB is the name that ld and ctypes know.
 LIBUSB      := usb-1.0
 LIBUSB_DEB  := libusb-1.0-0

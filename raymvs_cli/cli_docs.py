@@ -30,7 +30,9 @@ def cli_markdown() -> str:
     for name, text in COMMANDS.items():
         lines.append(f"- [`raymvs {name}`](#raymvs-{name}): {text}")
     lines.append("")
-    with click.Context(cli, info_name="raymvs", terminal_width=100) as group:
+    # the group's context settings (-h / --help), as `raymvs` itself makes its context
+    settings = {**cli.context_settings, "terminal_width": 100}
+    with click.Context(cli, info_name="raymvs", **settings) as group:
         for name in COMMANDS:
             command = cli.get_command(group, name)
             with click.Context(command, info_name=name, parent=group, terminal_width=100) as ctx:
