@@ -49,7 +49,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import os
 import platform
 import resource
@@ -67,6 +66,7 @@ from raymvs_cli.core.runtime import prepare_process
 
 prepare_process()  # before torch loads, as the command line does (every script imports this one)
 
+from raymvs_cli.io.jsonable import jsonable
 from raymvs_cli.synthetic.cameras import look_at as synth_look_at  # noqa: E402
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
@@ -722,24 +722,6 @@ def command_line() -> str:
 def default_out(script: str, quick: bool) -> Path:
     """``benchmarks/results/<script>.json`` (``<script>_quick.json`` for smoke runs)."""
     return RESULTS_DIR / f"{script}{'_quick' if quick else ''}.json"
-
-
-def jsonable(obj: Any) -> Any:
-    """``obj`` with numpy scalars / arrays and Paths converted, NaN and inf as None."""
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    if isinstance(obj, (float, np.floating)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def write_json(path: Path, result: dict) -> Path:

@@ -213,7 +213,7 @@ def sfm_to_gt(work_dir: Path, scene_dir: Path) -> tuple[np.ndarray, dict[str, fl
     """Similarity gt_from_sfm from the camera centres of the SfM run (views.json) and the GT."""
     from raymvs_cli.evaluation.align import apply_similarity, decompose_similarity, umeyama
     from raymvs_cli.io.scene import load_mvsnet_scene
-    from raymvs_cli.pipeline import load_prepared
+    from raymvs_cli.io.workdir import load_prepared
 
     est = {v.name: v.center for v in load_prepared(work_dir).views}
     gt = {v.name: v.center for v in load_mvsnet_scene(scene_dir).views}
@@ -558,7 +558,7 @@ def mean_clouds(scenes: list[dict], modes: tuple[str, ...] = MODES) -> dict[str,
 def main() -> None:
     from raymvs_cli.core.console import setup_logging
     from raymvs_cli.evaluation.metrics import format_depth_table, merge_depth_metrics
-    from raymvs_cli.pipeline import predictor_options
+    from raymvs_cli.mvs.predictor import predictor_options
 
     args = parse_args()
     setup_logging(quiet=True)

@@ -51,11 +51,11 @@ from .core.runlog import run_identity, run_log
 from .inputs import Inputs, check_inputs, check_writable
 from .io.atomic import atomic_write_text
 from .io.lock import folder_lock
-from .io.workdir import PreparedViews, load_prepared, views_to_json  # noqa: F401 (re-exported)
+from .io.workdir import PreparedViews
 from .mvs.depth import Predictor
 from .mvs.executors import EXECUTORS, LocalExecutor, ViewWork
 from .mvs.fusion import fuse_views
-from .mvs.predictor import predictor_factory, predictor_options, resolve_device  # noqa: F401
+from .mvs.predictor import predictor_factory, resolve_device
 from .report import report_lines, write_report
 
 log = logging.getLogger(__name__)

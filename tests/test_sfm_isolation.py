@@ -8,10 +8,10 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from test_reliability import error_lines, wait_for
 
 from raymvs_cli.config import preset
 from raymvs_cli.core.errors import RaymvsError
@@ -24,18 +24,6 @@ FULL_DISK = (
     "no space left on the device while SfM wrote its database: free some space and rerun the "
     "command to resume"
 )
-
-
-def error_lines(err: str) -> list[str]:
-    return [line for line in err.splitlines() if line.strip()]
-
-
-def wait_for(predicate, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)
 
 
 def sfm_child(parent: int) -> int | None:

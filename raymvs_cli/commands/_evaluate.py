@@ -14,6 +14,7 @@ from rich.table import Table
 
 from ..core.console import console
 from ..core.errors import RaymvsError
+from ..io.jsonable import jsonable
 
 
 def floats(text: str, what: str, count: int | None = None) -> list[float]:
@@ -62,23 +63,6 @@ def read_points(path: Path) -> np.ndarray:
     if len(xyz) == 0:
         raise RaymvsError(f"{path}: the point cloud is empty")
     return xyz
-
-
-def jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return v if math.isfinite(v) else None  # JSON has no NaN / inf
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def write_json(target: str | None, result: dict) -> None:
