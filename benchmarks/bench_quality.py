@@ -38,6 +38,8 @@ metadata), photo textures held out from training, cached under ``benchmarks/_dat
     of a synthetic scene, and points within ``TABLE_MARGIN`` GT voxels of it are dropped), its
     accuracy is the same. A generated table is often textureless (about a quarter of a scene's
     GT points lie on it), which no photo-consistency can reconstruct; DTU does not score it.
+    "table" scores the completeness of those other GT points (the table top) alone, so the two
+    regions' completeness can be compared.
     Target: SfM no more than 25 % worse, i.e. both ratios <= 1.25. ``--cameras gt`` runs the
     GT-cameras reconstruction only (half the time; enough to compare weights or filters).
     ``--conf-thresholds`` filters and fuses the same depth maps again at other confidence
@@ -147,13 +149,14 @@ def evaluate_depth(
     ray_stride: int = 1,
     ncc: dict[str, Any] | None = None,
     depth_spacing: str | None = None,
-    ncc_from: str = "network",
+    use_photo: bool = True,
     num_depth: int | None = None,
 ):
     """Per reference view: depth_metrics of the coarse / final / SDF depth (and of the
     NCC-refined one with ``ncc``, :class:`~raymvs_cli.mvs.ncc_refine.NccOptions` fields), and the
     time (every pixel refined; ``ray_stride`` > 1 as the presets; planes with
-    ``depth_spacing``, ``num_depth`` of them)."""
+    ``depth_spacing``, ``num_depth`` of them; ``use_photo``: the network's photo search, with
+    weights that have it)."""
     from raymvs_cli.evaluation.metrics import depth_metrics
     from raymvs_cli.io.pfm import read_pfm
     from raymvs_cli.io.scene import load_mvsnet_scene
@@ -182,7 +185,7 @@ def evaluate_depth(
             ray_stride=ray_stride,
             ncc=ncc,
             depth_spacing=depth_spacing,
-            ncc_from=ncc_from,
+            use_photo=use_photo,
             num_depth=num_depth,
         )
         seconds = time.perf_counter() - t0
@@ -267,12 +270,20 @@ def evaluate_clouds(
     def score(xyz: np.ndarray) -> dict[str, Any]:
         cloud, dist = evaluate_cloud(xyz, gt_xyz, bbox, return_distances=True, **CLOUD)
         # the same distances, completeness over the GT points above the table only
-        objects = replace(dist, gt_used=dist.gt_used & above_table(dist.gt_xyz))
+        on_objects = above_table(dist.gt_xyz)
+        objects = replace(dist, gt_used=dist.gt_used & on_objects)
+        table = replace(dist, gt_used=dist.gt_used & ~on_objects)
+        region = {"downsample": CLOUD["downsample"]}
         return {
             "cloud": cloud,
             "cloud_objects": {
                 **summarize_distances(objects, CLOUD["thresholds"], CLOUD["max_dist"]),
-                "downsample": CLOUD["downsample"],
+                **region,
+            },
+            # the other GT points: the table top, whose completeness the objects score leaves out
+            "cloud_table": {
+                **summarize_distances(table, CLOUD["thresholds"], CLOUD["max_dist"]),
+                **region,
             },
         }
 
@@ -419,6 +430,7 @@ def cloud_table(scenes: list[dict], mean: dict):
         table.add_column(col, justify="right")
     table.add_column("obj. comp.", justify="right")
     table.add_column("obj. overall", justify="right")
+    table.add_column("table comp.", justify="right")
     table.add_column("SfM/GT acc.", justify="right")
     table.add_column("SfM/GT comp.", justify="right")
     table.add_column("SfM/GT overall", justify="right")
@@ -438,6 +450,7 @@ def cloud_table(scenes: list[dict], mean: dict):
         for label, e, scores, r in rows:
             c = scores.get("cloud", {})
             o = scores.get("cloud_objects", {})
+            tab = scores.get("cloud_table", {})
             extra = ""
             if label != "GT" and "alignment" in e and scores is e:
                 extra = f"{e['registered']}, {fmt(e['alignment']['centre_rms_mm'])} mm"
@@ -449,6 +462,7 @@ def cloud_table(scenes: list[dict], mean: dict):
                 f"{e['points']:,}" if "points" in e else e.get("error", "-")[:40],
                 fmt(o.get("completeness")),
                 fmt(o.get("overall")),
+                fmt(tab.get("completeness")),
                 *(fmt(r.get(k), 2) for k in RATIO_KEYS),
                 extra,
             ]
@@ -527,7 +541,8 @@ def mean_clouds(scenes: list[dict], modes: tuple[str, ...] = MODES) -> dict[str,
     def mean_of(entries: list[dict]) -> dict[str, Any]:
         return {
             part: {k: float(np.mean([e[part][k] for e in entries])) for k in keys}
-            for part in ("cloud", "cloud_objects")
+            for part in ("cloud", "cloud_objects", "cloud_table")
+            if all(part in e for e in entries)
         }
 
     out: dict[str, Any] = {"scene": f"mean ({len(ok)})", "scenes_scored": len(ok)}
@@ -537,7 +552,8 @@ def mean_clouds(scenes: list[dict], modes: tuple[str, ...] = MODES) -> dict[str,
                 part: {k: float(np.mean([s[mode][part][k] for s in ok])) for k in keys}
                 if ok
                 else {}
-                for part in ("cloud", "cloud_objects")
+                for part in ("cloud", "cloud_objects", "cloud_table")
+                if all(part in s[mode] for s in ok)
             },
             "points": int(np.mean([s[mode]["points"] for s in ok])) if ok else 0,
         }
@@ -587,7 +603,7 @@ def main() -> None:
                 config.depth.ray_stride,
                 ncc=options.get("ncc"),
                 depth_spacing=options.get("depth_spacing"),
-                ncc_from=options.get("ncc_from", "network"),
+                use_photo=options.get("use_photo", True),
                 num_depth=options.get("num_depth"),
             )
             clouds.append(

@@ -72,7 +72,7 @@ def evaluate_real(
     ray_stride: int = 1,
     ncc: dict[str, Any] | None = None,
     depth_spacing: str | None = None,
-    ncc_from: str = "network",
+    use_photo: bool = True,
     num_depth: int | None = None,
 ) -> list[dict[str, Any]]:
     """Per reference view: relative depth error at the view's sparse points."""
@@ -105,7 +105,7 @@ def evaluate_real(
             ray_stride=ray_stride,
             ncc=ncc,
             depth_spacing=depth_spacing,
-            ncc_from=ncc_from,
+            use_photo=use_photo,
             num_depth=num_depth,
         )
         seconds = time.perf_counter() - t0
@@ -179,7 +179,7 @@ def main() -> None:
 
     photo = DepthConfig().ncc_options() if args.photo else None
     photo = photo.to_dict() if photo else None
-    ncc_from = DepthConfig().ncc_from  # the refinement as the pipeline runs it
+    use_photo = DepthConfig().photo_search  # the network as the pipeline runs it
     spacing = None if args.spacing == "trained" else args.spacing
     planes = args.planes or None
     keys = {**DEPTH_KEYS, "photo": "depth"} if photo else DEPTH_KEYS
@@ -200,7 +200,7 @@ def main() -> None:
                 stride,
                 photo,
                 spacing,
-                ncc_from,
+                use_photo,
                 planes,
             )
         real = {
@@ -212,7 +212,7 @@ def main() -> None:
                 stride,
                 photo,
                 spacing,
-                ncc_from,
+                use_photo,
                 planes,
             )
             for p in args.real
@@ -223,7 +223,7 @@ def main() -> None:
                 "ray_stride": stride,
                 "num_depth": model.planes(planes),
                 "ncc": photo,
-                "ncc_from": ncc_from if photo else None,
+                "use_photo": use_photo,
                 "depth_spacing": spacing or model.config.depth_spacing,
                 "synthetic": {
                     k: merge_depth_metrics([v["metrics"][k] for v in synth]) for k in keys

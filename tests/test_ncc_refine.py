@@ -7,7 +7,7 @@ import pytest
 import torch
 from _planes import look_at, plane_depth
 
-from raymvs_cli.mvs.ncc_refine import INTERVAL_PLANES, NccOptions, ncc_refine
+from raymvs_cli.mvs.ncc_refine import INTERVAL_PLANES, NccOptions, ncc_profile_at, ncc_refine
 
 H, W = 96, 128
 K = np.array([[110.0, 0, 63.5], [0, 110.0, 47.5], [0, 0, 1]])
@@ -132,6 +132,28 @@ def test_a_peak_outside_the_searched_range_is_not_taken():
     depth, accepted, _ = ncc_refine(images, Ks, T, start, interval, wider)
     assert accepted[inner].float().mean() > 0.9
     assert ((depth - gt) / interval)[inner & accepted].abs().median() < 0.05
+
+
+def test_the_profile_at_a_pixel_is_the_search_the_refinement_ran():
+    """``ncc_profile_at`` (what ``raymvs depth --ray`` plots): the depths tried at one pixel,
+    centred on its start depth, and scores whose peak is the refinement's score there and whose
+    best sample is next to the depth the refinement took."""
+    images, Ks, T, gt = scene()
+    interval = 0.01 * gt
+    start = gt + 0.4 * interval
+    options = NccOptions(range_px=0.5)
+    depth, accepted, score = ncc_refine(images, Ks, T, start, interval, options)
+    for u, v in ((64, 48), (20, 70), (100, 15)):
+        assert accepted[v, u]
+        depths, scores = ncc_profile_at(images, Ks, T, start, interval, (u, v), options)
+        assert depths.shape == scores.shape == (options.samples,)
+        mid = options.samples // 2
+        assert float(depths[mid]) == pytest.approx(float(start[v, u]), rel=1e-6)
+        assert torch.all(depths[1:] > depths[:-1])
+        assert float(scores.max()) == pytest.approx(float(score[v, u]), abs=0.02)
+        step = float(depths[1] - depths[0])
+        assert abs(float(depths[scores.argmax()] - depth[v, u])) <= step
+        assert float(depths[0]) < float(gt[v, u]) < float(depths[-1])
 
 
 def test_range_in_pixels_sets_each_pixels_half_range():

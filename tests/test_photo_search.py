@@ -145,7 +145,7 @@ def test_with_a_ray_stride_the_filled_pixels_are_gated_too():
 
 @pytest.mark.parametrize("stride, gated", [(1, False), (2, True)])
 def test_the_refinement_from_the_field_skips_the_photo_search(stride, gated):
-    """``ncc_from="field"``: the network stops at the ray field (whose depth does not depend on
+    """``use_photo=False``: the network stops at the ray field (whose depth does not depend on
     the photo search) and the refinement searches around that depth."""
     import numpy as np
 
@@ -161,7 +161,7 @@ def test_the_refinement_from_the_field_skips_the_photo_search(stride, gated):
     gate = float(np.median(plain["coarse_confidence"])) if gated else 0.0
     kw = dict(ray_stride=stride, min_confidence=gate)
     plain = predict_depth(model, images, Ks, T, lo, hi, **kw)
-    field = predict_depth(model, images, Ks, T, lo, hi, ncc={}, ncc_from="field", **kw)
+    field = predict_depth(model, images, Ks, T, lo, hi, ncc={}, use_photo=False, **kw)
     assert "photo_gate" not in field and "depth_field" not in field
     np.testing.assert_allclose(field["depth_network"], plain["depth_field"], rtol=1e-6)
     np.testing.assert_array_equal(field["confidence"], plain["confidence"])
@@ -173,5 +173,3 @@ def test_the_refinement_from_the_field_skips_the_photo_search(stride, gated):
     # from the network's final depth: the same search around the gated depth
     final = predict_depth(model, images, Ks, T, lo, hi, ncc={}, **kw)
     np.testing.assert_array_equal(final["depth_network"], plain["depth"])
-    with pytest.raises(ValueError, match="ncc_from"):
-        predict_depth(model, images, Ks, T, lo, hi, ncc={}, ncc_from="coarse")

@@ -111,6 +111,16 @@ def test_predictor_options_carry_the_number_of_planes():
             preset("default").with_settings([bad])
 
 
+def test_the_photo_search_is_off_by_default_and_reaches_the_predictor():
+    from raymvs_cli.mvs.predictor import predictor_options
+
+    # one depth path: the ray field, then the NCC refinement; the network's own search only asked
+    assert predictor_options(preset("default"))["use_photo"] is False
+    assert all(preset(name).depth.photo_search is False for name in ("fast", "default", "strict"))
+    on = predictor_options(preset("default").with_settings(["photo_search=true"]))
+    assert on["use_photo"] is True and "ncc" in on
+
+
 def test_ncc_search_settings_reach_the_predictor():
     from raymvs_cli.mvs.predictor import predictor_options
 

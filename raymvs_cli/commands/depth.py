@@ -4,11 +4,11 @@ SOURCE is a photo folder (SfM runs, or is reused, in a work folder), a ``raymvs 
 work folder, or an MVSNet scene. The depth settings are reconstruct's (the same preset and
 ``--set`` overrides, through ``mvs.predictor.predictor_options``), so the depth map is the one
 reconstruct computes. Writes depth, coarse depth and confidence (PFM + PNG), with the NCC
-refinement (on by default) also the depth it started from (``NAME_network.pfm``/``.png``; the
-ray field's with the default ``ncc_from=field``), and,
-per ``--ray X,Y``, a plot of the K SDF samples along the ray of the nearest pixel that ran the
-ray stage (with the default ray stride every 5th pixel and row; ``--set ray_stride=1`` for every
-pixel).
+refinement (on by default) also the depth it started from (``NAME_network.pfm``/``.png``: the
+ray field's), and, per ``--ray X,Y``, a plot of the depth stage along the ray of the nearest
+pixel that ran the ray stage (with the default ray stride every 5th pixel and row; ``--set
+ray_stride=1`` for every pixel): the K SDF samples of the ray field, and the NCC refinement's
+search there (the score of every depth it tried, the range it searched, the depth it took).
 """
 
 from __future__ import annotations
@@ -72,8 +72,11 @@ def plot_ray(
     pixel: tuple[int, int],
     title: str,
     gt_depth: float | None = None,
+    ncc_profile: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> None:
-    """Plot the K SDF samples along the ray of network pixel (u, v) vs depth, atomically."""
+    """Plot the K SDF samples along the ray of network pixel (u, v) vs depth and, given, the
+    NCC refinement's profile there (``ncc_profile``: the depths tried and their scores, on a
+    second axis), atomically."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -97,6 +100,17 @@ def plot_ray(
             ax.plot(depths, sdf, "o-", color="tab:blue", label=f"SDF ({K} samples)")
         ax.axvspan(start, end, color="tab:blue", alpha=0.06, label="ray segment")
     ax.axhline(0.0, color="grey", lw=0.8)
+    handles = []
+    if ncc_profile is not None:
+        depths, scores = ncc_profile
+        ax2 = ax.twinx()
+        shown = scores > -1  # -1: nothing comparable, or a flat window
+        handles += ax2.plot(
+            depths[shown], scores[shown], "s-", ms=3, color="tab:cyan", label="NCC search score"
+        )
+        ax2.axvspan(depths[0], depths[-1], color="tab:cyan", alpha=0.05)
+        ax2.set_ylim(-1.05, 1.05)
+        ax2.set_ylabel("NCC (mean of the best sources)")
     lines = [
         ("depth", "tab:red", "-", "predicted depth"),
         ("depth_network", "tab:brown", "-", "network depth (where the NCC refinement started)"),
@@ -111,11 +125,42 @@ def plot_ray(
     ax.set_xlabel("depth along the ray (camera z)")
     ax.set_ylabel("normalised SDF")
     ax.set_title(title)
-    ax.legend(fontsize=8, loc="best")
+    got, names = ax.get_legend_handles_labels()
+    ax.legend(got + handles, names + [h.get_label() for h in handles], fontsize=8, loc="best")
     fig.tight_layout()
     with atomic_write(path) as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
+
+
+def ncc_search_at(ref, srcs, maps, pixel, config, device) -> tuple[np.ndarray, np.ndarray]:
+    """The NCC refinement's search at network pixel (u, v) of ``ref``'s depth map: the depths
+    it tried around the network's depth and their scores (``mvs.ncc_refine.ncc_profile_at``)."""
+    import torch
+
+    from ..models.cost_volume import hypothesis_interval
+    from ..mvs.depth import load_image
+    from ..mvs.ncc_refine import INTERVAL_PLANES, ncc_profile_at
+
+    h, w = maps["depth"].shape
+    views = [ref, *srcs]
+    images = np.stack([load_image(v, w, h) for v in views]).astype(np.float32) / 255.0
+    K = np.stack([v.resized(w, h).K for v in views]).astype(np.float32)
+    T = np.stack([v.cam_from_world for v in views]).astype(np.float32)
+    depth = torch.from_numpy(maps["depth_network"])
+    lo, hi = torch.tensor([ref.depth_min]), torch.tensor([ref.depth_max])
+    interval = hypothesis_interval(depth[None], lo, hi, INTERVAL_PLANES, config.depth.depth_spacing)
+    with torch.inference_mode():
+        depths, scores = ncc_profile_at(
+            torch.from_numpy(images.transpose(0, 3, 1, 2)).to(device),
+            torch.from_numpy(K).to(device),
+            torch.from_numpy(T).to(device),
+            depth.to(device),
+            interval[0].to(device),
+            pixel,
+            config.depth.ncc_options(),
+        )
+    return depths.cpu().numpy(), scores.cpu().numpy()
 
 
 @click.command("depth")
@@ -268,7 +313,10 @@ def command(
         title = f"{ref.name}: ray at pixel ({x:g}, {y:g})"
         if (u, v) != (u0, v0):
             title += f", nearest ray-stage pixel ({u}, {v}) of {dv.width}x{dv.height}"
-        plot_ray(path, maps, (u, v), title, gt_value)
+        profile = None
+        if "depth_network" in maps and config.depth.ncc_refine:
+            profile = ncc_search_at(ref, srcs, maps, (u, v), config, dev)
+        plot_ray(path, maps, (u, v), title, gt_value, profile)
     console.print(
         f"[bold]{ref.name}[/]: depth {dv.width}x{dv.height} from {len(srcs)} sources -> {out_dir}"
         + (f" ({len(rays)} ray plot(s))" if rays else "")

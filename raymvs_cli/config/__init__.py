@@ -31,7 +31,6 @@ from typing import Any
 from ..core.settings import parse_setting, parse_value
 from .mvs import (
     INTERVAL_PLANES,
-    NCC_FROM,
     SAMPLE_MODES,
     DepthConfig,
     DepthRangeConfig,
@@ -45,7 +44,6 @@ from .sfm import CAMERA_MODES, PRINCIPAL_POINT_REFINEMENTS, SfMConfig
 __all__ = [
     "CAMERA_MODES",
     "INTERVAL_PLANES",
-    "NCC_FROM",
     "PRESETS",
     "PRINCIPAL_POINT_REFINEMENTS",
     "SAMPLE_MODES",
@@ -137,7 +135,7 @@ PRESETS: dict[str, ReconstructConfig] = {
     ),
     "default": ReconstructConfig(),
     "strict": ReconstructConfig(
-        depth=DepthConfig(ray_stride=1),
+        depth=DepthConfig(ray_stride=1, depth_planes=0),
         filter=FilterConfig(
             conf_threshold=0.7, max_reproj_error=0.3, max_rel_depth_diff=0.001, tight_consistent=0
         ),

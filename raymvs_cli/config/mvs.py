@@ -11,10 +11,6 @@ from ..models.config import DEPTH_SPACINGS
 SAMPLE_MODES = ("nearest", "bilinear")
 
 
-NCC_FROM = ("network", "field")
-"""Where the depth stage's NCC refinement starts (``mvs.inference.predict_depth``'s
-``ncc_from``): the network's final depth, or its ray field's depth (before the photo gate)."""
-
 INTERVAL_PLANES = 48
 """The depth stage's refinement measures its ranges (``NccOptions.half_range``, ``min_range``) in
 intervals of this many planes over the view's depth range, spaced as the network's coarse planes:
@@ -157,19 +153,23 @@ class DepthConfig(Settings):
     """Spacing of the coarse depth planes over a view's depth range at inference: "inverse"
     (uniform in 1/depth: near surfaces get finer intervals) or "depth" (uniform, as the shipped
     weights were trained)."""
-    depth_planes: int = 0
+    depth_planes: int = 64
     """Coarse depth planes at inference (a multiple of 4); 0: as many as the weights were
-    trained with (96 for the shipped ones). More planes make the coarse depth, and the ray
-    stage's samples around it, finer; the coarse stage's time grows with them."""
+    trained with (96 for the shipped ones; the ``strict`` preset). More planes make the coarse
+    depth, and the ray stage's samples around it, finer; the coarse stage's time grows with
+    them. At 64 the coarse stage costs a third less than at 96 and the clouds of the held-out
+    scenes are as good (the NCC refinement after the ray field makes the fine depth); at 48
+    they are worse (RESULTS.md, entry "2026-12-25 (XXXREV): depth v3...")."""
     ncc_refine: bool = True
     """Refine the network's depth by a normalised cross-correlation search along each ray
     (:mod:`raymvs_cli.mvs.ncc_refine`): where the photos show texture and agree, the depth moves
     to the best-matching offset; elsewhere it stays the network's."""
-    ncc_from: str = "field"
-    """NCC refinement: where it searches. "network": around the network's final depth;
-    "field": around the ray field's own depth, and with weights that have the photo search the
-    network then stops at the ray field (its photo search and gate are skipped: the
-    refinement takes their place)."""
+    photo_search: bool = False
+    """With weights that have it, run the network's own photometric search and its learned gate
+    after the ray field (``models/extensions/photo_search.py``); the NCC refinement then starts
+    from the gated depth. Off: the network stops at the ray field, and the NCC refinement takes
+    the search's place: better clouds for less time per view (RESULTS.md, entry "2026-12-25
+    (XXXREV): depth v3...")."""
     ncc_range: float = NccOptions.half_range
     """NCC refinement: search the network's depth +- at most this many coarse intervals
     (exactly so many with ``ncc_range_px = 0``), of ``ncc_refine.INTERVAL_PLANES`` (48) planes
@@ -194,10 +194,6 @@ class DepthConfig(Settings):
             raise ValueError(
                 f"DepthConfig.depth_spacing must be one of {', '.join(DEPTH_SPACINGS)}, "
                 f"got {self.depth_spacing!r}"
-            )
-        if self.ncc_from not in NCC_FROM:
-            raise ValueError(
-                f"DepthConfig.ncc_from must be one of {', '.join(NCC_FROM)}, got {self.ncc_from!r}"
             )
         if self.max_size < 16:
             raise ValueError(f"DepthConfig.max_size must be >= 16, got {self.max_size}")

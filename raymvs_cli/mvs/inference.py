@@ -20,7 +20,7 @@ from ..models.cost_volume import CostVolume, hypothesis_interval
 from ..models.raymvsnet import RayMVSNet
 from . import native_cost_volume as native
 from .feature_cache import FeatureCache
-from .ncc_refine import INTERVAL_PLANES, NCC_FROM, NccOptions, ncc_refine
+from .ncc_refine import INTERVAL_PLANES, NccOptions, ncc_refine
 from .sparse_rays import predict_full_image
 
 OUTPUT_KEYS = {
@@ -112,7 +112,7 @@ def predict_depth(
     feature_cache: FeatureCache | None = None,
     ncc: NccOptions | dict[str, Any] | None = None,
     depth_spacing: str | None = None,
-    ncc_from: str = "network",
+    use_photo: bool = True,
     num_depth: int | None = None,
 ) -> dict[str, np.ndarray]:
     """Depth of the reference view (index 0).
@@ -131,11 +131,10 @@ def predict_depth(
             None: the network's depth as it is.
         depth_spacing: spacing of the coarse depth planes, "depth" or "inverse" (None: as the
             weights were trained).
-        ncc_from: where the NCC refinement starts (:data:`~raymvs_cli.mvs.ncc_refine.NCC_FROM`):
-            "network", the network's depth; "field", the ray field's own depth: with weights
-            that have the photo search, the network then stops at the ray field (no photo
-            search, no gate: the refinement takes their place) and "depth_network" is the
-            field's depth. Without the photo search both are the same.
+        use_photo: with weights that have the photo search (``ModelConfig.photo_search``),
+            run it and its gate after the ray field; False: the network stops at the ray field
+            (its depth is "depth", or "depth_network" with the NCC refinement, which then takes
+            the search's place). Without the photo search no difference.
         num_depth: coarse depth planes (None: as the weights were trained). The NCC
             refinement's ranges are in intervals of
             :data:`~raymvs_cli.mvs.ncc_refine.INTERVAL_PLANES` planes whatever ``num_depth``.
@@ -163,8 +162,6 @@ def predict_depth(
     Tt = _as_tensor(cam_from_world).to(dev)[None]
     dmin = torch.tensor([float(depth_min)], device=dev)
     dmax = torch.tensor([float(depth_max)], device=dev)
-    if ncc_from not in NCC_FROM:
-        raise ValueError(f"ncc_from must be one of {', '.join(NCC_FROM)}, got {ncc_from!r}")
     with torch.inference_mode():
         out = predict_full_image(
             model,
@@ -179,7 +176,7 @@ def predict_depth(
             feature_cache=feature_cache,
             depth_spacing=depth_spacing,
             image_digests=digests,
-            use_photo=ncc is None or ncc_from != "field",
+            use_photo=use_photo,
             num_depth=num_depth,
         )
         if ncc is not None:

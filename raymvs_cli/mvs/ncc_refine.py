@@ -29,13 +29,37 @@ from __future__ import annotations
 
 import torch
 
-from ..config import INTERVAL_PLANES, NCC_FROM, NccOptions  # noqa: F401 (the search's parameters)
+from ..config import INTERVAL_PLANES, NccOptions  # noqa: F401 (the search's parameters)
 from ..models.extensions.photo_search import (
     ncc_profile_dense,
     parabola_peak,
     source_rays,
 )
 from ..models.extensions.ray_ncc import grey_images
+
+
+def search_half_range(
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    depth: torch.Tensor,
+    interval: torch.Tensor,
+    options: NccOptions,
+) -> torch.Tensor:
+    """h(p) of the module docstring, (H, W) in coarse intervals: ``range_px`` over the pixels
+    one interval moves p's projection in its most sensitive source, clamped to [``min_range``,
+    ``half_range``]; ``half_range`` everywhere when ``range_px`` is 0. ``depth`` (H, W) finite
+    and positive; ``interval`` (H, W)."""
+    H, W = depth.shape
+    dev = depth.device
+    half = torch.full((H, W), float(options.half_range), device=dev)
+    if options.range_px <= 0:
+        return half
+    rays, b = source_rays(K, cam_from_world, H, W, dev)
+    q0 = rays * depth + b
+    z0 = q0[:, 2:].clamp(min=1e-6)
+    duv = (rays[:, :2] * z0 - q0[:, :2] * rays[:, 2:]) / z0.square()
+    ppi = torch.hypot(duv[:, 0], duv[:, 1]).amax(0) * interval
+    return (options.range_px / ppi.clamp(min=1e-6)).clamp(options.min_range, options.half_range)
 
 
 def ncc_refine(
@@ -78,15 +102,7 @@ def ncc_refine(
 
     grey = grey_images(images.float())
     n = options.samples
-    half = torch.full((H, W), float(options.half_range), device=dev)
-    if options.range_px > 0:
-        # pixels one coarse interval moves the projection, in the most sensitive source
-        rays, b = source_rays(K, cam_from_world, H, W, dev)
-        q0 = rays * d_safe + b
-        z0 = q0[:, 2:].clamp(min=1e-6)
-        duv = (rays[:, :2] * z0 - q0[:, :2] * rays[:, 2:]) / z0.square()
-        ppi = torch.hypot(duv[:, 0], duv[:, 1]).amax(0) * step_map
-        half = (options.range_px / ppi.clamp(min=1e-6)).clamp(options.min_range, options.half_range)
+    half = search_half_range(K, cam_from_world, d_safe, step_map, options)
     span = half * step_map  # depth change from offset -1 to 0 (or 0 to +1)
     o = options
     scores, std_r = ncc_profile_dense(
@@ -106,3 +122,35 @@ def ncc_refine(
     out = torch.where(accepted, d_safe + offset * step_map, d0)
     best = torch.where(valid, best, torch.full_like(best, -1.0))
     return out, accepted, best
+
+
+def ncc_profile_at(
+    images: torch.Tensor,
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    depth: torch.Tensor,
+    interval: torch.Tensor,
+    pixel: tuple[int, int],
+    options: NccOptions = NccOptions(),
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The search of :func:`ncc_refine` at one pixel (u, v), for plots: the depths tried
+    (``samples``,) and their aggregated NCC (-1 where nothing was comparable or the reference
+    window is flat). Arguments as :func:`ncc_refine`; ``depth`` must be valid at the pixel."""
+    V, _, H, W = images.shape
+    u, v = pixel
+    dev = images.device
+    d0 = depth.float().to(dev)
+    d_safe = torch.where(torch.isfinite(d0) & (d0 > 0), d0, torch.ones_like(d0))
+    step_map = torch.broadcast_to(interval.float().to(dev), (H, W))
+    step_map = torch.where(torch.isfinite(step_map), step_map, torch.zeros_like(step_map))
+    half = search_half_range(K, cam_from_world, d_safe, step_map, options)
+    valid = torch.zeros(H, W, dtype=torch.bool, device=dev)
+    valid[v, u] = True
+    o = options
+    scores, _ = ncc_profile_dense(
+        grey_images(images.float()), K, cam_from_world, d_safe, half * step_map, valid,
+        o.samples, o.radius, o.top, o.min_std,
+    )  # fmt: skip
+    t = torch.linspace(-1.0, 1.0, o.samples, device=dev)
+    return d_safe[v, u] + t * half[v, u] * step_map[v, u], scores[:, v, u]
+

@@ -66,18 +66,18 @@ def ray_gate(config: ReconstructConfig) -> float:
 def predictor_options(config: ReconstructConfig) -> dict[str, Any]:
     """The ``predict_depth`` keywords of a configuration, the one place they are made (used by
     ``reconstruct`` and ``raymvs depth``): the coarse-confidence gate, the ray-stage stride, the
-    depth planes' spacing and number, and the NCC refinement."""
+    depth planes' spacing and number, the network's photo search, and the NCC refinement."""
     options: dict[str, Any] = {
         "min_confidence": ray_gate(config),
         "ray_stride": config.depth.ray_stride,
         "depth_spacing": config.depth.depth_spacing,
+        "use_photo": config.depth.photo_search,
     }
     if config.depth.depth_planes:
         options["num_depth"] = config.depth.depth_planes
     ncc = config.depth.ncc_options()
     if ncc is not None:
         options["ncc"] = ncc.to_dict()
-        options["ncc_from"] = config.depth.ncc_from
     return options
 
 
