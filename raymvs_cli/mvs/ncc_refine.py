@@ -153,4 +153,3 @@ def ncc_profile_at(
     )  # fmt: skip
     t = torch.linspace(-1.0, 1.0, o.samples, device=dev)
     return d_safe[v, u] + t * half[v, u] * step_map[v, u], scores[:, v, u]
-
