@@ -135,7 +135,7 @@ PRESETS: dict[str, ReconstructConfig] = {
     ),
     "default": ReconstructConfig(),
     "strict": ReconstructConfig(
-        depth=DepthConfig(ray_stride=1, depth_planes=0),
+        depth=DepthConfig(ray_stride=1),
         filter=FilterConfig(
             conf_threshold=0.7, max_reproj_error=0.3, max_rel_depth_diff=0.001, tight_consistent=0
         ),

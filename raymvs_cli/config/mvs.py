@@ -153,13 +153,13 @@ class DepthConfig(Settings):
     """Spacing of the coarse depth planes over a view's depth range at inference: "inverse"
     (uniform in 1/depth: near surfaces get finer intervals) or "depth" (uniform, as the shipped
     weights were trained)."""
-    depth_planes: int = 64
+    depth_planes: int = 0
     """Coarse depth planes at inference (a multiple of 4); 0: as many as the weights were
-    trained with (96 for the shipped ones; the ``strict`` preset). More planes make the coarse
-    depth, and the ray stage's samples around it, finer; the coarse stage's time grows with
-    them. At 64 the coarse stage costs a third less than at 96 and the clouds of the held-out
-    scenes are as good (the NCC refinement after the ray field makes the fine depth); at 48
-    they are worse (RESULTS.md, entry "2026-12-25 (XXXREV): depth v3...")."""
+    trained with (96 for the shipped ones). More planes make the coarse depth, and the ray
+    stage's samples around it, finer; the coarse stage's time grows with them (and the
+    confidence's window of planes, rounded, with them: at 64 more pixels pass the ray gate, so
+    a view costs about what it costs at 96; RESULTS.md, entry "2026-12-25 (XXXREV): depth
+    v3...")."""
     ncc_refine: bool = True
     """Refine the network's depth by a normalised cross-correlation search along each ray
     (:mod:`raymvs_cli.mvs.ncc_refine`): where the photos show texture and agree, the depth moves
