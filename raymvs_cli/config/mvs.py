@@ -158,8 +158,7 @@ class DepthConfig(Settings):
     trained with (96 for the shipped ones). More planes make the coarse depth, and the ray
     stage's samples around it, finer; the coarse stage's time grows with them (and the
     confidence's window of planes, rounded, with them: at 64 more pixels pass the ray gate, so
-    a view costs about what it costs at 96; RESULTS.md, entry "2026-12-25 (XXXREV): depth
-    v3...")."""
+    a view costs about what it costs at 96; RESULTS.md, entry "2026-12-25 (f73d3a8)")."""
     ncc_refine: bool = True
     """Refine the network's depth by a normalised cross-correlation search along each ray
     (:mod:`raymvs_cli.mvs.ncc_refine`): where the photos show texture and agree, the depth moves
@@ -169,7 +168,7 @@ class DepthConfig(Settings):
     after the ray field (``models/extensions/photo_search.py``); the NCC refinement then starts
     from the gated depth. Off: the network stops at the ray field, and the NCC refinement takes
     the search's place: better clouds for less time per view (RESULTS.md, entry "2026-12-25
-    (XXXREV): depth v3...")."""
+    (f73d3a8)")."""
     ncc_range: float = NccOptions.half_range
     """NCC refinement: search the network's depth +- at most this many coarse intervals
     (exactly so many with ``ncc_range_px = 0``), of ``ncc_refine.INTERVAL_PLANES`` (48) planes
