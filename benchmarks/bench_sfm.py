@@ -79,7 +79,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from bench_depth import command_line, cpu_model, default_out, parse_size, thread_env, write_json
+from bench_depth import (
+    command_line,
+    default_out,
+    machine_info,
+    parse_size,
+    thread_env,
+    write_json,
+)
 from bench_pipeline import DATA_DIR, cached_scene, synth_config
 
 DEFAULT_REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "fountain11"
@@ -407,12 +414,7 @@ def main() -> None:
     out = args.out or default_out("bench_sfm", False)
     result = {
         "command": command_line(),
-        "machine": {
-            "cpu_model": cpu_model(),
-            "cores": os.cpu_count(),
-            "threads": args.threads,
-            "load_average_1min": os.getloadavg()[0],
-        },
+        "machine": machine_info(args.threads),
         "settings": sfm_settings(args),
         "size": [width, height],
         "runs": rows,

@@ -42,7 +42,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from bench_depth import command_line, cpu_model, default_out, parse_size, thread_env, write_json
+from bench_depth import (
+    command_line,
+    default_out,
+    machine_info,
+    parse_size,
+    thread_env,
+    write_json,
+)
 from bench_pipeline import DATA_DIR, cached_scene, synth_config
 from bench_sfm import StageClock, camera_errors
 
@@ -206,12 +213,7 @@ def main() -> None:
     print("mapping time ~ N^b: " + ", ".join(f"{m} b = {b:.2f}" for m, b in exponents.items()))
     result = {
         "command": command_line(),
-        "machine": {
-            "cpu_model": cpu_model(),
-            "cores": os.cpu_count(),
-            "threads": args.threads,
-            "load_average_1min": os.getloadavg()[0],
-        },
+        "machine": machine_info(args.threads),
         "rows": rows,
         "mapping_time_exponent": exponents,
     }
