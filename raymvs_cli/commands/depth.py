@@ -133,9 +133,10 @@ def plot_ray(
     plt.close(fig)
 
 
-def ncc_search_at(ref, srcs, maps, pixel, config, device) -> tuple[np.ndarray, np.ndarray]:
-    """The NCC refinement's search at network pixel (u, v) of ``ref``'s depth map: the depths
-    it tried around the network's depth and their scores (``mvs.ncc_refine.ncc_profile_at``)."""
+def ncc_searches_at(ref, srcs, maps, pixels, config, device) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The NCC refinement's search at each network pixel (u, v) of ``pixels`` of ``ref``'s depth
+    map: the depths it tried around the network's depth and their scores
+    (``mvs.ncc_refine.ncc_profile_at``), the photos read once for all of them."""
     import torch
 
     from ..models.cost_volume import hypothesis_interval
@@ -150,17 +151,19 @@ def ncc_search_at(ref, srcs, maps, pixel, config, device) -> tuple[np.ndarray, n
     depth = torch.from_numpy(maps["depth_network"])
     lo, hi = torch.tensor([ref.depth_min]), torch.tensor([ref.depth_max])
     interval = hypothesis_interval(depth[None], lo, hi, INTERVAL_PLANES, config.depth.depth_spacing)
+    args = (
+        torch.from_numpy(images.transpose(0, 3, 1, 2)).to(device),
+        torch.from_numpy(K).to(device),
+        torch.from_numpy(T).to(device),
+        depth.to(device),
+        interval[0].to(device),
+    )
+    profiles = []
     with torch.inference_mode():
-        depths, scores = ncc_profile_at(
-            torch.from_numpy(images.transpose(0, 3, 1, 2)).to(device),
-            torch.from_numpy(K).to(device),
-            torch.from_numpy(T).to(device),
-            depth.to(device),
-            interval[0].to(device),
-            pixel,
-            config.depth.ncc_options(),
-        )
-    return depths.cpu().numpy(), scores.cpu().numpy()
+        for pixel in pixels:
+            depths, scores = ncc_profile_at(*args, pixel, config.depth.ncc_options())
+            profiles.append((depths.cpu().numpy(), scores.cpu().numpy()))
+    return profiles
 
 
 @click.command("depth")
@@ -296,6 +299,7 @@ def command(
         gt = read_pfm(prepared.gt_depth_paths[i])
     # --ray is in the photo's pixels; SfM may have undistorted the photo to a smaller view
     pw, ph = photo_sizes(work_dir).get(ref.name, (ref.width, ref.height)) if rays else (0, 0)
+    plots = []
     for x, y in rays:
         if not (-0.5 <= x < pw - 0.5 and -0.5 <= y < ph - 0.5):
             raise RaymvsError(f"--ray {x:g},{y:g} is outside the {pw}x{ph} photo")
@@ -313,10 +317,12 @@ def command(
         title = f"{ref.name}: ray at pixel ({x:g}, {y:g})"
         if (u, v) != (u0, v0):
             title += f", nearest ray-stage pixel ({u}, {v}) of {dv.width}x{dv.height}"
-        profile = None
-        if "depth_network" in maps and config.depth.ncc_refine:
-            profile = ncc_search_at(ref, srcs, maps, (u, v), config, dev)
-        plot_ray(path, maps, (u, v), title, gt_value, profile)
+        plots.append((path, (u, v), title, gt_value))
+    profiles: list = [None] * len(plots)
+    if plots and "depth_network" in maps and config.depth.ncc_refine:
+        profiles = ncc_searches_at(ref, srcs, maps, [p[1] for p in plots], config, dev)
+    for (path, pixel, title, gt_value), profile in zip(plots, profiles, strict=True):
+        plot_ray(path, maps, pixel, title, gt_value, profile)
     console.print(
         f"[bold]{ref.name}[/]: depth {dv.width}x{dv.height} from {len(srcs)} sources -> {out_dir}"
         + (f" ({len(rays)} ray plot(s))" if rays else "")

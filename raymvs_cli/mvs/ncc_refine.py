@@ -38,6 +38,20 @@ from ..models.extensions.photo_search import (
 from ..models.extensions.ray_ncc import grey_images
 
 
+def _search_inputs(
+    depth: torch.Tensor, interval: torch.Tensor, H: int, W: int, dev: torch.device
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The depth as float32 on ``dev``, where it is valid (finite, > 0), the depth with 1 where
+    it is not (so that every window can be warped), and the (H, W) interval map (0 where not
+    finite)."""
+    d0 = depth.float().to(dev)
+    has_depth = torch.isfinite(d0) & (d0 > 0)
+    d_safe = torch.where(has_depth, d0, torch.ones_like(d0))
+    step_map = torch.broadcast_to(interval.float().to(dev), (H, W))
+    step_map = torch.where(torch.isfinite(step_map), step_map, torch.zeros_like(step_map))
+    return d0, has_depth, d_safe, step_map
+
+
 def search_half_range(
     K: torch.Tensor,
     cam_from_world: torch.Tensor,
@@ -91,14 +105,10 @@ def ncc_refine(
     if V < 2:
         raise ValueError("NCC refinement needs at least one source view")
     dev = images.device
-    d0 = depth.float().to(dev)
-    has_depth = torch.isfinite(d0) & (d0 > 0)
+    d0, has_depth, d_safe, step_map = _search_inputs(depth, interval, H, W, dev)
     # windows warp every pixel at its own depth, masked or not: the mask picks the pixels to
     # refine, it does not change their scores
-    d_safe = torch.where(has_depth, d0, torch.ones_like(d0))
     valid = has_depth if mask is None else has_depth & mask.to(dev)
-    step_map = torch.broadcast_to(interval.float().to(dev), (H, W))
-    step_map = torch.where(torch.isfinite(step_map), step_map, torch.zeros_like(step_map))
 
     grey = grey_images(images.float())
     n = options.samples
@@ -139,10 +149,7 @@ def ncc_profile_at(
     V, _, H, W = images.shape
     u, v = pixel
     dev = images.device
-    d0 = depth.float().to(dev)
-    d_safe = torch.where(torch.isfinite(d0) & (d0 > 0), d0, torch.ones_like(d0))
-    step_map = torch.broadcast_to(interval.float().to(dev), (H, W))
-    step_map = torch.where(torch.isfinite(step_map), step_map, torch.zeros_like(step_map))
+    _, _, d_safe, step_map = _search_inputs(depth, interval, H, W, dev)
     half = search_half_range(K, cam_from_world, d_safe, step_map, options)
     valid = torch.zeros(H, W, dtype=torch.bool, device=dev)
     valid[v, u] = True
