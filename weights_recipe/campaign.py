@@ -4,7 +4,9 @@
 
 Each stage (``campaign.toml``) renders the recipe's training and validation scenes if they are not
 on disk yet (``recipe.toml`` [data], the same seeds: the benchmark scenes stay unseen), then trains
-from the recipe's weights (``RECIPE_EXPORT``) or an earlier stage's ``best.pt`` in ``WORK/STAGE/``.
+from the recipe's weights (``RECIPE_EXPORT``) or an earlier stage's ``best.pt`` in ``WORK/STAGE/``
+(with ``init_drop_ncc_scales``: without the NCC channels that stage left unused, as
+``export_campaign.py --drop-ncc-scales`` ships it).
 A stage resumes from its ``last.pt``: stop it at any time (Ctrl-C, SIGTERM, or ``--max-minutes``)
 and run the same command again. ``--max-minutes`` ends a sitting cleanly (checkpoint written) so
 that a stage can be stopped and resumed; the CPU time of every run is added up in
@@ -32,7 +34,9 @@ sys.path.insert(0, str(HERE))
 from recipe import render  # noqa: E402
 
 from raymvs_cli.core.signals import Interrupted, handle_stop_signals  # noqa: E402
+from raymvs_cli.io.atomic import atomic_save_torch  # noqa: E402
 from raymvs_cli.models.config import ModelConfig  # noqa: E402
+from raymvs_cli.models.raymvsnet import RayMVSNet  # noqa: E402
 from raymvs_cli.train import TrainConfig, Trainer, build_datasets  # noqa: E402
 
 log = logging.getLogger("campaign")
@@ -102,6 +106,31 @@ def seen_extra_data(init_path: Path, extra: list[dict]) -> list[dict]:
     return seen + [e for e in own if e not in seen]
 
 
+def start_weights(work: Path, stage: str, conf: dict) -> Path:
+    """The weights a stage starts from: the recipe's export, or the ``best.pt`` of the stage
+    named by ``init_from``; with ``init_drop_ncc_scales`` that network without those NCC
+    point-feature channels (``train.surgery.without_ncc_scales``, written once to
+    ``WORK/STAGE/init.pt``), the tensors ``export_campaign.py --drop-ncc-scales`` ships."""
+    from raymvs_cli.train.surgery import without_ncc_scales
+
+    init = conf.get("init_from", "recipe")
+    if init == "recipe":
+        return RECIPE_EXPORT
+    path = work / init / "best.pt"
+    drop = tuple(conf.get("init_drop_ncc_scales", ()))
+    if not drop:
+        return path
+    out = work / stage / "init.pt"
+    if not out.exists():
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+        model = RayMVSNet(ModelConfig.from_dict(ck["model_config"]))
+        model.load_state_dict(ck["model"], strict=True)
+        model = without_ncc_scales(model, drop)
+        start = {"model": model.state_dict(), "model_config": model.config.to_dict()}
+        atomic_save_torch(out, {**start, "meta": ck.get("meta", {})})
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("stage", help="a table of campaign.toml, e.g. stage1")
@@ -115,8 +144,7 @@ def main() -> None:
     extra = conf.get("data", {}).get("extra", [])
     if extra:
         train_root = extra_training_data(args.work, args.stage, train_root, extra)
-    init = conf.get("init_from", "recipe")
-    init_path = RECIPE_EXPORT if init == "recipe" else args.work / init / "best.pt"
+    init_path = start_weights(args.work, args.stage, conf)
     cfg = TrainConfig.from_dict({**conf["train"], "init_from": str(init_path)})
     model_cfg = ModelConfig.from_dict(conf.get("model", {}))
     run = args.work / args.stage

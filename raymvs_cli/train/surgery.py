@@ -1,5 +1,6 @@
-"""Weight surgery for training: start a larger model from a smaller one's weights, or drop
-point-feature channels a trained model does not use.
+"""Weight surgery for training: start a larger model from a smaller one's weights, a model with
+fewer epipolar-transformer layers from a deeper one's, or drop point-feature channels a trained
+model does not use.
 
 A model grown by parts that are not in the weights (the photo gate, the 3D U-Net's deeper level,
 more NCC point-feature channels) computes exactly what the smaller model computed, as long as
@@ -65,6 +66,22 @@ def load_grown(
         zero = value.new_zeros(value.shape[0], m)
         grown[key] = torch.cat([value[:, :at], zero, value[:, at:]], 1)
     load_with_new_parts(model, grown, new)
+
+
+def first_transformer_layers(state: dict[str, torch.Tensor], keep: int) -> dict[str, torch.Tensor]:
+    """``state`` without the epipolar transformer's layers from ``keep`` on: a model with
+    ``transformer_layers = keep`` starts from the first ``keep`` layers of a deeper one (the
+    embedding and every other part unchanged). Training then adapts the ray stage to the
+    shallower attention; unlike the grown parts above, the start does not compute the same."""
+    if keep < 1:
+        raise ValueError(f"first_transformer_layers: keep must be >= 1, got {keep}")
+    prefix = "epipolar_transformer.layers."
+    out = {}
+    for key, value in state.items():
+        if key.startswith(prefix) and int(key[len(prefix) :].split(".", 1)[0]) >= keep:
+            continue
+        out[key] = value
+    return out
 
 
 def without_ncc_scales(model: RayMVSNet, scales: tuple[int, ...]) -> RayMVSNet:

@@ -43,7 +43,7 @@ from .dataset import MVSDataset
 from .plots import plot_loss_curve
 from .rays import pixel_rays, ray_pixels, select_rays, teacher_centers, validation_rays
 from .runlog import append_csv, append_jsonl, truncate_logs
-from .surgery import load_grown
+from .surgery import first_transformer_layers, load_grown
 
 logger = logging.getLogger(__name__)
 
@@ -91,7 +91,11 @@ class Trainer:
                     new.append("unet3d.level3.")  # a deeper 3D U-Net level, zero at first
                 # NCC channels beyond the initial weights' are new inputs, weighted zero at first
                 ncc_from = len(was.get("ncc_scales", (1,))) if was.get("use_ncc_feature") else 0
-                load_grown(self.model, init["model"], tuple(new), ncc_from)
+                state = init["model"]
+                if model_cfg.transformer_layers < was.get("transformer_layers", 4):
+                    # a shallower ray stage starts from the first layers of the deeper one
+                    state = first_transformer_layers(state, model_cfg.transformer_layers)
+                load_grown(self.model, state, tuple(new), ncc_from)
             except (RuntimeError, ValueError) as exc:
                 first = str(exc).splitlines()[0]
                 raise RaymvsError(
