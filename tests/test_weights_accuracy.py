@@ -26,15 +26,15 @@ from raymvs_cli.weights import load_weights
 SEED = 106
 FLOORS = {
     # (map, share within this many coarse intervals): the shipped weights' share minus ~3 points
-    ("depth", 0.1): 0.09,  # the shipped weights: 0.120
-    ("depth", 1.0): 0.60,  # 0.637
-    ("depth_field", 1.0): 0.60,  # 0.634; the coarse depth 0.592
+    ("depth", 0.1): 0.12,  # the shipped weights: 0.155
+    ("depth", 1.0): 0.66,  # 0.690
+    ("depth_field", 1.0): 0.66,  # 0.688; the coarse depth 0.637
 }
 """Floors of the network-only depths' shares (keys absent from the output are skipped), in
 intervals of the shipped weights' 96 coarse planes (8.6 mm here)."""
 PRECISE_GAIN = 1.15
 """The final depth's share within 0.1 interval must be this many times the coarse depth's
-(the shipped weights: 1.20x, 0.120 against 0.100)."""
+(the shipped weights: 1.36x, 0.155 against 0.114)."""
 FIELD_GAIN = 0.02
 """The ray field's share within 1 interval must exceed the coarse depth's by this much."""
 
