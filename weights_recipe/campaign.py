@@ -38,6 +38,7 @@ from raymvs_cli.io.atomic import atomic_save_torch  # noqa: E402
 from raymvs_cli.models.config import ModelConfig  # noqa: E402
 from raymvs_cli.models.raymvsnet import RayMVSNet  # noqa: E402
 from raymvs_cli.train import TrainConfig, Trainer, build_datasets  # noqa: E402
+from raymvs_cli.train.surgery import without_ncc_scales  # noqa: E402
 
 log = logging.getLogger("campaign")
 RECIPE_EXPORT = HERE / "campaign" / "recipe_export.pt"
@@ -111,8 +112,6 @@ def start_weights(work: Path, stage: str, conf: dict) -> Path:
     named by ``init_from``; with ``init_drop_ncc_scales`` that network without those NCC
     point-feature channels (``train.surgery.without_ncc_scales``, written once to
     ``WORK/STAGE/init.pt``), the tensors ``export_campaign.py --drop-ncc-scales`` ships."""
-    from raymvs_cli.train.surgery import without_ncc_scales
-
     init = conf.get("init_from", "recipe")
     if init == "recipe":
         return RECIPE_EXPORT
