@@ -527,3 +527,25 @@ def test_train_on_a_missing_gpu_fails_before_any_work(tmp_path, capsys):
     assert exc.value.code == 1
     assert "no CUDA GPU" in err and len(err.strip().splitlines()) == 1
     assert not out.exists()  # nothing rendered, nothing written
+
+
+def test_a_shallower_ray_stage_starts_from_the_first_layers_of_the_initial_weights(
+    mini_dtu, tmp_path
+):
+    torch.manual_seed(0)
+    first = _trainer(mini_dtu, tmp_path / "deep", max_steps=1)  # 4 transformer layers
+    first.fit()
+    init = torch.load(tmp_path / "deep" / "last.pt", weights_only=True)["model"]
+    cfg = TrainConfig(
+        batch_size=1, crop=(128, 160), rays_per_sample=256, workers=0, val_samples=1,
+        val_rays=256, epochs=1, steps_per_epoch=1, warmup_steps=0, precision="fp32",
+        init_from=str(tmp_path / "deep" / "last.pt"),
+    )  # fmt: skip
+    train = MVSDataset(
+        mini_dtu, "dtu", "train", views=3, crop=cfg.crop, lights=(0,), full_res_depth=False
+    )
+    shallow = ModelConfig(**SMALL, transformer_layers=2, num_samples=8)
+    tr = Trainer(tmp_path / "shallow", train, None, cfg, shallow)
+    own = tr.model.state_dict()
+    assert not any(k.startswith("epipolar_transformer.layers.2.") for k in own)
+    assert all(torch.equal(v, init[k]) for k, v in own.items())  # every kept tensor as it was

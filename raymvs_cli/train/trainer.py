@@ -92,7 +92,8 @@ class Trainer:
                 # NCC channels beyond the initial weights' are new inputs, weighted zero at first
                 ncc_from = len(was.get("ncc_scales", (1,))) if was.get("use_ncc_feature") else 0
                 state = init["model"]
-                if model_cfg.transformer_layers < was.get("transformer_layers", 4):
+                was_layers = was.get("transformer_layers", ModelConfig.transformer_layers)
+                if model_cfg.transformer_layers < was_layers:
                     # a shallower ray stage starts from the first layers of the deeper one
                     state = first_transformer_layers(state, model_cfg.transformer_layers)
                 load_grown(self.model, state, tuple(new), ncc_from)
