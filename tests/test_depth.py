@@ -108,3 +108,34 @@ def test_run_depth_recomputes_maps_made_from_other_inputs(tmp_path):
     (d / "v0.json").unlink()
     stats = run_depth(views2, {0: [2], 1: [0]}, Recorder(), d, cfg, fingerprint={"weights": "b"})
     assert stats.computed == ["v0"] and stats.cached == ["v1"]
+
+
+def test_a_photo_memo_decodes_each_photo_once_and_gives_what_load_image_gives(
+    tmp_path, monkeypatch
+):
+    import raymvs_cli.mvs.depth as depth_mod
+
+    views = [_view(tmp_path, f"v{i}", 32, 24, 40.0, seed=i)[0] for i in range(3)]
+    reads = []
+    real = depth_mod.read_image
+    monkeypatch.setattr(depth_mod, "read_image", lambda p: reads.append(p) or real(p))
+    memo = depth_mod.PhotoMemo()
+    for _ in range(3):
+        for v in views:
+            got = memo(v, 16, 12)
+            np.testing.assert_array_equal(got, depth_mod.load_image(v, 16, 12))
+            assert not got.flags.writeable
+    assert len(reads) == 3 + 9  # the memo's 3, and load_image's own every time
+    memo(views[0], 32, 24)  # another size is another image
+    assert len(reads) == 13
+    # over its byte budget the least recently used photos go (the newest always stays)
+    small = depth_mod.PhotoMemo(max_bytes=2 * 16 * 12 * 3)
+    reads.clear()
+    for v in views + views[::-1]:
+        small(v, 16, 12)
+    assert len(reads) == 3 + 1  # v2, v1 kept for the way back; v0 decoded again
+    # run_depth reads each photo once along its views, and the maps are the same
+    rec = Recorder()
+    reads.clear()
+    run_depth(views, {0: [1, 2], 1: [0, 2], 2: [0, 1]}, rec, tmp_path / "depth", DepthConfig())
+    assert len(reads) == 3 and len(rec.calls) == 3

@@ -367,6 +367,37 @@ def test_depth_spacing_is_an_inference_time_choice():
         model(images, K, T, dmin, dmax, depth_spacing="linear")
 
 
+def test_a_fractional_confidence_window_extends_the_planes_window_continuously():
+    """Confidence windows of a fractional number of planes (planes not a multiple of the trained
+    number's quarter): the mass of the same depth span, each plane counted by its share in it;
+    at an even window the span is MVSNet's set of planes."""
+    from raymvs_cli.models.cost_volume import _span_mass
+
+    torch.manual_seed(0)
+    logits = 3 * torch.randn(2, 24, 5, 6)
+    hyp = torch.linspace(1, 2, 24)[None].expand(2, 24)
+    prob = torch.softmax(logits, 1)
+    start = regress_depth(logits, hyp)["prob"].mul(torch.arange(24.0).view(1, 24, 1, 1)).sum(1)
+    centre = start.floor().clamp(0, 23) + 1
+    for window in (2, 4, 6):
+        want = regress_depth(logits, hyp, window)["confidence"]
+        torch.testing.assert_close(_span_mass(prob, centre, float(window)), want)
+    c = [regress_depth(logits, hyp, w)["confidence"] for w in (2.0, 2.5, 3.0 - 1e-4, 4.0)]
+    # wider spans hold more
+    assert all(bool((a <= b + 1e-6).all()) for a, b in zip(c[:-1], c[1:], strict=True))
+    # uniform logits: the share of the depth range, 4 trained planes of 24 = 2.67 planes of 16
+    model = RayMVSNet(ModelConfig(unet_base_channels=8, num_depth=24)).eval()
+    images, K, T, dmin, dmax = toy_batch(H=32, W=48)
+    model.unet3d.register_forward_hook(
+        lambda mod, args, out: {**out, "logits": torch.zeros_like(out["logits"])}
+    )
+    with torch.no_grad():
+        quarter = model.extract_features(images)["quarter"]
+        for D in (16, 24, 48):
+            conf = model.coarse_stage(quarter, K, T, dmin, dmax, num_depth=D)["confidence"]
+            torch.testing.assert_close(conf, torch.full_like(conf, 4 / 24))
+
+
 def test_the_number_of_planes_is_an_inference_time_choice():
     """More coarse planes at inference: the planes are finer, the ray stage samples +- the same
     number of (finer) intervals, and the confidence stays the mass of the same depth span."""

@@ -156,9 +156,10 @@ class DepthConfig(Settings):
     depth_planes: int = 0
     """Coarse depth planes at inference (a multiple of 4); 0: as many as the weights were
     trained with (96 for the shipped ones). More planes make the coarse depth, and the ray
-    stage's samples around it, finer; the coarse stage's time grows with them (and the
-    confidence's window of planes, rounded, with them: at 64 more pixels pass the ray gate, so
-    a view costs about what it costs at 96; RESULTS.md, entry "2026-12-25 (f73d3a8)")."""
+    stage's samples around it, finer; the coarse stage's time grows with them. The confidence
+    stays the probability mass of the depth span of 4 trained planes (a fractional number of
+    planes where needed). With the shipped weights 64 planes make the held-out clouds worse
+    (0.838 against 0.816 mm; RESULTS.md, entry "2026-12-25 (4c13061)")."""
     ncc_refine: bool = True
     """Refine the network's depth by a normalised cross-correlation search along each ray
     (:mod:`raymvs_cli.mvs.ncc_refine`): where the photos show texture and agree, the depth moves

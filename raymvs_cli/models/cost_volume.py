@@ -212,19 +212,21 @@ starting weights do) -> the names here; loaded transparently."""
 
 
 def regress_depth(
-    logits: torch.Tensor, hypotheses: torch.Tensor, window: int = 4
+    logits: torch.Tensor, hypotheses: torch.Tensor, window: float = 4
 ) -> dict[str, torch.Tensor]:
     """Soft-argmax over depth.
 
     Args:
         logits: (B, D, h, w); hypotheses: (B, D).
-        window: planes whose probability mass is the confidence (4, as in MVSNet; more when
-            the planes are finer than the network was trained with, so that the confidence
-            keeps measuring the mass within the same depth span).
+        window: planes whose probability mass is the confidence (4, as in MVSNet; another
+            number when the planes are finer or coarser than the network was trained with, so
+            that the confidence keeps measuring the mass within the same depth span). An
+            integer window is MVSNet's set of planes; a fractional one the same span's
+            continuous extension (each plane counted by the share of it inside the span).
     Returns: "prob" (B, D, h, w), "depth", "confidence" (mass of the ``window`` hypotheses
     around the expected index), "std" (standard deviation), each (B, h, w).
     """
-    if window < 1:
+    if not window >= 1:
         raise ValueError(f"regress_depth: window must be >= 1, got {window}")
     B, D, h, w = logits.shape
     prob = torch.softmax(logits.float(), dim=1)
@@ -232,11 +234,32 @@ def regress_depth(
     depth = (prob * hyp).sum(1)
     var = (prob * (hyp - depth.unsqueeze(1)).square()).sum(1)
     idx = (prob * torch.arange(D, device=prob.device, dtype=prob.dtype).reshape(1, D, 1, 1)).sum(1)
-    # mass of hypotheses floor(idx) - (window/2 - 1) .. floor(idx) + window/2 (with 4 planes
-    # floor(idx)-1 .. floor(idx)+2, as in MVSNet)
-    below = (window - 1) // 2
-    padded = F.pad(prob, (0, 0, 0, 0, below, window - 1 - below)).unsqueeze(1)
-    mass = window * F.avg_pool3d(padded, (window, 1, 1), 1).squeeze(1)
     start = idx.floor().long().clamp(0, D - 1)
-    confidence = mass.gather(1, start.unsqueeze(1)).squeeze(1)
+    if float(window).is_integer():
+        # mass of hypotheses floor(idx) - (window/2 - 1) .. floor(idx) + window/2 (with 4
+        # planes floor(idx)-1 .. floor(idx)+2, as in MVSNet)
+        win = int(window)
+        below = (win - 1) // 2
+        padded = F.pad(prob, (0, 0, 0, 0, below, win - 1 - below)).unsqueeze(1)
+        mass = win * F.avg_pool3d(padded, (win, 1, 1), 1).squeeze(1)
+        confidence = mass.gather(1, start.unsqueeze(1)).squeeze(1)
+    else:
+        confidence = _span_mass(prob, start.float() + 1.0, float(window))
     return {"prob": prob, "depth": depth, "confidence": confidence, "std": var.clamp(min=0).sqrt()}
+
+
+def _span_mass(prob: torch.Tensor, centre: torch.Tensor, width: float) -> torch.Tensor:
+    """Probability mass (B, h, w) in the span ``centre`` +- ``width`` / 2 of the plane axis,
+    plane j covering [j, j + 1) and its mass spread evenly over it (MVSNet's window of an even
+    number of planes around floor(idx) is the span centred at floor(idx) + 1)."""
+    D = prob.shape[1]
+    cum = F.pad(prob.cumsum(1), (0, 0, 0, 0, 1, 0))  # (B, D + 1, h, w): mass below plane k
+
+    def below(x: torch.Tensor) -> torch.Tensor:
+        x = x.clamp(0, D)
+        k = x.floor().long().clamp(max=D - 1)
+        frac = (x - k.float()).unsqueeze(1)
+        k = k.unsqueeze(1)
+        return (cum.gather(1, k) + frac * prob.gather(1, k)).squeeze(1)
+
+    return below(centre + 0.5 * width) - below(centre - 0.5 * width)

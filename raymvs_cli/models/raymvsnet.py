@@ -193,7 +193,7 @@ class RayMVSNet(nn.Module):
             cost = self.cost_volume(q, quarter_intrinsics(K), cam_from_world, hyp.to(q.dtype))
         reg = self.unet3d(cost)
         # the confidence is the mass within the span of 4 trained planes, whatever D
-        window = max(1, round(4 * D / self.config.num_depth))
+        window = max(1.0, 4 * D / self.config.num_depth)
         out = regress_depth(reg["logits"], hyp, window)
         out["volume"] = reg["features"]
         out["hypotheses"] = hyp

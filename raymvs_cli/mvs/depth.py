@@ -25,6 +25,7 @@ import json
 import logging
 import os
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,12 +79,44 @@ def load_image(view: View, width: int, height: int) -> np.ndarray:
     return cv2.resize(image, (width, height), interpolation=interp)
 
 
+class PhotoMemo:
+    """:func:`load_image` with the most recently used photos kept decoded, up to ``max_bytes``.
+
+    Neighbouring reference views share most of their source photos, so along a run of views a
+    photo would otherwise be decoded (and its EXIF read, and it resized) once for every view it
+    serves, about 1 + the number of sources times: in ``reconstruct`` of 12 views at 640x512
+    that decoding was 6 % of the depth stage's time (py-spy; RESULTS.md, entry "2026-12-25
+    (4c13061)"). Kept images are read-only; the cache key is the photo's path and sizes.
+    """
+
+    def __init__(self, max_bytes: int = 256 << 20) -> None:
+        self.max_bytes = max_bytes
+        self._images: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._bytes = 0
+
+    def __call__(self, view: View, width: int, height: int) -> np.ndarray:
+        key = (str(view.image_path), view.width, view.height, width, height)
+        image = self._images.get(key)
+        if image is not None:
+            self._images.move_to_end(key)
+            return image
+        image = load_image(view, width, height)
+        image.setflags(write=False)
+        self._images[key] = image
+        self._bytes += image.nbytes
+        while self._bytes > self.max_bytes and len(self._images) > 1:
+            _, old = self._images.popitem(last=False)
+            self._bytes -= old.nbytes
+        return image
+
+
 def infer_view(
     ref: View,
     srcs: Sequence[View],
     predictor: Predictor,
     device: str = "cpu",
     max_size: int = 1600,
+    load: Callable[[View, int, int], np.ndarray] = load_image,
 ) -> dict[str, np.ndarray]:
     """Depth of ``ref`` from its sources.
 
@@ -93,6 +126,8 @@ def infer_view(
         predictor: see :data:`Predictor`.
         device: passed to the predictor.
         max_size: long side of the network input (the photo's size if smaller).
+        load: ``load(view, width, height)`` -> the view's photo at that size, as
+            :func:`load_image` (a :class:`PhotoMemo` along a run of views).
     Returns:
         the predictor's maps for the reference, each (h, w) (``"sdf"``: (K, h, w)) at the
         network size ``network_size(ref.width, ref.height, max_size)``.
@@ -103,7 +138,7 @@ def infer_view(
         raise RaymvsError(f"view {ref.name}: invalid depth range {ref.depth_min}..{ref.depth_max}")
     w, h = network_size(ref.width, ref.height, max_size)
     views = [ref, *srcs]
-    images = np.stack([load_image(v, w, h) for v in views]).astype(np.float32) / 255.0
+    images = np.stack([load(v, w, h) for v in views]).astype(np.float32) / 255.0
     resized = [v.resized(w, h) for v in views]
     out = predictor(
         np.ascontiguousarray(images.transpose(0, 3, 1, 2)),
@@ -282,11 +317,13 @@ def compute_view(
     record: dict[str, Any],
     device: str = "cpu",
     mask: np.ndarray | None = None,
+    load: Callable[[View, int, int], np.ndarray] = load_image,
 ) -> float:
     """Infer the depth of ``view`` from ``srcs`` (:func:`infer_view`) and write it to
     ``depth_dir`` (:func:`write_maps`, depth PFM last, then the cache ``record``), all
     atomically; with ``mask`` ((height, width) bool at the view's size, :func:`view_mask`) no
-    depth outside it. One reference view's whole depth stage, as every executor runs it.
+    depth outside it. One reference view's whole depth stage, as every executor runs it;
+    ``load`` reads the photos (:func:`infer_view`).
 
     Returns:
         the seconds it took.
@@ -294,7 +331,7 @@ def compute_view(
     depth_dir = Path(depth_dir)
     t0 = time.perf_counter()
     _record_path(depth_dir, view.name).unlink(missing_ok=True)
-    maps = infer_view(view, srcs, predictor, device, config.max_size)
+    maps = infer_view(view, srcs, predictor, device, config.max_size, load)
     if mask is not None:
         h, w = maps["depth"].shape
         maps = mask_maps(maps, resize_mask(mask, w, h))
@@ -352,6 +389,7 @@ def run_depth(
     depth_dir = Path(depth_dir)
     depth_dir.mkdir(parents=True, exist_ok=True)
     stats = DepthStats()
+    photos = PhotoMemo()
     task = "depth maps"
     progress(task, 0, len(views))
     for i, view in enumerate(views):
@@ -369,7 +407,7 @@ def run_depth(
             stats.cached.append(view.name)
         else:
             seconds = compute_view(
-                view, src_views, predictor, depth_dir, config, record, device, mask
+                view, src_views, predictor, depth_dir, config, record, device, mask, photos
             )
             stats.seconds[view.name] = seconds
             stats.computed.append(view.name)
