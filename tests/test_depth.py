@@ -139,3 +139,45 @@ def test_a_photo_memo_decodes_each_photo_once_and_gives_what_load_image_gives(
     reads.clear()
     run_depth(views, {0: [1, 2], 1: [0, 2], 2: [0, 1]}, rec, tmp_path / "depth", DepthConfig())
     assert len(reads) == 3 and len(rec.calls) == 3
+
+
+def test_run_depth_writes_a_view_while_inferring_the_next_and_a_failed_write_stops_it(
+    tmp_path, monkeypatch
+):
+    import threading
+
+    import raymvs_cli.mvs.depth as depth_mod
+
+    views = [_view(tmp_path, f"v{i}", 32, 24, 40.0, seed=i)[0] for i in range(4)]
+    sources = {0: [1], 1: [0], 2: [0], 3: [0]}
+    d = tmp_path / "depth"
+    real = depth_mod.write_maps
+    writers = []
+
+    def slow_write(*args, **kwargs):
+        writers.append(threading.current_thread().name)
+        real(*args, **kwargs)
+
+    monkeypatch.setattr(depth_mod, "write_maps", slow_write)
+    stats = run_depth(views, sources, Recorder(), d, DepthConfig(max_size=32))
+    # every map is written, off the inferring thread, and complete when run_depth returns
+    assert stats.computed == ["v0", "v1", "v2", "v3"] and len(writers) == 4
+    assert all(name.startswith("raymvs-write") for name in writers)
+    for v in views:
+        assert (d / f"{v.name}.json").is_file() and load_depth(d, v.name)[0].shape == (24, 32)
+
+    # a write that fails (a full disk) ends the run with that error; the failed view has no
+    # record (it is recomputed next time) and no view after the next one is inferred
+    def failing_write(out_dir, name, *args, **kwargs):
+        if name == "v1":
+            raise OSError(28, "No space left on device")
+        real(out_dir, name, *args, **kwargs)
+
+    monkeypatch.setattr(depth_mod, "write_maps", failing_write)
+    rec = Recorder()
+    with pytest.raises(OSError, match="No space left"):
+        run_depth(views, sources, rec, tmp_path / "d2", DepthConfig(max_size=32))
+    assert (tmp_path / "d2" / "v0.json").is_file()
+    assert not (tmp_path / "d2" / "v1.json").exists()
+    assert len(rec.calls) == 3  # v0, v1, and v2 while v1 was being written
+    assert not (tmp_path / "d2" / "v2.json").exists() and not (tmp_path / "d2" / "v3.pfm").exists()

@@ -30,6 +30,10 @@ class ModelConfig(Settings):
     """Strided levels of the 3D U-Net: 2 (the paper's three convolutions down) or 3 (not in the
     paper: one more residual level at 1/8 of the volume's resolution, as deep as MVSNet's, so
     that the coarse depth of a surface without texture can come from farther around it)."""
+    unet3d_head_kernel: int = 3
+    """Kernel of the 3D U-Net's two last convolutions, out_conv and the logits, at the volume's
+    full resolution: 3 (the paper's 3x3x3) or 1 (not in the paper: a per-voxel mix of the
+    decoder's features, the spatial context coming from the levels below)."""
     volume_channels: int = 8
     """Channels of the regularised volume feature F^V (output of the 3D U-Net)."""
     num_samples: int = 16
@@ -90,6 +94,8 @@ class ModelConfig(Settings):
             raise ValueError(f"num_depth must be a positive multiple of 4, got {self.num_depth}")
         if self.unet3d_levels not in (2, 3):
             raise ValueError(f"unet3d_levels must be 2 or 3, got {self.unet3d_levels}")
+        if self.unet3d_head_kernel not in (1, 3):
+            raise ValueError(f"unet3d_head_kernel must be 1 or 3, got {self.unet3d_head_kernel}")
         if not self.ncc_scales or any(s not in (1, 2, 4, 8) for s in self.ncc_scales):
             raise ValueError(f"ncc_scales must be some of 1, 2, 4, 8, got {self.ncc_scales}")
         if len(set(self.ncc_scales)) != len(self.ncc_scales):

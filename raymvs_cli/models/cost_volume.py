@@ -178,10 +178,14 @@ class UNet3D(nn.Module):
     """Other names of these parameters that weights files may carry (weights_recipe/campaign's
 starting weights do) -> the names here; loaded transparently."""
 
-    def __init__(self, in_channels: int = 16, channels: int = 8, levels: int = 2):
+    def __init__(
+        self, in_channels: int = 16, channels: int = 8, levels: int = 2, head_kernel: int = 3
+    ):
         super().__init__()
         if levels not in (2, 3):
             raise ValueError(f"UNet3D: levels must be 2 or 3, got {levels}")
+        if head_kernel not in (1, 3):
+            raise ValueError(f"UNet3D: head_kernel must be 1 or 3, got {head_kernel}")
         c = channels
         self.conv0 = conv3d_bn_relu(in_channels, c)
         self.conv1 = conv3d_bn_relu(c, 2 * c, stride=2)
@@ -189,8 +193,9 @@ starting weights do) -> the names here; loaded transparently."""
         self.level3 = DeepLevel(4 * c) if levels == 3 else None
         self.deconv2 = deconv3d_bn_relu(4 * c, 2 * c)
         self.deconv1 = deconv3d_bn_relu(2 * c, c)
-        self.out_conv = conv3d_bn_relu(c, c)
-        self.logits = nn.Conv3d(c, 1, 3, padding=1)
+        k = head_kernel
+        self.out_conv = conv3d_bn_relu(c, c, kernel=k)
+        self.logits = nn.Conv3d(c, 1, k, padding=k // 2)
         self._register_load_state_dict_pre_hook(self._rename_old_keys)
 
     def _rename_old_keys(self, state_dict, prefix, *args) -> None:

@@ -101,7 +101,12 @@ class RayMVSNet(nn.Module):
             cfg.unet_base_channels, cfg.image_channels, cfg.volume_feature_channels
         )
         self.cost_volume = CostVolume()
-        self.unet3d = UNet3D(cfg.volume_feature_channels, cfg.volume_channels, cfg.unet3d_levels)
+        self.unet3d = UNet3D(
+            cfg.volume_feature_channels,
+            cfg.volume_channels,
+            cfg.unet3d_levels,
+            cfg.unet3d_head_kernel,
+        )
         if cfg.use_epipolar_transformer and cfg.use_image_feature:
             self.epipolar_transformer: EpipolarTransformer | None = EpipolarTransformer(
                 cfg.image_channels, cfg.transformer_dim, cfg.transformer_ffn, cfg.transformer_layers

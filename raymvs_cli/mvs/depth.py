@@ -6,7 +6,8 @@ size, K adjusted exactly by :meth:`View.resized`), calls the predictor and retur
 distributed engine can run it per view. :func:`compute_view` is one reference view's whole stage
 (infer, mask, write the maps and the cache record), the unit of work of every executor
 (:mod:`raymvs_cli.mvs.executors`); :func:`run_depth` loops over the views, skipping those already on
-disk (:func:`is_cached`, resumable), and writes per view into ``depth_dir``::
+disk (:func:`is_cached`, resumable), writing one view's maps in a thread while it infers the
+next, and writes per view into ``depth_dir``::
 
     {name}.pfm         depth (H, W) at the network resolution, float32
     {name}_conf.pfm    confidence in [0, 1]
@@ -27,6 +28,7 @@ import os
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -320,24 +322,52 @@ def compute_view(
     load: Callable[[View, int, int], np.ndarray] = load_image,
 ) -> float:
     """Infer the depth of ``view`` from ``srcs`` (:func:`infer_view`) and write it to
-    ``depth_dir`` (:func:`write_maps`, depth PFM last, then the cache ``record``), all
-    atomically; with ``mask`` ((height, width) bool at the view's size, :func:`view_mask`) no
+    ``depth_dir`` (:func:`write_view`: the maps atomically, depth PFM last, then the cache
+    ``record``); with ``mask`` ((height, width) bool at the view's size, :func:`view_mask`) no
     depth outside it. One reference view's whole depth stage, as every executor runs it;
     ``load`` reads the photos (:func:`infer_view`).
 
     Returns:
         the seconds it took.
     """
-    depth_dir = Path(depth_dir)
     t0 = time.perf_counter()
-    _record_path(depth_dir, view.name).unlink(missing_ok=True)
+    maps = infer_masked(view, srcs, predictor, depth_dir, config, device, mask, load)
+    write_view(view, maps, depth_dir, config, record)
+    return time.perf_counter() - t0
+
+
+def infer_masked(
+    view: View,
+    srcs: Sequence[View],
+    predictor: Predictor,
+    depth_dir: str | os.PathLike,
+    config: DepthConfig,
+    device: str = "cpu",
+    mask: np.ndarray | None = None,
+    load: Callable[[View, int, int], np.ndarray] = load_image,
+) -> dict[str, np.ndarray]:
+    """The first half of :func:`compute_view`: the view's cache record in ``depth_dir`` removed
+    (its maps are being replaced), then its maps (:func:`infer_view`), zero outside ``mask``."""
+    _record_path(Path(depth_dir), view.name).unlink(missing_ok=True)
     maps = infer_view(view, srcs, predictor, device, config.max_size, load)
     if mask is not None:
         h, w = maps["depth"].shape
         maps = mask_maps(maps, resize_mask(mask, w, h))
+    return maps
+
+
+def write_view(
+    view: View,
+    maps: dict[str, np.ndarray],
+    depth_dir: str | os.PathLike,
+    config: DepthConfig,
+    record: dict[str, Any],
+) -> None:
+    """The second half of :func:`compute_view`: the maps (:func:`write_maps`), then the cache
+    ``record``, which marks them complete."""
+    depth_dir = Path(depth_dir)
     write_maps(depth_dir, view.name, depth_view(view, maps["depth"]), maps, config.save_png)
     atomic_write_text(_record_path(depth_dir, view.name), json.dumps(record, indent=1))
-    return time.perf_counter() - t0
 
 
 @dataclass
@@ -392,27 +422,38 @@ def run_depth(
     photos = PhotoMemo()
     task = "depth maps"
     progress(task, 0, len(views))
-    for i, view in enumerate(views):
-        srcs = sources.get(i, [])
-        if not srcs:
-            log.warning("view %s has no source views; no depth map", view.name)
-            stats.skipped.append(view.name)
+    # one view's maps are written (PNG encoding, PFMs) while the next is inferred; at most one
+    # write is pending, and each view's record is written after its maps, in that thread
+    with ThreadPoolExecutor(1, thread_name_prefix="raymvs-write") as writer:
+        pending: Future | None = None
+        for i, view in enumerate(views):
+            srcs = sources.get(i, [])
+            if not srcs:
+                log.warning("view %s has no source views; no depth map", view.name)
+                stats.skipped.append(view.name)
+                progress(task, i + 1, len(views))
+                continue
+            src_views = [views[j] for j in srcs]
+            mask = view_mask(view, masks.get(view.name) if masks else None)
+            digest = None if mask is None else mask_digest(mask)
+            record = cache_record(view, src_views, config.max_size, fingerprint, digest)
+            if not overwrite and is_cached(depth_dir, view, record):
+                stats.cached.append(view.name)
+            else:
+                t0 = time.perf_counter()
+                maps = infer_masked(
+                    view, src_views, predictor, depth_dir, config, device, mask, photos
+                )
+                if pending is not None:
+                    pending.result()  # the previous view's write: its errors surface here
+                pending = writer.submit(write_view, view, maps, depth_dir, config, record)
+                seconds = time.perf_counter() - t0
+                stats.seconds[view.name] = seconds
+                stats.computed.append(view.name)
+                log.debug("depth %s: %.2f s", view.name, seconds)
             progress(task, i + 1, len(views))
-            continue
-        src_views = [views[j] for j in srcs]
-        mask = view_mask(view, masks.get(view.name) if masks else None)
-        digest = None if mask is None else mask_digest(mask)
-        record = cache_record(view, src_views, config.max_size, fingerprint, digest)
-        if not overwrite and is_cached(depth_dir, view, record):
-            stats.cached.append(view.name)
-        else:
-            seconds = compute_view(
-                view, src_views, predictor, depth_dir, config, record, device, mask, photos
-            )
-            stats.seconds[view.name] = seconds
-            stats.computed.append(view.name)
-            log.debug("depth %s: %.2f s", view.name, seconds)
-        progress(task, i + 1, len(views))
+        if pending is not None:
+            pending.result()
     if stats.cached:
         log.info("depth: %d view(s) reused from %s", len(stats.cached), depth_dir)
     return stats

@@ -84,6 +84,34 @@ def first_transformer_layers(state: dict[str, torch.Tensor], keep: int) -> dict[
     return out
 
 
+def lighter_coarse_stage(
+    state: dict[str, torch.Tensor], volume_features: int, head_kernel: int
+) -> dict[str, torch.Tensor]:
+    """``state`` for a cheaper coarse stage: the cost volume on ``volume_features`` of the
+    trained 1/4-resolution feature channels (those the 3D U-Net's first convolution weighs
+    most: the feature head's rows and that convolution's input columns kept, so the U-Net sees
+    a subset of what it saw), and with ``head_kernel = 1`` the U-Net's two last convolutions as
+    1x1x1 ones whose weights are the sums of the 3x3x3 taps (the same output where the decoder's
+    features are locally constant). Unlike the grown parts above the start does not compute
+    the same; training adapts the rest to it."""
+    out = dict(state)
+    conv0 = state["unet3d.conv0.0.weight"]  # (C_v, C_in, 3, 3, 3)
+    if volume_features < conv0.shape[1]:
+        weight = conv0.square().sum((0, 2, 3, 4))
+        keep = torch.sort(torch.argsort(weight, descending=True)[:volume_features]).values
+        out["unet3d.conv0.0.weight"] = conv0[:, keep].clone()
+        for key in ("feature_net.out_quarter.weight", "feature_net.out_quarter.bias"):
+            out[key] = state[key][keep].clone()
+    elif volume_features > conv0.shape[1]:
+        raise ValueError(f"lighter_coarse_stage: {conv0.shape[1]} volume features, not more")
+    if head_kernel == 1:
+        for key in ("unet3d.out_conv.0.weight", "unet3d.logits.weight"):
+            w = state[key]
+            if w.shape[-1] == 3:
+                out[key] = w.sum((2, 3, 4), keepdim=True)
+    return out
+
+
 def without_ncc_scales(model: RayMVSNet, scales: tuple[int, ...]) -> RayMVSNet:
     """A copy of ``model`` without the NCC point-feature channels of ``scales`` (the inverse of
     :func:`load_grown`): the layers that read point features lose those channels' input

@@ -43,7 +43,7 @@ from .dataset import MVSDataset
 from .plots import plot_loss_curve
 from .rays import pixel_rays, ray_pixels, select_rays, teacher_centers, validation_rays
 from .runlog import append_csv, append_jsonl, truncate_logs
-from .surgery import first_transformer_layers, load_grown
+from .surgery import first_transformer_layers, lighter_coarse_stage, load_grown
 
 logger = logging.getLogger(__name__)
 
@@ -96,6 +96,16 @@ class Trainer:
                 if model_cfg.transformer_layers < was_layers:
                     # a shallower ray stage starts from the first layers of the deeper one
                     state = first_transformer_layers(state, model_cfg.transformer_layers)
+                was_volume = was.get("volume_feature_channels", ModelConfig.volume_feature_channels)
+                was_kernel = was.get("unet3d_head_kernel", 3)
+                if (model_cfg.volume_feature_channels, model_cfg.unet3d_head_kernel) != (
+                    was_volume,
+                    was_kernel,
+                ):
+                    # a cheaper coarse stage starts from a subset of the trained one
+                    state = lighter_coarse_stage(
+                        state, model_cfg.volume_feature_channels, model_cfg.unet3d_head_kernel
+                    )
                 load_grown(self.model, state, tuple(new), ncc_from)
             except (RuntimeError, ValueError) as exc:
                 first = str(exc).splitlines()[0]

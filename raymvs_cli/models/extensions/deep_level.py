@@ -11,10 +11,10 @@ import torch
 import torch.nn as nn
 
 
-def conv3d_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
-    """3x3x3 convolution, batch norm, ReLU (the 3D U-Net's building block)."""
+def conv3d_bn_relu(cin: int, cout: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
+    """3x3x3 (``kernel``) convolution, batch norm, ReLU (the 3D U-Net's building block)."""
     return nn.Sequential(
-        nn.Conv3d(cin, cout, 3, stride=stride, padding=1, bias=False),
+        nn.Conv3d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=False),
         nn.BatchNorm3d(cout),
         nn.ReLU(inplace=True),
     )
